@@ -1,0 +1,33 @@
+"""Errors raised on bad input. Every one is a ValueError that names what was wrong."""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+class DualArmError(ValueError):
+    """Base class of every error this package raises for bad input."""
+
+
+class ConfigError(DualArmError):
+    """A preset, URDF or scenario file is missing or malformed. Names the file and the key."""
+
+    def __init__(self, file: object, key: str | None, message: str):
+        self.file = str(file)
+        self.key = key
+        where = f"{self.file}: " + (f"key '{key}': " if key else "")
+        super().__init__(where + message)
+
+
+def check_vector(name: str, x: object, size: int) -> np.ndarray:
+    """Return ``x`` as a float vector of ``size`` finite entries, or raise naming ``name``."""
+    try:
+        arr = np.asarray(x, dtype=float)
+    except (TypeError, ValueError) as exc:
+        raise DualArmError(f"argument '{name}' must be a numeric vector: {exc}") from None
+    if arr.shape != (size,):
+        raise DualArmError(f"argument '{name}' must have shape ({size},), got {arr.shape}")
+    if not np.all(np.isfinite(arr)):
+        bad = np.flatnonzero(~np.isfinite(arr)).tolist()
+        raise DualArmError(f"argument '{name}' has non-finite entries (NaN or inf) at {bad}")
+    return arr

@@ -1,0 +1,193 @@
+"""System presets: TOML files in robots/ that name two robots and place them in the world.
+
+A preset::
+
+    name = "dual_ur5_omni"
+    description = "..."
+
+    [robot_a]                      # the reference robot (holds the workpiece)
+    urdf = "ur5.urdf"              # path relative to the preset file
+    ee_frame = "tool0"
+    base = "omni"                  # fixed | omni | diff_drive
+    base_urdf = "mobile_base.urdf" # optional, for the viewer
+    placement = [0.0, 0.0, 0.0]    # the base's (x, y, yaw) in the world, m and rad
+    mount = { xyz = [0, 0, 0.35], rpy = [0, 0, 0] }   # arm root in the base frame
+    base_velocity = { linear = 0.5, angular = 1.0 }   # m/s, rad/s
+    q_neutral = [0, -1.57, ...]    # optional arm start configuration
+
+    [robot_b]                      # the tool robot, same keys
+
+    [collision]                    # optional, read by the collision limit
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pinocchio as pin
+
+from .errors import ConfigError
+from .resources import robots_dir
+from .robot import BASE_TYPES, Robot, make_base
+from .system import DualArmSystem
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pragma: no cover
+    import tomli as tomllib
+
+DEFAULT_PRESET = "dual_ur5_omni"
+ROBOT_KEYS = {
+    "urdf",
+    "ee_frame",
+    "base",
+    "base_urdf",
+    "placement",
+    "mount",
+    "base_velocity",
+    "q_neutral",
+}
+TOP_KEYS = {"name", "description", "robot_a", "robot_b", "collision"}
+
+
+def list_presets() -> list[str]:
+    return sorted(p.stem for p in robots_dir().glob("*.toml"))
+
+
+def resolve_preset(name_or_path: str | Path) -> Path:
+    p = Path(name_or_path)
+    if p.suffix == ".toml" or p.exists() or "/" in str(name_or_path):
+        if not p.is_file():
+            raise ConfigError(p, None, "preset file not found")
+        return p
+    candidate = robots_dir() / f"{name_or_path}.toml"
+    if not candidate.is_file():
+        raise ConfigError(
+            candidate, None, f"unknown preset '{name_or_path}'; shipped: {list_presets()}"
+        )
+    return candidate
+
+
+def read_toml(path: Path) -> dict[str, Any]:
+    try:
+        with open(path, "rb") as f:
+            return tomllib.load(f)
+    except FileNotFoundError:
+        raise ConfigError(path, None, "file not found") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(path, None, f"malformed TOML: {exc}") from None
+
+
+def _floats(path: Path, key: str, value: Any, n: int | None = None) -> np.ndarray:
+    ok = isinstance(value, list) and all(
+        isinstance(x, (int, float)) and not isinstance(x, bool) for x in value
+    )
+    if not ok or (n is not None and len(value) != n):
+        want = f"a list of {n} numbers" if n else "a list of numbers"
+        raise ConfigError(path, key, f"expected {want}, got {value!r}")
+    arr = np.array(value, dtype=float)
+    if not np.all(np.isfinite(arr)):
+        raise ConfigError(path, key, f"expected finite numbers, got {value!r}")
+    return arr
+
+
+def _positive(path: Path, key: str, value: Any) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not value > 0:
+        raise ConfigError(path, key, f"expected a positive number, got {value!r}")
+    return float(value)
+
+
+def _robot(path: Path, section: str, cfg: Any, base_override: str | None) -> Robot:
+    if not isinstance(cfg, dict):
+        raise ConfigError(path, section, "expected a table")
+    unknown = set(cfg) - ROBOT_KEYS
+    if unknown:
+        raise ConfigError(
+            path,
+            f"{section}.{sorted(unknown)[0]}",
+            f"unknown key; expected one of {sorted(ROBOT_KEYS)}",
+        )
+    for key in ("urdf", "ee_frame"):
+        if not isinstance(cfg.get(key), str):
+            raise ConfigError(path, f"{section}.{key}", "missing, or not a string")
+    urdf = (path.parent / cfg["urdf"]).resolve()
+    if not urdf.is_file():
+        raise ConfigError(path, f"{section}.urdf", f"URDF file not found: {urdf}")
+    kind = base_override or cfg.get("base", "fixed")
+    if kind not in BASE_TYPES:
+        raise ConfigError(path, f"{section}.base", f"expected one of {BASE_TYPES}, got {kind!r}")
+    placement = _floats(path, f"{section}.placement", cfg.get("placement", [0.0, 0.0, 0.0]), 3)
+    bv = cfg.get("base_velocity", {"linear": 0.5, "angular": 1.0})
+    if not isinstance(bv, dict) or set(bv) - {"linear", "angular"}:
+        raise ConfigError(
+            path, f"{section}.base_velocity", "expected { linear = .., angular = .. }"
+        )
+    linear = _positive(path, f"{section}.base_velocity.linear", bv.get("linear", 0.5))
+    angular = _positive(path, f"{section}.base_velocity.angular", bv.get("angular", 1.0))
+    mount_cfg = cfg.get("mount", {})
+    if not isinstance(mount_cfg, dict) or set(mount_cfg) - {"xyz", "rpy"}:
+        raise ConfigError(path, f"{section}.mount", "expected { xyz = [..], rpy = [..] }")
+    xyz = _floats(path, f"{section}.mount.xyz", mount_cfg.get("xyz", [0.0, 0.0, 0.0]), 3)
+    rpy = _floats(path, f"{section}.mount.rpy", mount_cfg.get("rpy", [0.0, 0.0, 0.0]), 3)
+    mount = pin.SE3(pin.rpy.rpyToMatrix(*rpy), xyz)
+    q_neutral = None
+    if "q_neutral" in cfg:
+        q_neutral = _floats(path, f"{section}.q_neutral", cfg["q_neutral"])
+    base_urdf = None
+    if "base_urdf" in cfg:
+        if not isinstance(cfg["base_urdf"], str):
+            raise ConfigError(path, f"{section}.base_urdf", "expected a string")
+        base_urdf = (path.parent / cfg["base_urdf"]).resolve()
+        if not base_urdf.is_file():
+            raise ConfigError(path, f"{section}.base_urdf", f"file not found: {base_urdf}")
+    base = make_base(kind, placement, linear, angular)
+    try:
+        robot = Robot(section, urdf, cfg["ee_frame"], base, mount, None, base_urdf)
+    except ConfigError as exc:
+        # Name the preset key as well as the URDF the problem is in.
+        raise ConfigError(path, f"{section}.{exc.key or 'urdf'}", str(exc)) from None
+    if q_neutral is not None:
+        if q_neutral.shape != (robot.nq_arm,):
+            raise ConfigError(
+                path,
+                f"{section}.q_neutral",
+                f"expected {robot.nq_arm} numbers, got {q_neutral.size}",
+            )
+        outside = (q_neutral < robot.arm_lower) | (q_neutral > robot.arm_upper)
+        if outside.any():
+            raise ConfigError(
+                path,
+                f"{section}.q_neutral",
+                f"outside the joint limits at {np.flatnonzero(outside).tolist()}",
+            )
+        robot.q_arm_neutral = q_neutral
+    return robot
+
+
+def load_system(preset: str | Path = DEFAULT_PRESET, base: str | None = None) -> DualArmSystem:
+    """Load a system preset by shipped name or path. ``base`` overrides both base types."""
+    if base is not None and base not in BASE_TYPES:
+        raise ConfigError("<argument>", "base", f"expected one of {BASE_TYPES}, got {base!r}")
+    path = resolve_preset(preset)
+    cfg = read_toml(path)
+    unknown = set(cfg) - TOP_KEYS
+    if unknown:
+        raise ConfigError(
+            path, sorted(unknown)[0], f"unknown key; expected one of {sorted(TOP_KEYS)}"
+        )
+    for section in ("robot_a", "robot_b"):
+        if section not in cfg:
+            raise ConfigError(path, section, "missing section")
+    ra = _robot(path, "robot_a", cfg["robot_a"], base)
+    rb = _robot(path, "robot_b", cfg["robot_b"], base)
+    system = DualArmSystem(ra, rb, name=str(cfg.get("name", path.stem)), source=path)
+    system.config = cfg  # the raw table, for optional sections such as [collision]
+    return system
+
+
+def yaw_of(R: np.ndarray) -> float:
+    return math.atan2(R[1, 0], R[0, 0])

@@ -1,0 +1,78 @@
+"""Spatial algebra of the relative Jacobian: skew, Psi, Omega and the twist shift X.
+
+Conventions (used everywhere in the package):
+
+- A twist is ``[v; w]``: linear velocity first, angular velocity second, both expressed in the
+  same frame.
+- ``iRj`` is the rotation of frame j in frame i and ``ipj`` the origin of j in i.
+- ``X(r) = [[I, -S(r)], [0, I]]`` moves a twist's reference point: if ``[v; w]`` is the
+  velocity of a point o, ``X(r) [v; w]`` is the velocity of the point ``o + r`` (same axes).
+
+The pure functions build the paper's matrices for reading and testing. The ``*_into``
+functions apply the same products to Jacobian blocks in place, without forming the 6x6
+matrices, for the control tick.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+__all__ = [
+    "rotate_shift_into",
+    "rotation_pair",
+    "skew",
+    "twist_shift",
+    "wrench_transform",
+]
+
+
+def skew(v: np.ndarray) -> np.ndarray:
+    """``S(v)``: the 3x3 skew matrix with ``S(v) w = v x w``."""
+    x, y, z = v
+    return np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
+
+
+def wrench_transform(p: np.ndarray) -> np.ndarray:
+    """``iPsij = [[I, -S(ipj)], [0, I]]``, the wrench transformation matrix of eq. (3).
+
+    Applied to a twist it is the twist shift ``X(ipj)``: ``2Psi3 = X(2p3)``.
+    """
+    psi = np.eye(6)
+    psi[:3, 3:] = -skew(p)
+    return psi
+
+
+twist_shift = wrench_transform
+"""``X(r) = [[I, -S(r)], [0, I]]``: the same matrix, named for what it does to a twist."""
+
+
+def rotation_pair(R: np.ndarray) -> np.ndarray:
+    """``iOmegaj = [[iRj, 0], [0, iRj]]``, eq. (3): re-expresses a twist in frame i."""
+    omega = np.zeros((6, 6))
+    omega[:3, :3] = R
+    omega[3:, 3:] = R
+    return omega
+
+
+def rotate_shift_into(
+    out: np.ndarray, R: np.ndarray, r: np.ndarray | None, J: np.ndarray, sign: float = 1.0
+) -> np.ndarray:
+    """``out = sign * X(r) Omega(R) J`` for a 6 x n Jacobian block, without 6x6 products.
+
+    ``Omega(R) J`` rotates both halves; ``X(r)`` then adds ``-r x w`` to the linear half.
+    ``r=None`` means no shift (``X(0) = I``). ``out`` may be a view into a larger matrix.
+    """
+    lin = out[:3]
+    ang = out[3:]
+    np.matmul(R, J[3:], out=ang)
+    np.matmul(R, J[:3], out=lin)
+    if r is not None:
+        # -S(r) w = w x r, column by column: the lever-arm term of eq. (1).
+        x, y, z = r
+        wx, wy, wz = ang[0], ang[1], ang[2]
+        lin[0] += wy * z - wz * y
+        lin[1] += wz * x - wx * z
+        lin[2] += wx * y - wy * x
+    if sign != 1.0:
+        out *= sign
+    return out

@@ -1,0 +1,297 @@
+"""The pair of robots and their relative kinematics: ``JR`` (eq. 2) and ``JRT`` (eq. 13).
+
+Frames (EQUATIONS.md): {0} world, {1} robot A's arm root, {2} A's end-effector, {4} robot B's
+arm root, {3} B's tool. Robot A is the *reference* robot, robot B the *tool* robot.
+
+Vector layouts:
+
+- ``q = [q_base_A, q_arm_A, q_base_B, q_arm_B]`` (a mobile base's part is ``(x, y, yaw)``);
+- ``v = [v_base_A, v_arm_A, v_base_B, v_arm_B]`` (base parts as in :mod:`dualarm_qp.robot`).
+
+The relative velocity is ``xR_dot = [d/dt 2p3; 2w3]``: the rate of B's tool-point coordinates
+in {2}, and the angular velocity of {3} relative to {2}, both in {2} coordinates. The reference
+velocity is ``[d/dt 0p2; 0w2]``, A's end-effector twist in world coordinates.
+
+Each robot keeps its own Pinocchio model; ``JR``/``JRT`` are composed from the individual
+Jacobians through Psi, Omega and the twist shift X, never from a combined model.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pinocchio as pin
+
+from .errors import DualArmError, check_vector
+from .robot import Robot, RobotState
+from .spatial import rotate_shift_into
+
+FORMS = ("exact", "paper", "no_wrench")
+
+
+class Kinematics:
+    """Everything a control tick needs, computed once from q and shared by all tasks.
+
+    Attributes after :meth:`DualArmSystem.update`:
+        q: the configuration.
+        a, b: each robot's :class:`~dualarm_qp.robot.RobotState`.
+        R02, p02: A's end-effector {2} in the world. R03, p03: B's tool {3} in the world.
+        R23, p23: B's tool in A's end-effector frame.
+        J_ref: (6, nv) reference Jacobian, v -> [d/dt 0p2; 0w2].
+        JR: (6, nv) relative Jacobian in the form the owner asked for.
+    """
+
+    def __init__(self, system: DualArmSystem, form: str = "exact"):
+        if form not in FORMS:
+            raise DualArmError(f"argument 'form' must be one of {FORMS}, got '{form}'")
+        self.system = system
+        self.form = form
+        self.q = np.zeros(system.nq)
+        self.a: RobotState = system.robot_a.new_state()
+        self.b: RobotState = system.robot_b.new_state()
+        self.R23 = np.eye(3)
+        self.p23 = np.zeros(3)
+        self.R24 = np.eye(3)
+        self.J_ref = np.zeros((6, system.nv))
+        self.JR = np.zeros((6, system.nv))
+
+    @property
+    def R02(self) -> np.ndarray:
+        return self.a.R_we
+
+    @property
+    def p02(self) -> np.ndarray:
+        return self.a.p_we
+
+    @property
+    def R03(self) -> np.ndarray:
+        return self.b.R_we
+
+    @property
+    def p03(self) -> np.ndarray:
+        return self.b.p_we
+
+    def relative_pose(self) -> pin.SE3:
+        return pin.SE3(self.R23.copy(), self.p23.copy())
+
+    def reference_pose(self) -> pin.SE3:
+        return pin.SE3(self.a.R_we.copy(), self.a.p_we.copy())
+
+
+class DualArmSystem:
+    """Robot A (reference) and robot B (tool), each an arm on a base, as one manipulator."""
+
+    def __init__(self, robot_a: Robot, robot_b: Robot, name: str = "custom", source=None):
+        self.robot_a = robot_a
+        self.robot_b = robot_b
+        self.name = name
+        self.source = source
+        ra, rb = robot_a, robot_b
+        self.nq = ra.nq + rb.nq
+        self.nv = ra.nv + rb.nv
+        # Slices of q and v, per robot and per part.
+        self.q_slice_a = slice(0, ra.nq)
+        self.q_slice_b = slice(ra.nq, self.nq)
+        self.v_base_a = slice(0, ra.base.nv)
+        self.v_arm_a = slice(ra.base.nv, ra.nv)
+        self.v_base_b = slice(ra.nv, ra.nv + rb.base.nv)
+        self.v_arm_b = slice(ra.nv + rb.base.nv, self.nv)
+        self.q_arm_a = slice(ra.base.nq, ra.nq)
+        self.q_arm_b = slice(ra.nq + rb.base.nq, self.nq)
+        self.q_base_a = slice(0, ra.base.nq)
+        self.q_base_b = slice(ra.nq, ra.nq + rb.base.nq)
+        self._scratch: dict[str, Kinematics] = {}
+        self.velocity_names = (
+            [f"A.{n}" for n in ra.base.velocity_names]
+            + [f"A.{n}" for n in ra.joint_names]
+            + [f"B.{n}" for n in rb.base.velocity_names]
+            + [f"B.{n}" for n in rb.joint_names]
+        )
+
+    # -- configuration space ---------------------------------------------------------------
+    @property
+    def base_types(self) -> tuple[str, str]:
+        return self.robot_a.base.kind, self.robot_b.base.kind
+
+    def neutral(self) -> np.ndarray:
+        ra, rb = self.robot_a, self.robot_b
+        return np.concatenate(
+            [ra.base.neutral(), ra.q_arm_neutral, rb.base.neutral(), rb.q_arm_neutral]
+        )
+
+    def random_configuration(self, rng: np.random.Generator) -> np.ndarray:
+        """Arm joints uniform within their limits; bases near their placement."""
+        q = self.neutral()
+        for r, qs in ((self.robot_a, self.q_arm_a), (self.robot_b, self.q_arm_b)):
+            q[qs] = rng.uniform(r.arm_lower, r.arm_upper)
+        for r, qs in ((self.robot_a, self.q_base_a), (self.robot_b, self.q_base_b)):
+            if r.base.nq:
+                q[qs] += rng.uniform([-0.3, -0.3, -np.pi / 2], [0.3, 0.3, np.pi / 2])
+        return q
+
+    def position_limits(self) -> tuple[np.ndarray, np.ndarray]:
+        lo = np.full(self.nq, -np.inf)
+        hi = np.full(self.nq, np.inf)
+        lo[self.q_arm_a], hi[self.q_arm_a] = self.robot_a.arm_lower, self.robot_a.arm_upper
+        lo[self.q_arm_b], hi[self.q_arm_b] = self.robot_b.arm_lower, self.robot_b.arm_upper
+        return lo, hi
+
+    def velocity_limits(self) -> tuple[np.ndarray, np.ndarray]:
+        hi = np.concatenate(
+            [
+                self.robot_a.base.velocity_limits(),
+                self.robot_a.arm_velocity,
+                self.robot_b.base.velocity_limits(),
+                self.robot_b.arm_velocity,
+            ]
+        )
+        return -hi, hi
+
+    def check_q(self, q: object, name: str = "q") -> np.ndarray:
+        return check_vector(name, q, self.nq)
+
+    def check_v(self, v: object, name: str = "v") -> np.ndarray:
+        return check_vector(name, v, self.nv)
+
+    def integrate(self, q: np.ndarray, v: np.ndarray, dt: float) -> np.ndarray:
+        """``q`` moved by velocity ``v`` for ``dt`` seconds (exact arcs for the bases)."""
+        q = self.check_q(q)
+        v = self.check_v(v)
+        if not np.isfinite(dt):
+            raise DualArmError(f"argument 'dt' must be finite, got {dt}")
+        ra, rb = self.robot_a, self.robot_b
+        return np.concatenate(
+            [
+                ra.integrate(q[self.q_slice_a], v[: ra.nv], dt),
+                rb.integrate(q[self.q_slice_b], v[ra.nv :], dt),
+            ]
+        )
+
+    # -- kinematics ------------------------------------------------------------------------
+    def new_kinematics(self, form: str = "exact") -> Kinematics:
+        return Kinematics(self, form)
+
+    def update(self, q: np.ndarray, kin: Kinematics) -> Kinematics:
+        """Fill ``kin`` from q: both arms, both bases, the relative pose and both Jacobians.
+
+        The caller has validated q (the controller does once per tick).
+        """
+        kin.q[:] = q
+        a = self.robot_a.update(q[self.q_slice_a], kin.a)
+        b = self.robot_b.update(q[self.q_slice_b], kin.b)
+        R20 = a.R_we.T
+        np.matmul(R20, b.R_we, out=kin.R23)
+        np.matmul(R20, b.p_we - a.p_we, out=kin.p23)
+        np.matmul(R20, b.R_w1, out=kin.R24)
+        relative_jacobian_into(self, kin, kin.form, kin.JR)
+        reference_jacobian_into(self, kin, kin.J_ref)
+        return kin
+
+    def _kin(self, q: object, form: str = "exact") -> Kinematics:
+        if form not in FORMS:
+            raise DualArmError(f"argument 'form' must be one of {FORMS}, got '{form}'")
+        kin = self._scratch.get(form)
+        if kin is None:
+            kin = self._scratch[form] = Kinematics(self, form)
+        return self.update(self.check_q(q), kin)
+
+    def relative_pose(self, q: np.ndarray) -> pin.SE3:
+        """``2T3``: B's tool {3} in A's end-effector frame {2}."""
+        return self._kin(q).relative_pose()
+
+    def reference_pose(self, q: np.ndarray) -> pin.SE3:
+        """``0T2``: A's end-effector {2} in the world."""
+        return self._kin(q).reference_pose()
+
+    def tool_pose(self, q: np.ndarray) -> pin.SE3:
+        """``0T3``: B's tool {3} in the world."""
+        k = self._kin(q)
+        return pin.SE3(k.R03.copy(), k.p03.copy())
+
+    def relative_jacobian(self, q: np.ndarray, form: str = "exact") -> np.ndarray:
+        """(6, nv) map v -> [d/dt 2p3; 2w3].
+
+        ``form="exact"``: EQUATIONS.md's corrected mobile form (eq. 2 for fixed bases).
+        ``form="paper"``: eq. (13) exactly as printed (eq. 2 for fixed bases).
+        ``form="no_wrench"``: ``JR0 = [-2Omega1 JA, 2Omega4 JB]``, the earlier formulation.
+        """
+        return self._kin(q, form).JR.copy()
+
+    def reference_jacobian(self, q: np.ndarray) -> np.ndarray:
+        """(6, nv) map v -> [d/dt 0p2; 0w2], A's end-effector twist in world coordinates."""
+        return self._kin(q).J_ref.copy()
+
+    def arm_jacobians(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``(JA, JB)``: each arm's own Jacobian in its own root frame ({1} and {4})."""
+        k = self._kin(q)
+        return k.a.J_arm.copy(), k.b.J_arm.copy()
+
+    def base_jacobians(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``(JbA, JbB)``: base velocity -> [0p1_dot; 0w1] (resp. {4}), world coordinates."""
+        k = self._kin(q)
+        return k.a.J_base.copy(), k.b.J_base.copy()
+
+    def __repr__(self) -> str:
+        ra, rb = self.robot_a, self.robot_b
+        return (
+            f"DualArmSystem('{self.name}', A={ra.urdf.name}/{ra.base.kind}, "
+            f"B={rb.urdf.name}/{rb.base.kind}, nq={self.nq}, nv={self.nv})"
+        )
+
+
+def relative_jacobian_into(
+    system: DualArmSystem, kin: Kinematics, form: str, out: np.ndarray
+) -> np.ndarray:
+    """Compose the relative Jacobian from the individual Jacobians in ``kin``.
+
+    Columns over ``[qbA, qA, qbB, qB]``, with ``X(r) = [[I, -S(r)], [0, I]]`` and
+    ``2Psi3 = X(2p3)``:
+
+    - ``exact``  (EQUATIONS.md, corrected eq. 13; equals eq. 2 for fixed bases)::
+
+        [ -X(2p3 - 2p1) 2Omega0 JbA, -X(2p3) 2Omega1 JA, X(2p3 - 2p4) 2Omega0 JbB, 2Omega4 JB ]
+
+    - ``paper``  (eq. 13 as printed; its base-yaw columns use the wrong lever arm)::
+
+        [ -X(2p3) 2Omega0 JbA, -X(2p3) 2Omega1 JA, X(2p3) 2Omega0 JbB, 2Omega4 JB ]
+
+    - ``no_wrench`` (refs [3, 4] of the paper: ``JR0 = [-2Omega1 JA, 2Omega4 JB]``, no Psi). With
+      mobile bases each robot's Jacobian is its whole-body one at its own end point::
+
+        [ -X(-2p1) 2Omega0 JbA, -2Omega1 JA, X(2p3 - 2p4) 2Omega0 JbB, 2Omega4 JB ]
+    """
+    a, b = kin.a, kin.b
+    R20 = a.R_we.T
+    R21 = a.R_1e.T
+    p23 = kin.p23
+    use_psi = form != "no_wrench"
+    rotate_shift_into(out[:, system.v_arm_a], R21, p23 if use_psi else None, a.J_arm, -1.0)
+    rotate_shift_into(out[:, system.v_arm_b], kin.R24, None, b.J_arm)
+    p21 = R20 @ (a.p_w1 - a.p_we)  # origin of {1} in {2}
+    p24 = R20 @ (b.p_w1 - a.p_we)  # origin of {4} in {2}
+    if form == "exact":
+        lever_a, lever_b = p23 - p21, p23 - p24
+    elif form == "paper":
+        lever_a, lever_b = p23, p23
+    else:  # each robot's own full Jacobian at its own end point, no Psi on A's side
+        lever_a, lever_b = -p21, p23 - p24
+    if system.robot_a.base.nv:
+        rotate_shift_into(out[:, system.v_base_a], R20, lever_a, a.J_base, -1.0)
+    if system.robot_b.base.nv:
+        rotate_shift_into(out[:, system.v_base_b], R20, lever_b, b.J_base)
+    return out
+
+
+def reference_jacobian_into(system: DualArmSystem, kin: Kinematics, out: np.ndarray) -> np.ndarray:
+    """A's end-effector twist in the world: ``[X(0p2 - 0p1) JbA, 0Omega1 JA, 0, 0]``.
+
+    For fixed bases this is ``[JA 0]`` rotated into the world, the secondary task of eq. (18).
+    """
+    a = kin.a
+    rotate_shift_into(out[:, system.v_arm_a], a.R_w1, None, a.J_arm)
+    if system.robot_a.base.nv:
+        J = out[:, system.v_base_a]
+        J[:] = a.J_base
+        r = a.p_we - a.p_w1
+        # X(r) on a world twist: linear += w x r.
+        J[:3] += np.cross(J[3:].T, r).T
+    return out

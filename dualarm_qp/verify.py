@@ -1,0 +1,72 @@
+"""Numerical checks of the kinematics: finite differences of the relative pose.
+
+``dualarm-qp check`` prints the worst disagreement per preset, base type and Jacobian form.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pinocchio as pin
+
+from .preset import list_presets, load_system
+from .robot import BASE_TYPES
+from .system import FORMS, DualArmSystem
+
+
+def finite_difference_relative_jacobian(
+    system: DualArmSystem, q: np.ndarray, h: float = 1e-6
+) -> np.ndarray:
+    """Central differences of ``relative_pose`` over ``integrate``, column by column.
+
+    Linear rows: ``(2p3(q+) - 2p3(q-)) / 2h``. Angular rows: ``log3(2R3(q+) 2R3(q-)^T) / 2h``,
+    the angular velocity of {3} relative to {2} in {2} coordinates.
+    """
+    J = np.zeros((6, system.nv))
+    for i in range(system.nv):
+        dv = np.zeros(system.nv)
+        dv[i] = h
+        Tp = system.relative_pose(system.integrate(q, dv, 1.0))
+        Tm = system.relative_pose(system.integrate(q, -dv, 1.0))
+        J[:3, i] = (Tp.translation - Tm.translation) / (2 * h)
+        J[3:, i] = pin.log3(Tp.rotation @ Tm.rotation.T) / (2 * h)
+    return J
+
+
+def finite_difference_reference_jacobian(
+    system: DualArmSystem, q: np.ndarray, h: float = 1e-6
+) -> np.ndarray:
+    """Central differences of ``reference_pose`` (A's end-effector in the world)."""
+    J = np.zeros((6, system.nv))
+    for i in range(system.nv):
+        dv = np.zeros(system.nv)
+        dv[i] = h
+        Tp = system.reference_pose(system.integrate(q, dv, 1.0))
+        Tm = system.reference_pose(system.integrate(q, -dv, 1.0))
+        J[:3, i] = (Tp.translation - Tm.translation) / (2 * h)
+        J[3:, i] = pin.log3(Tp.rotation @ Tm.rotation.T) / (2 * h)
+    return J
+
+
+def jacobian_report(samples: int = 20, seed: int = 0) -> list[dict]:
+    """Worst |J_form - J_fd| per (preset, base type, form) over random configurations."""
+    rng = np.random.default_rng(seed)
+    rows = []
+    for preset in list_presets():
+        for base in BASE_TYPES:
+            system = load_system(preset, base=base)
+            worst = dict.fromkeys(FORMS, 0.0)
+            worst_ref = 0.0
+            for _ in range(samples):
+                q = system.random_configuration(rng)
+                J_fd = finite_difference_relative_jacobian(system, q)
+                for form in FORMS:
+                    err = np.abs(system.relative_jacobian(q, form) - J_fd).max()
+                    worst[form] = max(worst[form], float(err))
+                J_ref_fd = finite_difference_reference_jacobian(system, q)
+                worst_ref = max(
+                    worst_ref, float(np.abs(system.reference_jacobian(q) - J_ref_fd).max())
+                )
+            rows.append(
+                {"preset": preset, "base": base, "nv": system.nv, **worst, "reference": worst_ref}
+            )
+    return rows
