@@ -1,6 +1,8 @@
 """dualarm-qp: two arms on two mobile bases, teleoperated as one robot through the relative
 Jacobian and a whole-body differential-IK QP."""
 
+from . import limits, tasks
+from .controller import Controller, StepInfo
 from .errors import ConfigError, DualArmError
 from .preset import list_presets, load_system
 from .robot import Robot
@@ -8,11 +10,15 @@ from .system import DualArmSystem, Kinematics
 
 __all__ = [
     "ConfigError",
+    "Controller",
     "DualArmError",
     "DualArmSystem",
     "Kinematics",
     "Robot",
+    "StepInfo",
+    "limits",
     "list_presets",
     "load_system",
+    "tasks",
 ]
 __version__ = "0.1.0"

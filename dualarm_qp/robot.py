@@ -183,6 +183,7 @@ class Robot:
         self.mount = mount
         self.mount_R = mount.rotation.copy()
         self.mount_p = mount.translation.copy()
+        self._R_wb = np.eye(3)
         self.nq_arm = self.model.nq
         self.nv_arm = self.model.nv
         self.nq = base.nq + self.nq_arm
@@ -202,8 +203,14 @@ class Robot:
             )
 
     # -- kinematics ------------------------------------------------------------------------
-    def new_state(self) -> RobotState:
-        return RobotState(J_arm=np.zeros((6, self.nv_arm)), J_base=np.zeros((6, self.base.nv)))
+    def new_state(
+        self, J_arm: np.ndarray | None = None, J_base: np.ndarray | None = None
+    ) -> RobotState:
+        """A state to fill; ``J_arm``/``J_base`` may be views into a larger matrix."""
+        return RobotState(
+            J_arm=np.zeros((6, self.nv_arm)) if J_arm is None else J_arm,
+            J_base=np.zeros((6, self.base.nv)) if J_base is None else J_base,
+        )
 
     def update(self, q_robot: np.ndarray, st: RobotState) -> RobotState:
         """Fill ``st`` from this robot's slice ``[base, arm]`` of q. One Pinocchio pass."""
@@ -217,7 +224,8 @@ class Robot:
         st.J_arm[:] = pin.getFrameJacobian(model, data, self.ee_id, pin.LOCAL_WORLD_ALIGNED)
         x, y, yaw = self.base.xy_yaw(q_robot[:nb])
         c, s = math.cos(yaw), math.sin(yaw)
-        R_wb = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+        R_wb = self._R_wb
+        R_wb[0, 0], R_wb[0, 1], R_wb[1, 0], R_wb[1, 1] = c, -s, s, c
         mount_world = R_wb @ self.mount_p
         np.matmul(R_wb, self.mount_R, out=st.R_w1)
         st.p_w1[0] = x + mount_world[0]

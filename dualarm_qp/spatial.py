@@ -16,10 +16,14 @@ matrices, for the control tick.
 from __future__ import annotations
 
 import numpy as np
+import pinocchio as pin
+
+_ZERO3 = np.zeros(3)
 
 __all__ = [
     "rotate_shift_into",
     "rotation_pair",
+    "shift_rotate_matrix",
     "skew",
     "twist_shift",
     "wrench_transform",
@@ -52,6 +56,15 @@ def rotation_pair(R: np.ndarray) -> np.ndarray:
     omega[:3, :3] = R
     omega[3:, 3:] = R
     return omega
+
+
+def shift_rotate_matrix(R: np.ndarray, r: np.ndarray | None = None) -> np.ndarray:
+    """``X(r) Omega(R) = [[R, -S(r) R], [0, R]]`` as one 6x6 matrix, built in C++.
+
+    It is the SE(3) action matrix of the pose ``(R, -r)``, so Pinocchio forms it in one call.
+    ``iPsij iOmegak = shift_rotate_matrix(iRk, ipj)``.
+    """
+    return pin.SE3(R, -r if r is not None else _ZERO3).toActionMatrix()
 
 
 def rotate_shift_into(

@@ -23,9 +23,10 @@ import pinocchio as pin
 
 from .errors import DualArmError, check_vector
 from .robot import Robot, RobotState
-from .spatial import rotate_shift_into
+from .spatial import shift_rotate_matrix
 
 FORMS = ("exact", "paper", "no_wrench")
+_EYE3 = np.eye(3)
 
 
 class Kinematics:
@@ -46,8 +47,19 @@ class Kinematics:
         self.system = system
         self.form = form
         self.q = np.zeros(system.nq)
-        self.a: RobotState = system.robot_a.new_state()
-        self.b: RobotState = system.robot_b.new_state()
+        # The four individual Jacobians [JbA, JA, JbB, JB], block-diagonal in one (24, nv)
+        # matrix: each robot writes its own blocks, and every composed Jacobian is then one
+        # product (6, 24) @ (24, nv) with the equation's 6x6 operators side by side.
+        nv = system.nv
+        self.blocks = np.zeros((24, nv))
+        self.a: RobotState = system.robot_a.new_state(
+            self.blocks[6:12, system.v_arm_a], self.blocks[0:6, system.v_base_a]
+        )
+        self.b: RobotState = system.robot_b.new_state(
+            self.blocks[18:24, system.v_arm_b], self.blocks[12:18, system.v_base_b]
+        )
+        self.relative_operators = np.zeros((6, 24))
+        self.reference_operators = np.zeros((6, 24))
         self.R23 = np.eye(3)
         self.p23 = np.zeros(3)
         self.R24 = np.eye(3)
@@ -183,7 +195,7 @@ class DualArmSystem:
         np.matmul(R20, b.p_we - a.p_we, out=kin.p23)
         np.matmul(R20, b.R_w1, out=kin.R24)
         relative_jacobian_into(self, kin, kin.form, kin.JR)
-        reference_jacobian_into(self, kin, kin.J_ref)
+        reference_jacobian_into(kin, kin.J_ref)
         return kin
 
     def _kin(self, q: object, form: str = "exact") -> Kinematics:
@@ -258,40 +270,39 @@ def relative_jacobian_into(
       mobile bases each robot's Jacobian is its whole-body one at its own end point::
 
         [ -X(-2p1) 2Omega0 JbA, -2Omega1 JA, X(2p3 - 2p4) 2Omega0 JbB, 2Omega4 JB ]
+
+    The four operators are written side by side into ``kin.relative_operators`` (6 x 24) and
+    applied to the block-diagonal stack of the individual Jacobians in one product.
     """
     a, b = kin.a, kin.b
     R20 = a.R_we.T
     R21 = a.R_1e.T
     p23 = kin.p23
-    use_psi = form != "no_wrench"
-    rotate_shift_into(out[:, system.v_arm_a], R21, p23 if use_psi else None, a.J_arm, -1.0)
-    rotate_shift_into(out[:, system.v_arm_b], kin.R24, None, b.J_arm)
     p21 = R20 @ (a.p_w1 - a.p_we)  # origin of {1} in {2}
     p24 = R20 @ (b.p_w1 - a.p_we)  # origin of {4} in {2}
     if form == "exact":
-        lever_a, lever_b = p23 - p21, p23 - p24
+        lever_a, lever_arm_a, lever_b = p23 - p21, p23, p23 - p24
     elif form == "paper":
-        lever_a, lever_b = p23, p23
+        lever_a, lever_arm_a, lever_b = p23, p23, p23
     else:  # each robot's own full Jacobian at its own end point, no Psi on A's side
-        lever_a, lever_b = -p21, p23 - p24
+        lever_a, lever_arm_a, lever_b = -p21, None, p23 - p24
+    ops = kin.relative_operators
     if system.robot_a.base.nv:
-        rotate_shift_into(out[:, system.v_base_a], R20, lever_a, a.J_base, -1.0)
+        np.negative(shift_rotate_matrix(R20, lever_a), out=ops[:, 0:6])
+    np.negative(shift_rotate_matrix(R21, lever_arm_a), out=ops[:, 6:12])
     if system.robot_b.base.nv:
-        rotate_shift_into(out[:, system.v_base_b], R20, lever_b, b.J_base)
-    return out
+        ops[:, 12:18] = shift_rotate_matrix(R20, lever_b)
+    ops[:, 18:24] = shift_rotate_matrix(kin.R24)
+    return np.matmul(ops, kin.blocks, out=out)
 
 
-def reference_jacobian_into(system: DualArmSystem, kin: Kinematics, out: np.ndarray) -> np.ndarray:
+def reference_jacobian_into(kin: Kinematics, out: np.ndarray) -> np.ndarray:
     """A's end-effector twist in the world: ``[X(0p2 - 0p1) JbA, 0Omega1 JA, 0, 0]``.
 
     For fixed bases this is ``[JA 0]`` rotated into the world, the secondary task of eq. (18).
     """
     a = kin.a
-    rotate_shift_into(out[:, system.v_arm_a], a.R_w1, None, a.J_arm)
-    if system.robot_a.base.nv:
-        J = out[:, system.v_base_a]
-        J[:] = a.J_base
-        r = a.p_we - a.p_w1
-        # X(r) on a world twist: linear += w x r.
-        J[:3] += np.cross(J[3:].T, r).T
-    return out
+    ops = kin.reference_operators
+    ops[:, 0:6] = shift_rotate_matrix(_EYE3, a.p_we - a.p_w1)
+    ops[:, 6:12] = shift_rotate_matrix(a.R_w1)
+    return np.matmul(ops, kin.blocks, out=out)

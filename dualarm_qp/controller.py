@@ -1,0 +1,400 @@
+"""The whole-body controller: q -> kinematics -> task rows -> QP -> v, once per tick.
+
+Hierarchies:
+
+- ``"weighted"``: one QP, every task weighted in one cost. The fast default.
+- ``"strict"``: lexicographic levels. Level 1, the relative task, is solved first; level 2,
+  the reference task, is solved keeping level 1's optimum (``A1 v = A1 v1``); level 3 (posture,
+  base regularisation, damping) last, keeping both. Every level keeps all limits. With
+  ``secondary="projected"`` (default) level 2 minimises ``||v - A2^+ b2||``, so with no limit
+  active the result is eq. (18), ``v = JR^+ xR + (I - JR^+ JR) [JA 0]^+ xA``, and with limits
+  active it is its constrained generalisation; level 2 then fixes v uniquely, as eq. (18)
+  does, and level 3 only acts when there is no reference task. ``secondary="lexicographic"``
+  minimises the task-space error ``||A2 v - b2||`` instead (the optimal secondary, as in
+  Siciliano and Slotine), and leaves the remaining freedom to level 3.
+- ``"eq18"``: eq. (18) itself, the unconstrained pseudo-inverse controller of the paper's
+  simulation. No limits: use it to reproduce the paper, not to drive a robot.
+
+The controller never raises from a solver failure: it commands a safe stop (zero velocity, or
+the fastest deceleration an acceleration limit allows), reports it in ``ctrl.last`` and tries
+again on the next tick.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import pinocchio as pin
+
+from .errors import DualArmError, check_vector
+from .limits import (
+    AccelerationLimit,
+    BaseVelocityLimit,
+    JointPositionLimit,
+    JointVelocityLimit,
+    Limit,
+)
+from .qp import Problem
+from .solvers import OK, QPSolver, make_solver
+from .system import FORMS, DualArmSystem
+from .tasks import (
+    BaseRegularizationTask,
+    DampingTask,
+    FramePoseTask,
+    PostureTask,
+    RelativePoseTask,
+    Task,
+)
+
+HIERARCHIES = ("weighted", "strict", "eq18")
+
+
+@dataclass
+class StepInfo:
+    """What the last ``step()`` did. Updated in place every tick."""
+
+    status: str = "idle"  # ok | task_unmet | solver_failed | solver_timeout | hold | idle
+    message: str = ""
+    solver_ok: bool = True
+    relative_task_met: bool = True
+    relative_residual: float = 0.0  # max |A1 v - b1| over the relative task's rows
+    relative_position_error: float = 0.0  # m, |2p3 - 2p3*|
+    relative_rotation_error: float = 0.0  # rad
+    reference_position_error: float = 0.0  # m
+    reference_rotation_error: float = 0.0  # rad
+    solve_time: float = 0.0  # s, QP solve(s) only
+    tick_time: float = 0.0  # s, the whole step
+    active_mask: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=bool))
+    velocity_names: list = field(default_factory=list)
+    ticks: int = 0
+    failures: int = 0
+
+    @property
+    def active_limits(self) -> list[str]:
+        """Velocity components held at a bound by a limit in the last solution."""
+        return [n for n, a in zip(self.velocity_names, self.active_mask) if a]
+
+
+class Controller:
+    """Whole-body differential IK for a :class:`~dualarm_qp.system.DualArmSystem`.
+
+    Args:
+        system: the two robots.
+        dt: control period in seconds.
+        tasks: list of :class:`~dualarm_qp.tasks.Task`; default: relative pose (level 1, hard),
+            reference pose (level 2), posture, base regularisation and damping (level 3).
+        limits: list of :class:`~dualarm_qp.limits.Limit`; default: joint velocity, base
+            velocity and joint position limits.
+        hierarchy: ``"weighted"``, ``"strict"`` or ``"eq18"`` (see the module docstring).
+        solver: ``"proxsuite"`` (default), ``"osqp"``, ``"daqp"`` or any qpsolvers name, or a
+            :class:`~dualarm_qp.solvers.QPSolver` factory ``f(n, n_eq, n_in)``.
+        form: Jacobian form of the default relative task: ``exact``, ``paper`` or ``no_wrench``.
+        secondary: ``"projected"`` (eq. 18) or ``"lexicographic"``, for ``hierarchy="strict"``.
+        acceleration_limit: add an :class:`~dualarm_qp.limits.AccelerationLimit` (or pass one).
+        solve_timeout: seconds; a solve slower than this is discarded for a safe stop.
+    """
+
+    def __init__(
+        self,
+        system: DualArmSystem,
+        dt: float = 1e-3,
+        tasks: list[Task] | None = None,
+        limits: list[Limit] | None = None,
+        hierarchy: str = "weighted",
+        solver="proxsuite",
+        form: str = "exact",
+        secondary: str = "projected",
+        acceleration_limit: bool | AccelerationLimit = False,
+        solve_timeout: float | None = None,
+        strict_epsilon: float = 1e-10,
+    ):
+        if not (np.isfinite(dt) and dt > 0):
+            raise DualArmError(f"argument 'dt' must be a positive number, got {dt}")
+        if hierarchy not in HIERARCHIES:
+            raise DualArmError(
+                f"argument 'hierarchy' must be one of {HIERARCHIES}, got {hierarchy!r}"
+            )
+        if form not in FORMS:
+            raise DualArmError(f"argument 'form' must be one of {FORMS}, got {form!r}")
+        if secondary not in ("projected", "lexicographic"):
+            raise DualArmError(
+                f"argument 'secondary' must be 'projected' or 'lexicographic', got {secondary!r}"
+            )
+        self.system = system
+        self.dt = float(dt)
+        self.hierarchy = hierarchy
+        self.secondary = secondary
+        self.solve_timeout = solve_timeout
+        self.strict_epsilon = strict_epsilon
+        if tasks is None:
+            tasks = [
+                RelativePoseTask(form=form),
+                FramePoseTask(),
+                PostureTask(),
+                BaseRegularizationTask(),
+                DampingTask(),
+            ]
+        if limits is None:
+            limits = [JointVelocityLimit(), BaseVelocityLimit(), JointPositionLimit()]
+        limits = list(limits)
+        if acceleration_limit:
+            limits.append(
+                acceleration_limit if isinstance(acceleration_limit, Limit) else AccelerationLimit()
+            )
+        self.relative_task = next((t for t in tasks if isinstance(t, RelativePoseTask)), None)
+        self.reference_task = next((t for t in tasks if isinstance(t, FramePoseTask)), None)
+        self.posture_task = next((t for t in tasks if isinstance(t, PostureTask)), None)
+        kin_form = self.relative_task.form if self.relative_task else "exact"
+        self.kin = system.new_kinematics(kin_form)
+        self.problem = Problem(system, tasks, limits)
+        self.tasks = self.problem.tasks
+        self.limits = self.problem.limits
+        self.acceleration = next(
+            (lim for lim in self.limits if isinstance(lim, AccelerationLimit)), None
+        )
+        self._solver_arg = solver
+        self._solvers: dict[tuple[int, int, int], QPSolver] = {}
+        nv = system.nv
+        self.v = np.zeros(nv)
+        self.v_prev = np.zeros(nv)
+        self._imposed: dict[int, float] = {}
+        self._hold = False
+        self._vlo, self._vhi = system.velocity_limits()
+        self.last = StepInfo(
+            active_mask=np.zeros(nv, dtype=bool), velocity_names=system.velocity_names
+        )
+        self._l1 = self.problem.levels.get(1)
+        self._l2 = self.problem.levels.get(2)
+        self._l3 = self.problem.levels.get(3)
+        self._eye = np.eye(nv)
+        if isinstance(solver, str):
+            make_solver(solver, nv)  # fail now, with a clear message, on an unknown name
+
+    # -- commands ----------------------------------------------------------------------------
+    def set_relative_target(self, T23: pin.SE3, twist=None) -> None:
+        """Target pose of B's tool {3} in A's end-effector frame {2}; ``twist`` is the optional
+        feed-forward ``[d/dt 2p3*; 2w3*]`` in {2}. A rejected target leaves the last one."""
+        if self.relative_task is None:
+            raise DualArmError("this controller has no RelativePoseTask")
+        if T23 is None:
+            raise DualArmError("argument 'T23' must be a pinocchio.SE3, got None")
+        self.relative_task.set_target(T23, twist)
+
+    def set_reference_target(self, T02: pin.SE3 | None, twist=None) -> None:
+        """Target of A's end-effector {2} in the world, or None to drop the reference task."""
+        if self.reference_task is None:
+            raise DualArmError("this controller has no FramePoseTask")
+        self.reference_task.set_target(T02, twist)
+
+    def set_joint_velocity(self, index: int | str, value: float | None) -> None:
+        """Impose a velocity on one component of v, as the paper spins joint six; None frees it.
+
+        ``index`` is a position in v or a name from ``system.velocity_names`` (e.g. "A.joint6").
+        The imposed value overrides that component's limits: it is an experiment, not a command.
+        """
+        if isinstance(index, str):
+            if index not in self.system.velocity_names:
+                raise DualArmError(
+                    f"argument 'index': unknown velocity '{index}'; expected one of {self.system.velocity_names}"
+                )
+            index = self.system.velocity_names.index(index)
+        if not 0 <= int(index) < self.system.nv:
+            raise DualArmError(f"argument 'index' must be in [0, {self.system.nv}), got {index}")
+        if value is None:
+            self._imposed.pop(int(index), None)
+        else:
+            if not np.isfinite(value):
+                raise DualArmError(f"argument 'value' must be finite, got {value}")
+            self._imposed[int(index)] = float(value)
+
+    def hold(self, on: bool = True) -> None:
+        """E-stop: while on, every step commands zero velocity at once."""
+        self._hold = bool(on)
+
+    def reset(self) -> None:
+        """Forget targets, warm starts and the previous command."""
+        for t in (self.relative_task, self.reference_task):
+            if t is not None:
+                t.target.current = t.target.goal = None
+                t.active = True
+        for s in self._solvers.values():
+            s.reset()
+        self.v_prev[:] = 0.0
+        self._hold = False
+
+    # -- the tick ----------------------------------------------------------------------------
+    def step(self, q: np.ndarray) -> np.ndarray:
+        """One control tick: the velocity (nv,) to apply for the next ``dt``."""
+        t0 = time.perf_counter()
+        q = check_vector("q", q, self.system.nq)
+        info = self.last
+        info.ticks += 1
+        kin = self.system.update(q, self.kin)
+        if self._hold:
+            self.v[:] = 0.0
+            self._finish(info, "hold", "hold: zero velocity commanded", t0, 0.0, solved=False)
+            return self.v.copy()
+        prob = self.problem
+        prob.compute_rows(kin, self.dt)
+        ts = time.perf_counter()
+        if self.hierarchy == "eq18":
+            v, status = self._solve_eq18()
+        else:
+            prob.compute_bounds(kin, self.dt, self.v_prev)
+            for i, val in self._imposed.items():
+                prob.lo[i] = prob.hi[i] = val
+            try:
+                if self.hierarchy == "weighted":
+                    v, status = self._solve_weighted()
+                else:
+                    v, status = self._solve_strict()
+            except Exception as exc:  # a backend that raises is a failed solve, not a crash
+                v, status = None, f"failed: {type(exc).__name__}: {exc}"
+        solve_time = time.perf_counter() - ts
+        if v is not None and self.solve_timeout is not None and solve_time > self.solve_timeout:
+            v, status = (
+                None,
+                f"timeout: solve took {solve_time * 1e3:.2f} ms > {self.solve_timeout * 1e3:.2f} ms",
+            )
+        if v is None or not np.all(np.isfinite(v)):
+            self._safe_stop()
+            kind = "solver_timeout" if status.startswith("timeout") else "solver_failed"
+            info.failures += 1
+            for s in self._solvers.values():
+                s.reset()
+            self._finish(info, kind, f"{status}; safe stop commanded", t0, solve_time, solved=False)
+            return self.v.copy()
+        if self.hierarchy != "eq18":
+            # Solver tolerances can overshoot a bound by ~1e-9: clip so limits hold exactly.
+            np.clip(v, prob.lo, prob.hi, out=self.v)
+        else:
+            self.v[:] = v
+        self._finish(info, "ok", "", t0, solve_time, solved=True)
+        return self.v.copy()
+
+    # -- solvers -----------------------------------------------------------------------------
+    def _solver(self, n_eq: int, n_in: int) -> QPSolver:
+        key = (self.system.nv, n_eq, n_in)
+        s = self._solvers.get(key)
+        if s is None:
+            arg = self._solver_arg
+            s = make_solver(arg, *key) if isinstance(arg, str) else arg(*key)
+            self._solvers[key] = s
+        return s
+
+    def _ineq(self):
+        p = self.problem
+        return (p.C, p.cl, p.cu) if p.n_in else (None, None, None)
+
+    def _solve_weighted(self):
+        p = self.problem
+        H, g = p.cost()
+        C, cl, cu = self._ineq()
+        return self._solver(0, p.n_in).solve(H, g, p.lo, p.hi, None, None, C, cl, cu)
+
+    def _rows(self, level_slice):
+        """Weighted rows of one level, without the rows whose weight is zero."""
+        p = self.problem
+        keep = p.s[level_slice] > 0
+        return p.sM[level_slice][keep], p.sr[level_slice][keep]
+
+    def _solve_strict(self):
+        p = self.problem
+        nv = self.system.nv
+        C, cl, cu = self._ineq()
+        eps = self.strict_epsilon
+        eq_A, eq_b = np.zeros((0, nv)), np.zeros(0)
+        v = None
+        for level in (self._l1, self._l2, self._l3):
+            if level is None:
+                continue
+            A, b = self._rows(level)
+            if A.shape[0] == 0:
+                continue
+            if level is self._l2 and self.secondary == "projected":
+                # eq. (18): the secondary's own least-norm solution, projected onto level 1.
+                target = np.linalg.lstsq(A, b, rcond=1e-10)[0]
+                H, g = self._eye, -target
+            else:
+                H = A.T @ A + eps * self._eye
+                g = -(A.T @ b)
+            E = eq_A if eq_A.shape[0] else None
+            e = eq_b if eq_A.shape[0] else None
+            v, status = self._solver(eq_A.shape[0], p.n_in).solve(H, g, p.lo, p.hi, E, e, C, cl, cu)
+            if v is None:
+                return None, status
+            if level is self._l2 and self.secondary == "projected":
+                return v, OK  # unique: nothing is left for level 3
+            eq_A = np.vstack([eq_A, A])
+            eq_b = np.concatenate([eq_b, A @ v])
+        if v is None:  # no task has rows: stand still within the box
+            v = np.clip(np.zeros(nv), p.lo, p.hi)
+        return v, OK
+
+    def _solve_eq18(self):
+        """``v = A1^+ b1 + (I - A1^+ A1) A2^+ b2`` over the components not imposed (eq. 18)."""
+        nv = self.system.nv
+        v = np.zeros(nv)
+        free = np.ones(nv, dtype=bool)
+        for i, val in self._imposed.items():
+            v[i] = val
+            free[i] = False
+        A1, b1 = self._rows(self._l1) if self._l1 else (np.zeros((0, nv)), np.zeros(0))
+        A2, b2 = self._rows(self._l2) if self._l2 else (np.zeros((0, nv)), np.zeros(0))
+        b1 = b1 - A1 @ v
+        b2 = b2 - A2 @ v
+        A1f, A2f = A1[:, free], A2[:, free]
+        P1 = np.linalg.pinv(A1f, rcond=1e-10)
+        x = P1 @ b1
+        if A2f.shape[0]:
+            x += (np.eye(A1f.shape[1]) - P1 @ A1f) @ (np.linalg.pinv(A2f, rcond=1e-10) @ b2)
+        v[free] = x
+        return v, OK
+
+    def _safe_stop(self) -> None:
+        """Zero velocity, or as close to it as the acceleration limit allows this tick."""
+        if self.acceleration is None:
+            self.v[:] = 0.0
+        else:
+            step = self.acceleration.max_change(self.dt)
+            np.clip(0.0, self.v_prev - step, self.v_prev + step, out=self.v)
+            np.clip(self.v, self._vlo, self._vhi, out=self.v)
+
+    def _finish(self, info: StepInfo, status, message, t0, solve_time, solved) -> None:
+        rel, ref = self.relative_task, self.reference_task
+        if rel is not None:
+            info.relative_position_error, info.relative_rotation_error = rel.error_norms()
+        if ref is not None:
+            info.reference_position_error, info.reference_rotation_error = ref.error_norms()
+        info.solver_ok = status not in ("solver_failed", "solver_timeout")
+        info.solve_time = solve_time
+        if solved and rel is not None and rel.active and self._l1 is not None:
+            sl = self.problem.task_rows[self.tasks.index(rel)]
+            res = np.abs(self.problem.M[sl] @ self.v - self.problem.r[sl])
+            res = res[self.problem.s[sl] > 0]
+            info.relative_residual = float(res.max()) if res.size else 0.0
+            bmax = float(np.abs(self.problem.r[sl]).max())
+            info.relative_task_met = info.relative_residual <= 1e-4 + 1e-2 * bmax
+            if not info.relative_task_met and status == "ok":
+                status = "task_unmet"
+                message = (
+                    f"relative task not met: residual {info.relative_residual:.2e} "
+                    "(limits or an unreachable target); moving as close as the limits allow"
+                )
+        elif not solved:
+            info.relative_task_met = False
+        if solved and self.hierarchy != "eq18":
+            p = self.problem
+            tol = 1e-6 * (1.0 + np.abs(self.v))
+            np.logical_or(self.v >= p.hi - tol, self.v <= p.lo + tol, out=info.active_mask)
+            info.active_mask &= np.isfinite(p.lo) | np.isfinite(p.hi)
+            for i in self._imposed:
+                info.active_mask[i] = False
+        else:
+            info.active_mask[:] = False
+        info.status = status
+        info.message = message
+        self.v_prev[:] = self.v
+        info.tick_time = time.perf_counter() - t0

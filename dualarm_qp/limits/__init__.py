@@ -1,0 +1,12 @@
+"""Limits: each yields velocity bounds (a box over v) and optionally inequality rows."""
+
+from .base import Limit
+from .joint import AccelerationLimit, BaseVelocityLimit, JointPositionLimit, JointVelocityLimit
+
+__all__ = [
+    "AccelerationLimit",
+    "BaseVelocityLimit",
+    "JointPositionLimit",
+    "JointVelocityLimit",
+    "Limit",
+]

@@ -1,0 +1,117 @@
+"""Joint position and velocity limits, and base velocity limits."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ..errors import DualArmError
+from .base import Limit
+
+
+class JointVelocityLimit(Limit):
+    """``|v_i| <= vmax_i`` for every arm joint, from the URDFs."""
+
+    name = "joint_velocity"
+    priority = 0
+
+    def bind(self, system) -> None:
+        super().bind(system)
+        lo, hi = system.velocity_limits()
+        for sl in (system.v_arm_a, system.v_arm_b):
+            self.lo[sl], self.hi[sl] = lo[sl], hi[sl]
+
+    def bounds(self, kin, dt, v_prev):
+        return self.lo, self.hi
+
+
+class BaseVelocityLimit(Limit):
+    """Base speed limits from the preset: linear (m/s) and angular (rad/s).
+
+    ``omni``: ``|vx|, |vy| <= linear``, ``|w| <= angular``. ``diff_drive``: ``|v_forward| <=
+    linear``, ``|w| <= angular``. Base velocity coordinates are described in
+    :mod:`dualarm_qp.robot`.
+    """
+
+    name = "base_velocity"
+    priority = 0
+
+    def bind(self, system) -> None:
+        super().bind(system)
+        lo, hi = system.velocity_limits()
+        for sl in (system.v_base_a, system.v_base_b):
+            self.lo[sl], self.hi[sl] = lo[sl], hi[sl]
+
+    def bounds(self, kin, dt, v_prev):
+        return self.lo, self.hi
+
+
+class JointPositionLimit(Limit):
+    """Position limits as velocity bounds: ``gain (q_lo - q) / dt <= v <= gain (q_hi - q) / dt``.
+
+    With ``0 < gain <= 1`` one step never crosses a limit. From outside a limit the bound
+    points back inside, so the robot returns (at most at its velocity limit) instead of
+    making the QP infeasible.
+    """
+
+    name = "joint_position"
+    priority = 1
+
+    def __init__(self, gain: float = 0.5):
+        if not 0 < gain <= 1:
+            raise DualArmError(
+                f"joint position limit: argument 'gain' must be in (0, 1], got {gain}"
+            )
+        self.gain = float(gain)
+
+    def bind(self, system) -> None:
+        super().bind(system)
+        qlo, qhi = system.position_limits()
+        q_idx = np.r_[np.arange(system.nq)[system.q_arm_a], np.arange(system.nq)[system.q_arm_b]]
+        self._q_idx = q_idx
+        self._v_idx = np.r_[
+            np.arange(system.nv)[system.v_arm_a], np.arange(system.nv)[system.v_arm_b]
+        ]
+        self._qlo, self._qhi = qlo[q_idx], qhi[q_idx]
+        self._buf = np.zeros(len(q_idx))
+
+    def bounds(self, kin, dt, v_prev):
+        q = kin.q[self._q_idx]
+        k = self.gain / dt
+        np.subtract(self._qlo, q, out=self._buf)
+        self.lo[self._v_idx] = self._buf * k
+        np.subtract(self._qhi, q, out=self._buf)
+        self.hi[self._v_idx] = self._buf * k
+        return self.lo, self.hi
+
+
+class AccelerationLimit(Limit):
+    """``|v - v_prev| <= a_max dt``: stops jitter between ticks. Optional, off by default.
+
+    ``arm`` in rad/s^2 for every arm joint; ``linear`` (m/s^2) and ``angular`` (rad/s^2) for
+    the bases.
+    """
+
+    name = "acceleration"
+    priority = 2
+
+    def __init__(self, arm: float = 20.0, linear: float = 2.0, angular: float = 4.0):
+        if not (arm > 0 and linear > 0 and angular > 0):
+            raise DualArmError("acceleration limits must be > 0")
+        self.arm, self.linear, self.angular = float(arm), float(linear), float(angular)
+
+    def bind(self, system) -> None:
+        super().bind(system)
+        a = np.full(system.nv, self.arm)
+        for robot, sl in ((system.robot_a, system.v_base_a), (system.robot_b, system.v_base_b)):
+            for k, name in enumerate(robot.base.velocity_names):
+                a[sl.start + k] = self.angular if name.startswith("w") else self.linear
+        self.a_max = a
+
+    def max_change(self, dt: float) -> np.ndarray:
+        return self.a_max * dt
+
+    def bounds(self, kin, dt, v_prev):
+        step = self.a_max * dt
+        np.subtract(v_prev, step, out=self.lo)
+        np.add(v_prev, step, out=self.hi)
+        return self.lo, self.hi

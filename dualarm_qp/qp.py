@@ -1,0 +1,86 @@
+"""Assembles the QP of one tick from tasks and limits, into buffers allocated once.
+
+Tasks are stacked by level into one matrix ``M`` (rows x nv) with right-hand side ``r`` and
+per-row square-root weights ``s``. The weighted cost of a set of rows is
+
+    1/2 || diag(s) (M v - r) ||^2   ->   H = (sM)^T (sM),   g = -(sM)^T (s r)
+
+The box is the clipped intersection of every limit's box (see :mod:`dualarm_qp.limits`).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+class Problem:
+    def __init__(self, system, tasks, limits):
+        self.system = system
+        nv = system.nv
+        # Stable sort by level: rows of one level are contiguous, level 1 first.
+        self.tasks = sorted(tasks, key=lambda t: t.level)
+        sizes = [t.bind(system) for t in self.tasks]
+        m = int(sum(sizes))
+        self.M = np.zeros((m, nv))
+        self.r = np.zeros(m)
+        self.s = np.zeros(m)
+        self.sM = np.zeros((m, nv))
+        self.sr = np.zeros(m)
+        self.task_rows: list[slice] = []
+        row = 0
+        for t, n in zip(self.tasks, sizes):
+            sl = slice(row, row + n)
+            t.attach(self.M[sl], self.r[sl])
+            self.task_rows.append(sl)
+            row += n
+        self.levels: dict[int, slice] = {}
+        for t, sl in zip(self.tasks, self.task_rows):
+            prev = self.levels.get(t.level)
+            self.levels[t.level] = slice(prev.start if prev else sl.start, sl.stop)
+        self.limits = sorted(limits, key=lambda lim: lim.priority)
+        for lim in self.limits:
+            lim.bind(system)
+        self.n_in = int(sum(lim.n_in for lim in self.limits))
+        self.C = np.zeros((self.n_in, nv))
+        self.cl = np.zeros(self.n_in)
+        self.cu = np.zeros(self.n_in)
+        self.lo = np.zeros(nv)
+        self.hi = np.zeros(nv)
+        self._tmp = np.zeros(nv)
+        self.H = np.zeros((nv, nv))
+        self.g = np.zeros(nv)
+
+    def compute_rows(self, kin, dt: float) -> None:
+        for t, sl in zip(self.tasks, self.task_rows):
+            t.compute(kin, dt)
+            self.s[sl] = t.sqrt_weight
+        np.multiply(self.M, self.s[:, None], out=self.sM)
+        np.multiply(self.r, self.s, out=self.sr)
+
+    def cost(self, rows: slice | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """``(H, g)`` of the weighted least squares over ``rows`` (all rows by default)."""
+        sM = self.sM if rows is None else self.sM[rows]
+        sr = self.sr if rows is None else self.sr[rows]
+        np.matmul(sM.T, sM, out=self.H)
+        np.matmul(sM.T, sr, out=self.g)
+        np.negative(self.g, out=self.g)
+        return self.H, self.g
+
+    def compute_bounds(self, kin, dt: float, v_prev: np.ndarray) -> None:
+        lo, hi, tmp = self.lo, self.hi, self._tmp
+        lo[:] = -np.inf
+        hi[:] = np.inf
+        for lim in self.limits:
+            box = lim.bounds(kin, dt, v_prev)
+            if box is None:
+                continue
+            # Clip the new box into the running one: never empty, earlier limits win.
+            np.clip(box[0], lo, hi, out=tmp)
+            np.clip(box[1], lo, hi, out=hi)
+            lo[:] = tmp
+        row = 0
+        for lim in self.limits:
+            if lim.n_in:
+                sl = slice(row, row + lim.n_in)
+                lim.inequalities(kin, dt, self.C[sl], self.cl[sl], self.cu[sl])
+                row += lim.n_in

@@ -1,0 +1,228 @@
+"""One small interface over the QP backends.
+
+Every backend solves::
+
+    minimize    1/2 x^T H x + g^T x
+    subject to  lo <= x <= hi            (box, always present)
+                E x = e                  (n_eq rows, optional)
+                cl <= C x <= cu          (n_in rows, optional)
+
+A backend is built for fixed sizes ``(n, n_eq, n_in)`` and keeps its workspace between calls, so
+each tick is a warm start. ``proxsuite`` (dense ProxQP), ``osqp`` and ``daqp`` are called through
+their own APIs; any other name goes through qpsolvers (slower: it converts on every call).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+SOLVERS = ("proxsuite", "osqp", "daqp")
+
+OK = "ok"
+FAILED = "failed"
+
+
+class QPSolver:
+    """Base class. ``solve`` returns ``(x, status)``; ``x`` is None when the solve failed."""
+
+    name = "base"
+
+    def __init__(self, n: int, n_eq: int = 0, n_in: int = 0, tol: float = 1e-9):
+        self.n, self.n_eq, self.n_in, self.tol = n, n_eq, n_in, tol
+
+    def solve(self, H, g, lo, hi, E=None, e=None, C=None, cl=None, cu=None):
+        raise NotImplementedError
+
+    def reset(self) -> None:
+        """Forget the warm start (after a failure or a jump in the problem)."""
+
+
+class ProxsuiteSolver(QPSolver):
+    name = "proxsuite"
+
+    def __init__(self, n, n_eq=0, n_in=0, tol=1e-9):
+        super().__init__(n, n_eq, n_in, tol)
+        import proxsuite
+
+        self._proxqp = proxsuite.proxqp
+        self._qp = None
+
+    def _new(self):
+        qp = self._proxqp.dense.QP(self.n, self.n_eq, self.n_in, box_constraints=True)
+        qp.settings.eps_abs = self.tol
+        qp.settings.eps_rel = 0.0
+        qp.settings.verbose = False
+        qp.settings.max_iter = 1000
+        return qp
+
+    def solve(self, H, g, lo, hi, E=None, e=None, C=None, cl=None, cu=None):
+        first = self._qp is None
+        if first:
+            self._qp = self._new()
+            self._qp.init(H, g, E, e, C, cl, cu, lo, hi)
+        else:
+            self._qp.update(H, g, E, e, C, cl, cu, lo, hi)
+        self._qp.solve()
+        res = self._qp.results
+        if res.info.status != self._proxqp.QPSolverOutput.PROXQP_SOLVED:
+            self.reset()
+            return None, f"{FAILED}: proxsuite {res.info.status.name}"
+        if first:
+            # Warm-start every later tick from this solution.
+            self._qp.settings.initial_guess = (
+                self._proxqp.InitialGuess.WARM_START_WITH_PREVIOUS_RESULT
+            )
+        return res.x, OK
+
+    def reset(self):
+        self._qp = None
+
+
+class DaqpSolver(QPSolver):
+    """DAQP, a dual active-set solver: exact and fast on small dense problems."""
+
+    name = "daqp"
+
+    def __init__(self, n, n_eq=0, n_in=0, tol=1e-9):
+        super().__init__(n, n_eq, n_in, tol)
+        import ctypes
+
+        import daqp
+
+        self._daqp = daqp
+        m = n_eq + n_in
+        self._A = np.zeros((m, n))
+        self._bu = np.empty(n + m)
+        self._bl = np.empty(n + m)
+        self._sense = np.zeros(n + m, dtype=ctypes.c_int)
+        self._sense[n + n_in :] = 5  # equality rows
+        self._x0 = None
+
+    def solve(self, H, g, lo, hi, E=None, e=None, C=None, cl=None, cu=None):
+        n, ni = self.n, self.n_in
+        self._bu[:n], self._bl[:n] = hi, lo
+        if ni:
+            self._A[:ni] = C
+            self._bu[n : n + ni], self._bl[n : n + ni] = cu, cl
+        if self.n_eq:
+            self._A[ni:] = E
+            self._bu[n + ni :] = e
+            self._bl[n + ni :] = e
+        # Infinite bounds confuse the active set; DAQP's own convention is +-1e30.
+        np.clip(self._bu, -1e30, 1e30, out=self._bu)
+        np.clip(self._bl, -1e30, 1e30, out=self._bl)
+        x, _, flag, _ = self._daqp.solve(
+            H, g, self._A, self._bu, self._bl, self._sense, primal_tol=1e-8, eps_prox=0
+        )
+        if flag < 1:
+            # A singular Hessian: retry once with automatic proximal regularisation.
+            x, _, flag, _ = self._daqp.solve(
+                H, g, self._A, self._bu, self._bl, self._sense, primal_tol=1e-8, eps_prox=-1
+            )
+        if flag < 1 or not np.all(np.isfinite(x)):
+            return None, f"{FAILED}: daqp exitflag {flag}"
+        return x, OK
+
+
+class OsqpSolver(QPSolver):
+    """OSQP on a dense sparsity pattern, set up once and updated in place."""
+
+    name = "osqp"
+
+    def __init__(self, n, n_eq=0, n_in=0, tol=1e-9):
+        super().__init__(n, n_eq, n_in, tol)
+        from scipy import sparse
+
+        self._sparse = sparse
+        self._prob = None
+        m = n + n_in + n_eq
+        self._A = np.zeros((m, n))
+        self._A[:n] = np.eye(n)
+        self._l = np.empty(m)
+        self._u = np.empty(m)
+        iu = np.triu_indices(n)
+        # CSC order of the upper triangle: column-major.
+        order = np.lexsort((iu[0], iu[1]))
+        self._P_rows, self._P_cols = iu[0][order], iu[1][order]
+        ai, aj = np.nonzero(np.ones((m, n)))
+        order = np.lexsort((ai, aj))
+        self._A_rows, self._A_cols = ai[order], aj[order]
+
+    def solve(self, H, g, lo, hi, E=None, e=None, C=None, cl=None, cu=None):
+        n, ni = self.n, self.n_in
+        self._l[:n], self._u[:n] = lo, hi
+        if ni:
+            self._A[n : n + ni] = C
+            self._l[n : n + ni], self._u[n : n + ni] = cl, cu
+        if self.n_eq:
+            self._A[n + ni :] = E
+            self._l[n + ni :], self._u[n + ni :] = e, e
+        Px = H[self._P_rows, self._P_cols]
+        Ax = self._A[self._A_rows, self._A_cols]
+        if self._prob is None:
+            import osqp
+
+            sp = self._sparse
+            P = sp.csc_matrix((Px, (self._P_rows, self._P_cols)), shape=(n, n))
+            A = sp.csc_matrix((Ax, (self._A_rows, self._A_cols)), shape=self._A.shape)
+            self._prob = osqp.OSQP()
+            self._prob.setup(
+                P, g, A, self._l, self._u, verbose=False, warm_starting=True, polishing=False,
+                eps_abs=max(self.tol, 1e-7), eps_rel=0.0, max_iter=20000,
+            )  # fmt: skip
+        else:
+            self._prob.update(q=g, l=self._l, u=self._u, Px=Px, Ax=Ax)
+        res = self._prob.solve()
+        status = str(res.info.status)
+        if "solved" not in status.lower() or "inaccurate" in status.lower():
+            self.reset()
+            return None, f"{FAILED}: osqp {status}"
+        return res.x, OK
+
+    def reset(self):
+        self._prob = None
+
+
+class QpsolversSolver(QPSolver):
+    """Any solver that qpsolvers knows, through its generic (converting) interface."""
+
+    def __init__(self, n, n_eq=0, n_in=0, tol=1e-9, backend="quadprog"):
+        super().__init__(n, n_eq, n_in, tol)
+        import qpsolvers
+
+        if backend not in qpsolvers.available_solvers:
+            raise ValueError(
+                f"argument 'solver': unknown or unavailable QP solver '{backend}'; "
+                f"available: {sorted(set(SOLVERS) | set(qpsolvers.available_solvers))}"
+            )
+        self._qpsolvers = qpsolvers
+        self.name = backend
+
+    def solve(self, H, g, lo, hi, E=None, e=None, C=None, cl=None, cu=None):
+        G = h = None
+        if self.n_in:
+            G = np.vstack([C, -C])
+            h = np.concatenate([cu, -cl])
+        x = self._qpsolvers.solve_qp(
+            H, g, G=G, h=h, A=E, b=e, lb=lo, ub=hi, solver=self.name, verbose=False
+        )
+        if x is None or not np.all(np.isfinite(x)):
+            return None, f"{FAILED}: {self.name} found no solution"
+        return x, OK
+
+
+def make_solver(name: str, n: int, n_eq: int = 0, n_in: int = 0, tol: float = 1e-9) -> QPSolver:
+    """The backend called ``name``, sized for one problem shape."""
+    if name == "proxsuite":
+        return ProxsuiteSolver(n, n_eq, n_in, tol)
+    if name == "daqp":
+        return DaqpSolver(n, n_eq, n_in, tol)
+    if name == "osqp":
+        return OsqpSolver(n, n_eq, n_in, tol)
+    return QpsolversSolver(n, n_eq, n_in, tol, backend=name)
+
+
+def available_solvers() -> list[str]:
+    import qpsolvers
+
+    return sorted(set(SOLVERS) | set(qpsolvers.available_solvers))

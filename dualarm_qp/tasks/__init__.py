@@ -1,0 +1,15 @@
+"""Tasks: each yields weighted rows ``A v ~= b`` from the tick's shared kinematics."""
+
+from .base import Task
+from .pose import FramePoseTask, PoseTarget, RelativePoseTask
+from .regularization import BaseRegularizationTask, DampingTask, PostureTask
+
+__all__ = [
+    "BaseRegularizationTask",
+    "DampingTask",
+    "FramePoseTask",
+    "PoseTarget",
+    "PostureTask",
+    "RelativePoseTask",
+    "Task",
+]

@@ -1,0 +1,214 @@
+"""SE(3) pose tasks: B's tool relative to A's end-effector, and A's end-effector in the world.
+
+Both use the same error and rows. With ``T`` the current pose, ``T*`` the target and
+``E = T*^-1 T``, the error is ``e = log6(E)`` (Pinocchio order ``[linear; angular]``). Its rate is
+
+    d/dt e = Jlog6(E) (nu - Ad(E^-1) nu*)
+
+where ``nu`` is the body twist of T and ``nu*`` the target's. The task asks for
+``d/dt e = -K e``, so its rows are ``A = Jlog6(E) Omega(R)^T J`` and
+``b = -K e + Jlog6(E) Ad(E^-1) nu*``. ``J`` maps v to the twist ``[d/dt p; w]`` in the
+parent frame's axes ({2} for the relative task, the world for the reference task), and
+``Omega(R)^T`` turns that into the body twist. Using Jlog6 rather than the identity makes
+large errors converge along the SE(3) geodesic.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pinocchio as pin
+
+from ..errors import DualArmError, check_vector
+from .base import Task
+
+
+def _check_pose(name: str, T) -> pin.SE3:
+    if not isinstance(T, pin.SE3):
+        raise DualArmError(f"argument '{name}' must be a pinocchio.SE3, got {type(T).__name__}")
+    if not (np.all(np.isfinite(T.rotation)) and np.all(np.isfinite(T.translation))):
+        raise DualArmError(f"argument '{name}' has non-finite entries (NaN or inf)")
+    R = T.rotation
+    if np.abs(R.T @ R - np.eye(3)).max() > 1e-6 or np.linalg.det(R) < 0:
+        raise DualArmError(f"argument '{name}' has a rotation that is not orthonormal")
+    return pin.SE3(T)
+
+
+class PoseTarget:
+    """A pose goal, and the target the task tracks, which moves to the goal at bounded speed.
+
+    ``max_speed = (linear m/s, angular rad/s)`` or None. A goal that jumps by metres is
+    approached along the SE(3) geodesic at that speed instead of in one tick.
+    """
+
+    def __init__(self, max_speed: tuple[float, float] | None):
+        self.goal: pin.SE3 | None = None
+        self.current: pin.SE3 | None = None
+        self.twist = np.zeros(6)
+        self.max_speed = max_speed
+        self.settled = True
+
+    def set(self, T: pin.SE3, twist) -> None:
+        self.goal = T
+        self.twist[:] = 0.0 if twist is None else twist
+        if self.current is None or self.max_speed is None:
+            self.current = pin.SE3(T)
+            self.settled = True
+        else:
+            self.settled = False
+
+    def advance(self, dt: float) -> bool:
+        """Move ``current`` toward ``goal``; True while it lags (feed-forward is then off)."""
+        if self.settled:
+            return False
+        d = pin.log6(self.current.actInv(self.goal)).vector
+        lin, ang = np.linalg.norm(d[:3]), np.linalg.norm(d[3:])
+        vmax, wmax = self.max_speed
+        scale = min(1.0, vmax * dt / lin if lin > 0 else 1.0, wmax * dt / ang if ang > 0 else 1.0)
+        if scale >= 1.0:
+            self.current = pin.SE3(self.goal)
+            self.settled = True
+            return False
+        self.current = self.current * pin.exp6(scale * d)
+        return True
+
+
+class _PoseTask(Task):
+    level = 2
+
+    def __init__(self, gain, weight, axis_weights, max_target_speed):
+        super().__init__(weight)
+        if not gain > 0:
+            raise DualArmError(f"{self.name}: argument 'gain' must be > 0, got {gain}")
+        self.gain = float(gain)
+        self.axis_weights = np.broadcast_to(np.asarray(axis_weights, float), (6,)).copy()
+        self.target = PoseTarget(max_target_speed)
+        self.error = np.zeros(6)
+        self.position_error = 0.0
+        self.rotation_error = 0.0
+        self._body = None
+
+    def bind(self, system) -> int:
+        self.nrows = 6
+        self._body = np.zeros((6, system.nv))
+        return 6
+
+    def row_weights(self, weight):
+        return weight * self.axis_weights
+
+    def set_axis_weights(self, axis_weights) -> None:
+        self.axis_weights = np.broadcast_to(np.asarray(axis_weights, float), (6,)).copy()
+        self.set_weight(self._weight_arg)
+
+    def set_target(self, T: pin.SE3 | None, twist=None) -> None:
+        if T is None:
+            self.active = False
+            return
+        T = _check_pose("T", T)
+        if twist is not None:
+            twist = check_vector("twist", twist, 6)
+        self.target.set(T, twist)
+        self.active = True
+
+    def _pose_and_jacobian(self, kin):
+        raise NotImplementedError
+
+    def compute(self, kin, dt: float) -> None:
+        R, p, J = self._pose_and_jacobian(kin)
+        if self.target.current is None:  # no target yet: hold where we are
+            self.target.set(pin.SE3(R.copy(), p.copy()), None)
+        lagging = self.target.advance(dt)
+        Tt = self.target.current
+        E = Tt.actInv(pin.SE3(R, p))
+        e = pin.log6(E).vector
+        self.error[:] = e
+        self.position_error = float(np.linalg.norm(p - Tt.translation))
+        self.rotation_error = float(np.linalg.norm(e[3:]))
+        if not self.active:
+            self.A[:] = 0.0
+            self.b[:] = 0.0
+            return
+        Jl = pin.Jlog6(E)
+        body = self._body
+        Rt = R.T
+        np.matmul(Rt, J[:3], out=body[:3])
+        np.matmul(Rt, J[3:], out=body[3:])
+        np.matmul(Jl, body, out=self.A)
+        b = -self.gain * e
+        if not lagging and self.target.twist.any():
+            tw = self.target.twist
+            Rs = Tt.rotation.T
+            nu_star = pin.Motion(Rs @ tw[:3], Rs @ tw[3:])  # target body twist
+            b += Jl @ E.actInv(nu_star).vector
+        self.b[:] = b
+
+    def error_norms(self) -> tuple[float, float]:
+        return self.position_error, self.rotation_error
+
+
+class RelativePoseTask(_PoseTask):
+    """B's tool {3} relative to A's end-effector {2}, through ``JRT`` (eq. 2 / eq. 13).
+
+    Args:
+        gain: K in 1/s; the error decays as ``exp(-K t)``.
+        weight: task weight in the weighted QP.
+        axis_weights: per-axis weights on ``[linear xyz, angular xyz]`` of the error, e.g.
+            ``(1, 1, 1, 0, 0, 0)`` to constrain only the position.
+        hard: treat the task as the equality ``JRT v = rhs``, relaxed by a slack penalised
+            ``slack_penalty`` times the weight, so the QP stays feasible at limits and
+            ``ctrl.last`` reports when the equality was not met.
+        form: ``"exact"`` (default), ``"paper"`` (eq. 13 as printed) or ``"no_wrench"`` (JR0).
+        max_target_speed: (m/s, rad/s) at which the tracked target follows a jumping goal.
+
+    The target is ``2T3`` and the feed-forward ``twist = [d/dt 2p3*; 2w3*]`` in {2}.
+    """
+
+    name = "relative"
+    level = 1
+
+    def __init__(
+        self,
+        gain: float = 20.0,
+        weight: float = 1.0,
+        axis_weights=(1.0,) * 6,
+        hard: bool = True,
+        slack_penalty: float = 1e4,
+        form: str = "exact",
+        max_target_speed: tuple[float, float] | None = (1.0, 3.0),
+    ):
+        self.hard = hard
+        self.slack_penalty = float(slack_penalty)
+        self.form = form
+        super().__init__(gain, weight, axis_weights, max_target_speed)
+
+    def row_weights(self, weight):
+        return super().row_weights(weight) * (self.slack_penalty if self.hard else 1.0)
+
+    def set_hard(self, hard: bool) -> None:
+        self.hard = bool(hard)
+        self.set_weight(self._weight_arg)
+
+    def _pose_and_jacobian(self, kin):
+        return kin.R23, kin.p23, kin.JR
+
+
+class FramePoseTask(_PoseTask):
+    """A's end-effector {2} in the world: the paper's secondary task ``xA``.
+
+    Same arguments as :class:`RelativePoseTask` (without ``hard`` and ``form``). The target is
+    ``0T2`` and the feed-forward ``twist = [d/dt 0p2*; 0w2*]`` in world coordinates.
+    """
+
+    name = "reference"
+    level = 2
+
+    def __init__(
+        self,
+        gain: float = 10.0,
+        weight: float = 1.0,
+        axis_weights=(1.0,) * 6,
+        max_target_speed: tuple[float, float] | None = (1.0, 3.0),
+    ):
+        super().__init__(gain, weight, axis_weights, max_target_speed)
+
+    def _pose_and_jacobian(self, kin):
+        return kin.a.R_we, kin.a.p_we, kin.J_ref

@@ -1,0 +1,113 @@
+"""Joint-space tasks: posture, base regularisation and damping (all level 3)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ..errors import DualArmError
+from .base import Task
+
+
+class PostureTask(Task):
+    """Pull the arm joints toward a reference posture: ``v_arm = -K (q_arm - q_ref)``.
+
+    Bases are left out: a posture says nothing about where a base should be. ``q_ref``
+    defaults to ``system.neutral()``.
+    """
+
+    name = "posture"
+    level = 3
+
+    def __init__(self, gain: float = 1.0, weight: float = 1e-2, q_ref: np.ndarray | None = None):
+        super().__init__(weight)
+        self.gain = float(gain)
+        self._q_ref_arg = q_ref
+
+    def bind(self, system) -> int:
+        self.system = system
+        self.q_ref = (
+            system.neutral()
+            if self._q_ref_arg is None
+            else system.check_q(self._q_ref_arg, "q_ref")
+        )
+        self._q_cols = np.r_[
+            np.arange(system.nq)[system.q_arm_a], np.arange(system.nq)[system.q_arm_b]
+        ]
+        self._v_cols = np.r_[
+            np.arange(system.nv)[system.v_arm_a], np.arange(system.nv)[system.v_arm_b]
+        ]
+        self.nrows = len(self._v_cols)
+        return self.nrows
+
+    def attach(self, A, b) -> None:
+        super().attach(A, b)
+        self.A[:] = 0.0
+        self.A[np.arange(self.nrows), self._v_cols] = 1.0
+
+    def set_reference(self, q_ref) -> None:
+        self.q_ref = self.system.check_q(q_ref, "q_ref")
+
+    def compute(self, kin, dt: float) -> None:
+        np.subtract(self.q_ref[self._q_cols], kin.q[self._q_cols], out=self.b)
+        self.b *= self.gain
+        self.error = self.b
+
+
+class BaseRegularizationTask(Task):
+    """Penalise base velocity: how much to prefer arm motion over base motion.
+
+    ``linear`` weighs (m/s)^2 of base translation, ``angular`` (rad/s)^2 of base rotation,
+    against the arms' (rad/s)^2 in :class:`DampingTask`. Larger means "use the arms first".
+    """
+
+    name = "base_regularization"
+    level = 3
+
+    def __init__(self, linear: float = 1.0, angular: float = 0.5):
+        if not (linear >= 0 and angular >= 0):
+            raise DualArmError("base regularisation weights must be >= 0")
+        self.linear, self.angular = float(linear), float(angular)
+        super().__init__(1.0)
+
+    def bind(self, system) -> int:
+        cols, w = [], []
+        for robot, sl in ((system.robot_a, system.v_base_a), (system.robot_b, system.v_base_b)):
+            for k, name in enumerate(robot.base.velocity_names):
+                cols.append(sl.start + k)
+                w.append(self.angular if name.startswith("w") else self.linear)
+        self._cols = np.array(cols, dtype=int)
+        self._w = np.array(w)
+        self.nrows = len(cols)
+        self._weight_arg = self._w
+        return self.nrows
+
+    def attach(self, A, b) -> None:
+        super().attach(A, b)
+        self.A[:] = 0.0
+        self.A[np.arange(self.nrows), self._cols] = 1.0
+        self.b[:] = 0.0
+
+    def compute(self, kin, dt: float) -> None:
+        pass  # constant rows
+
+
+class DampingTask(Task):
+    """``min weight * ||v||^2``: keeps the QP strictly convex and damps motion near singularities."""
+
+    name = "damping"
+    level = 3
+
+    def __init__(self, weight: float = 1e-4):
+        super().__init__(weight)
+
+    def bind(self, system) -> int:
+        self.nrows = system.nv
+        return self.nrows
+
+    def attach(self, A, b) -> None:
+        super().attach(A, b)
+        self.A[:] = np.eye(self.nrows)
+        self.b[:] = 0.0
+
+    def compute(self, kin, dt: float) -> None:
+        pass
