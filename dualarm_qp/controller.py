@@ -74,7 +74,7 @@ class StepInfo:
     @property
     def active_limits(self) -> list[str]:
         """Velocity components held at a bound by a limit in the last solution."""
-        return [n for n, a in zip(self.velocity_names, self.active_mask) if a]
+        return [n for n, a in zip(self.velocity_names, self.active_mask, strict=True) if a]
 
 
 class Controller:
@@ -180,13 +180,13 @@ class Controller:
             raise DualArmError("this controller has no RelativePoseTask")
         if T23 is None:
             raise DualArmError("argument 'T23' must be a pinocchio.SE3, got None")
-        self.relative_task.set_target(T23, twist)
+        self.relative_task.set_target(T23, twist, "T23")
 
     def set_reference_target(self, T02: pin.SE3 | None, twist=None) -> None:
         """Target of A's end-effector {2} in the world, or None to drop the reference task."""
         if self.reference_task is None:
             raise DualArmError("this controller has no FramePoseTask")
-        self.reference_task.set_target(T02, twist)
+        self.reference_task.set_target(T02, twist, "T02")
 
     def set_joint_velocity(self, index: int | str, value: float | None) -> None:
         """Impose a velocity on one component of v, as the paper spins joint six; None frees it.
@@ -196,8 +196,9 @@ class Controller:
         """
         if isinstance(index, str):
             if index not in self.system.velocity_names:
+                names = self.system.velocity_names
                 raise DualArmError(
-                    f"argument 'index': unknown velocity '{index}'; expected one of {self.system.velocity_names}"
+                    f"argument 'index': unknown velocity '{index}'; expected one of {names}"
                 )
             index = self.system.velocity_names.index(index)
         if not 0 <= int(index) < self.system.nv:
@@ -254,10 +255,8 @@ class Controller:
                 v, status = None, f"failed: {type(exc).__name__}: {exc}"
         solve_time = time.perf_counter() - ts
         if v is not None and self.solve_timeout is not None and solve_time > self.solve_timeout:
-            v, status = (
-                None,
-                f"timeout: solve took {solve_time * 1e3:.2f} ms > {self.solve_timeout * 1e3:.2f} ms",
-            )
+            took, budget = solve_time * 1e3, self.solve_timeout * 1e3
+            v, status = None, f"timeout: solve took {took:.2f} ms > {budget:.2f} ms"
         if v is None or not np.all(np.isfinite(v)):
             self._safe_stop()
             kind = "solver_timeout" if status.startswith("timeout") else "solver_failed"
@@ -318,7 +317,7 @@ class Controller:
                 target = np.linalg.lstsq(A, b, rcond=1e-10)[0]
                 H, g = self._eye, -target
             else:
-                H = A.T @ A + eps * self._eye
+                H = A.T @ A + (eps + p.lm(level)) * self._eye
                 g = -(A.T @ b)
             E = eq_A if eq_A.shape[0] else None
             e = eq_b if eq_A.shape[0] else None

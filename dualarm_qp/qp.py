@@ -28,13 +28,13 @@ class Problem:
         self.sr = np.zeros(m)
         self.task_rows: list[slice] = []
         row = 0
-        for t, n in zip(self.tasks, sizes):
+        for t, n in zip(self.tasks, sizes, strict=True):
             sl = slice(row, row + n)
             t.attach(self.M[sl], self.r[sl])
             self.task_rows.append(sl)
             row += n
         self.levels: dict[int, slice] = {}
-        for t, sl in zip(self.tasks, self.task_rows):
+        for t, sl in zip(self.tasks, self.task_rows, strict=True):
             prev = self.levels.get(t.level)
             self.levels[t.level] = slice(prev.start if prev else sl.start, sl.stop)
         self.limits = sorted(limits, key=lambda lim: lim.priority)
@@ -51,7 +51,7 @@ class Problem:
         self.g = np.zeros(nv)
 
     def compute_rows(self, kin, dt: float) -> None:
-        for t, sl in zip(self.tasks, self.task_rows):
+        for t, sl in zip(self.tasks, self.task_rows, strict=True):
             t.compute(kin, dt)
             self.s[sl] = t.sqrt_weight
         np.multiply(self.M, self.s[:, None], out=self.sM)
@@ -64,7 +64,18 @@ class Problem:
         np.matmul(sM.T, sM, out=self.H)
         np.matmul(sM.T, sr, out=self.g)
         np.negative(self.g, out=self.g)
+        lm = self.lm(rows)
+        if lm:
+            self.H.flat[:: self.H.shape[0] + 1] += lm
         return self.H, self.g
+
+    def lm(self, rows: slice | None = None) -> float:
+        """Sum of the Levenberg-Marquardt damping of the tasks whose rows lie in ``rows``."""
+        total = 0.0
+        for t, sl in zip(self.tasks, self.task_rows, strict=True):
+            if rows is None or (sl.start >= rows.start and sl.stop <= rows.stop):
+                total += t.lm
+        return total
 
     def compute_bounds(self, kin, dt: float, v_prev: np.ndarray) -> None:
         lo, hi, tmp = self.lo, self.hi, self._tmp

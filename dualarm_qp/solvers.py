@@ -172,7 +172,7 @@ class OsqpSolver(QPSolver):
             )  # fmt: skip
         else:
             self._prob.update(q=g, l=self._l, u=self._u, Px=Px, Ax=Ax)
-        res = self._prob.solve()
+        res = self._prob.solve(raise_error=False)
         status = str(res.info.status)
         if "solved" not in status.lower() or "inaccurate" in status.lower():
             self.reset()
@@ -185,6 +185,14 @@ class OsqpSolver(QPSolver):
 
 class QpsolversSolver(QPSolver):
     """Any solver that qpsolvers knows, through its generic (converting) interface."""
+
+    # Each backend names its tolerance differently; ask for the same accuracy as ours.
+    _TOLERANCES = {
+        "proxqp": {"eps_abs": 1e-9, "eps_rel": 0.0},
+        "osqp": {"eps_abs": 1e-7, "eps_rel": 0.0, "polishing": True},
+        "clarabel": {"tol_gap_abs": 1e-9, "tol_gap_rel": 1e-9, "tol_feas": 1e-9},
+        "scs": {"eps_abs": 1e-7, "eps_rel": 1e-7},
+    }
 
     def __init__(self, n, n_eq=0, n_in=0, tol=1e-9, backend="quadprog"):
         super().__init__(n, n_eq, n_in, tol)
@@ -204,8 +212,9 @@ class QpsolversSolver(QPSolver):
             G = np.vstack([C, -C])
             h = np.concatenate([cu, -cl])
         x = self._qpsolvers.solve_qp(
-            H, g, G=G, h=h, A=E, b=e, lb=lo, ub=hi, solver=self.name, verbose=False
-        )
+            H, g, G=G, h=h, A=E, b=e, lb=lo, ub=hi, solver=self.name, verbose=False,
+            **self._TOLERANCES.get(self.name, {}),
+        )  # fmt: skip
         if x is None or not np.all(np.isfinite(x)):
             return None, f"{FAILED}: {self.name} found no solution"
         return x, OK

@@ -48,9 +48,9 @@ class BaseVelocityLimit(Limit):
 class JointPositionLimit(Limit):
     """Position limits as velocity bounds: ``gain (q_lo - q) / dt <= v <= gain (q_hi - q) / dt``.
 
-    With ``0 < gain <= 1`` one step never crosses a limit. From outside a limit the bound
-    points back inside, so the robot returns (at most at its velocity limit) instead of
-    making the QP infeasible.
+    With ``0 < gain <= 1`` one step never crosses a limit. From outside a limit the whole
+    violation is corrected (gain 1 on that side), so the robot returns inside at most at its
+    velocity limit, instead of making the QP infeasible or creeping back asymptotically.
     """
 
     name = "joint_position"
@@ -76,11 +76,13 @@ class JointPositionLimit(Limit):
 
     def bounds(self, kin, dt, v_prev):
         q = kin.q[self._q_idx]
-        k = self.gain / dt
-        np.subtract(self._qlo, q, out=self._buf)
-        self.lo[self._v_idx] = self._buf * k
-        np.subtract(self._qhi, q, out=self._buf)
-        self.hi[self._v_idx] = self._buf * k
+        buf = self._buf
+        np.subtract(self._qlo, q, out=buf)  # <= 0 inside the limit
+        buf *= np.where(buf > 0, 1.0, self.gain) / dt
+        self.lo[self._v_idx] = buf
+        np.subtract(self._qhi, q, out=buf)  # >= 0 inside the limit
+        buf *= np.where(buf < 0, 1.0, self.gain) / dt
+        self.hi[self._v_idx] = buf
         return self.lo, self.hi
 
 

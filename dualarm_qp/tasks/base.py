@@ -24,6 +24,8 @@ class Task:
     def __init__(self, weight: float | np.ndarray = 1.0):
         self._weight_arg = weight
         self.active = True
+        # Levenberg-Marquardt damping this tick: adds ``lm * I`` to the task's Hessian block.
+        self.lm = 0.0
         self.nrows = 0
         self.A = np.zeros((0, 0))
         self.b = np.zeros(0)

@@ -15,6 +15,8 @@ large errors converge along the SE(3) geodesic.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pinocchio as pin
 
@@ -75,8 +77,12 @@ class PoseTarget:
 class _PoseTask(Task):
     level = 2
 
-    def __init__(self, gain, weight, axis_weights, max_target_speed):
+    def __init__(self, gain, weight, axis_weights, max_target_speed, lm_damping, lm_threshold=0.02):
         super().__init__(weight)
+        self.lm_threshold = float(lm_threshold)
+        if not lm_damping >= 0:
+            raise DualArmError(f"{self.name}: argument 'lm_damping' must be >= 0, got {lm_damping}")
+        self.lm_damping = float(lm_damping)
         if not gain > 0:
             raise DualArmError(f"{self.name}: argument 'gain' must be > 0, got {gain}")
         self.gain = float(gain)
@@ -99,11 +105,11 @@ class _PoseTask(Task):
         self.axis_weights = np.broadcast_to(np.asarray(axis_weights, float), (6,)).copy()
         self.set_weight(self._weight_arg)
 
-    def set_target(self, T: pin.SE3 | None, twist=None) -> None:
+    def set_target(self, T: pin.SE3 | None, twist=None, name: str = "T") -> None:
         if T is None:
             self.active = False
             return
-        T = _check_pose("T", T)
+        T = _check_pose(name, T)
         if twist is not None:
             twist = check_vector("twist", twist, 6)
         self.target.set(T, twist)
@@ -121,12 +127,22 @@ class _PoseTask(Task):
         E = Tt.actInv(pin.SE3(R, p))
         e = pin.log6(E).vector
         self.error[:] = e
-        self.position_error = float(np.linalg.norm(p - Tt.translation))
-        self.rotation_error = float(np.linalg.norm(e[3:]))
+        dp = p - Tt.translation
+        self.position_error = math.sqrt(dp @ dp)
+        self.rotation_error = math.sqrt(e[3:] @ e[3:])
         if not self.active:
             self.A[:] = 0.0
             self.b[:] = 0.0
+            self.lm = 0.0
             return
+        # Damping that grows with the error (Levenberg-Marquardt): negligible near the target,
+        # it keeps a far or unreachable target from driving a stretched arm into chatter.
+        excess = float(e @ e) - self.lm_threshold**2
+        if excess > 0.0 and self.lm_damping:
+            w = self.sqrt_weight
+            self.lm = self.lm_damping * excess * float(w @ w) / 6.0
+        else:
+            self.lm = 0.0
         Jl = pin.Jlog6(E)
         body = self._body
         Rt = R.T
@@ -158,6 +174,10 @@ class RelativePoseTask(_PoseTask):
             ``ctrl.last`` reports when the equality was not met.
         form: ``"exact"`` (default), ``"paper"`` (eq. 13 as printed) or ``"no_wrench"`` (JR0).
         max_target_speed: (m/s, rad/s) at which the tracked target follows a jumping goal.
+        lm_damping: Levenberg-Marquardt factor. Once ``|e|`` exceeds 2 cm (``lm_threshold``),
+            ``lm_damping * (|e|^2 - lm_threshold^2) * mean(w)`` is added to the diagonal of the
+            QP. A far or unreachable target then gives damped motion instead of Gauss-Newton
+            overshoot (bang-bang at the velocity limits); tracking near the target is exact.
 
     The target is ``2T3`` and the feed-forward ``twist = [d/dt 2p3*; 2w3*]`` in {2}.
     """
@@ -174,11 +194,12 @@ class RelativePoseTask(_PoseTask):
         slack_penalty: float = 1e4,
         form: str = "exact",
         max_target_speed: tuple[float, float] | None = (1.0, 3.0),
+        lm_damping: float = 1.0,
     ):
         self.hard = hard
         self.slack_penalty = float(slack_penalty)
         self.form = form
-        super().__init__(gain, weight, axis_weights, max_target_speed)
+        super().__init__(gain, weight, axis_weights, max_target_speed, lm_damping)
 
     def row_weights(self, weight):
         return super().row_weights(weight) * (self.slack_penalty if self.hard else 1.0)
@@ -207,8 +228,9 @@ class FramePoseTask(_PoseTask):
         weight: float = 1.0,
         axis_weights=(1.0,) * 6,
         max_target_speed: tuple[float, float] | None = (1.0, 3.0),
+        lm_damping: float = 1.0,
     ):
-        super().__init__(gain, weight, axis_weights, max_target_speed)
+        super().__init__(gain, weight, axis_weights, max_target_speed, lm_damping)
 
     def _pose_and_jacobian(self, kin):
         return kin.a.R_we, kin.a.p_we, kin.J_ref

@@ -92,7 +92,7 @@ class BaseRegularizationTask(Task):
 
 
 class DampingTask(Task):
-    """``min weight * ||v||^2``: keeps the QP strictly convex and damps motion near singularities."""
+    """``min weight * ||v||^2``: keeps the QP strictly convex, damps motion near singularities."""
 
     name = "damping"
     level = 3
