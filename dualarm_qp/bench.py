@@ -1,0 +1,938 @@
+"""``dualarm-qp bench``: the controller's tick against pink on the same work, and the floor.
+
+One fixed teleoperation workload (:class:`Workload`): the default 18-DoF system, a relative
+target drawing a circle in A's end-effector frame {2} while rocking about {2}'s z axis, and a
+reference target (A's end-effector in the world) drawing a slower circle, both with
+feed-forward; posture, base regularisation and damping; joint position, joint velocity and
+base velocity limits. Every row runs that workload in closed loop (``q <- integrate(q, v, dt)``)
+and times one *tick*: setting both targets and computing ``v`` from ``q``.
+
+Rows:
+
+- ``ours <hierarchy> <solver>``: :class:`~dualarm_qp.controller.Controller` for each solver
+  (proxsuite, daqp, osqp) and hierarchy (weighted, strict);
+- ``pink <solver>``: pink's ``solve_ik`` (daqp and proxqp) on ONE Pinocchio model holding both
+  robots (:func:`combined_model`), with the same tasks, weights and limits
+  (:class:`PinkRunner`; the mapping is written there);
+- ``floor ...``: Pinocchio kinematics and Jacobians of both arms only, and the QP solve only
+  (the weighted controller's own QPs replayed into a warm-started dense proxsuite QP, and
+  into daqp).
+
+Timing is ``time.perf_counter_ns`` around each tick, after a warm-up; the rows are run in
+interleaved rounds so that a load change on a shared machine hits every row alike. The
+garbage collector stays on (a real control loop has it too); p99 and max show its cost.
+
+"Same work, shown" (:func:`agreement`): our weighted controller and pink, from the same state,
+with the same targets (no feed-forward: pink's tasks have none), must give the same velocity
+and the same task errors after N ticks.
+"""
+
+from __future__ import annotations
+
+import gc
+import inspect
+import json
+import math
+import os
+import platform
+import sys
+import tempfile
+import time
+import tracemalloc
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import pinocchio as pin
+
+from .controller import Controller
+from .errors import DualArmError
+from .preset import load_system
+from .robot import Robot, make_base
+from .system import DualArmSystem
+from .tasks import (
+    BaseRegularizationTask,
+    DampingTask,
+    FramePoseTask,
+    PostureTask,
+    RelativePoseTask,
+)
+
+DT = 1e-3
+SOLVERS = ("proxsuite", "daqp", "osqp")
+HIERARCHIES = ("weighted", "strict")
+PINK_SOLVERS = ("daqp", "proxqp")
+DEFAULT_TICKS = 3000
+WARMUP = 300
+ROUNDS = 3
+# Agreement of our weighted solution and pink's (see :func:`agreement`).
+AGREE_TICKS = 500
+AGREE_TOL_V = 1e-6  # max |v_ours - v_pink| on any tick, rad/s or m/s
+AGREE_TOL_ERR = 1e-7  # |task error ours - task error pink| after AGREE_TICKS, m or rad
+
+
+# -- the workload --------------------------------------------------------------------------
+@dataclass
+class Workload:
+    """The teleop targets, a function of the tick index ``k`` (so 100k ticks need no table).
+
+    Relative target (B's tool in A's end-effector frame {2}): the start pose moved on a circle of
+    ``rel_radius`` in {2}'s x-y plane (perpendicular to A's tool axis) at ``rel_hz``, rotating
+    about {2}'s z axis by ``rel_rock`` rad at the same frequency. Reference target (A's
+    end-effector in the world): the start pose moved on a circle of ``ref_radius`` in the world
+    x-z plane at ``ref_hz``. Feed-forward twists are the exact derivatives.
+    """
+
+    T23_0: pin.SE3
+    T02_0: pin.SE3
+    dt: float = DT
+    rel_radius: float = 0.05
+    rel_hz: float = 0.5
+    rel_rock: float = 0.2
+    ref_radius: float = 0.03
+    ref_hz: float = 0.25
+    feedforward: bool = True
+    _tw23: np.ndarray = field(default_factory=lambda: np.zeros(6))
+    _tw02: np.ndarray = field(default_factory=lambda: np.zeros(6))
+
+    @classmethod
+    def for_system(cls, system: DualArmSystem, **kw) -> Workload:
+        q0 = system.neutral()
+        return cls(system.relative_pose(q0), system.reference_pose(q0), **kw)
+
+    def targets(self, k: int):
+        """``(T23, twist23 | None, T02, twist02 | None)`` for tick ``k``."""
+        t = k * self.dt
+        w1 = 2 * math.pi * self.rel_hz
+        c, s = math.cos(w1 * t), math.sin(w1 * t)
+        r = self.rel_radius
+        R0, p0 = self.T23_0.rotation, self.T23_0.translation
+        ang = self.rel_rock * s
+        dang = self.rel_rock * w1 * c
+        ca, sa = math.cos(ang), math.sin(ang)
+        Rz = np.array([[ca, -sa, 0.0], [sa, ca, 0.0], [0.0, 0.0, 1.0]])
+        T23 = pin.SE3(R0 @ Rz, p0 + np.array([r * (c - 1.0), r * s, 0.0]))
+        w2 = 2 * math.pi * self.ref_hz
+        c2, s2 = math.cos(w2 * t), math.sin(w2 * t)
+        rr = self.ref_radius
+        T02 = pin.SE3(
+            self.T02_0.rotation, self.T02_0.translation + np.array([rr * (c2 - 1.0), 0.0, rr * s2])
+        )
+        if not self.feedforward:
+            return T23, None, T02, None
+        tw23, tw02 = self._tw23, self._tw02
+        tw23[:3] = (-r * w1 * s, r * w1 * c, 0.0)
+        tw23[3:] = R0[:, 2] * dang  # rotation about {2}'s z: R0 Rz(ang) has axis R0 e_z in {2}
+        tw02[:3] = (-rr * w2 * s2, 0.0, rr * w2 * c2)
+        return T23, tw23, T02, tw02
+
+
+# -- runners: one closed loop each, ``tick`` is what gets timed ------------------------------
+class OursRunner:
+    """Our controller in closed loop. ``record`` keeps copies of the tick's QP for the floor."""
+
+    def __init__(
+        self,
+        system: DualArmSystem,
+        workload: Workload,
+        hierarchy: str = "weighted",
+        solver: str = "proxsuite",
+        tasks=None,
+        name: str | None = None,
+        record: int = 0,
+    ):
+        self.name = name or f"ours {hierarchy} {solver}"
+        self.kind = "ours"
+        self.system = system
+        self.workload = workload
+        self.ctrl = Controller(
+            system, dt=workload.dt, tasks=tasks, hierarchy=hierarchy, solver=solver
+        )
+        self.has_ref = self.ctrl.reference_task is not None
+        self.has_rel = self.ctrl.relative_task is not None
+        self.q = system.neutral()
+        self.v = np.zeros(system.nv)
+        self.k = 0
+        self.record = record
+        self.qps: list[tuple[np.ndarray, ...]] = []
+
+    def tick(self, tg) -> None:
+        T23, tw23, T02, tw02 = tg
+        c = self.ctrl
+        if self.has_rel:
+            c.set_relative_target(T23, tw23)
+        if self.has_ref:
+            c.set_reference_target(T02, tw02)
+        self.v = c.step(self.q)
+
+    def advance(self) -> None:
+        if len(self.qps) < self.record:
+            p = self.ctrl.problem
+            self.qps.append((p.H.copy(), p.g.copy(), p.lo.copy(), p.hi.copy()))
+        self.q = self.system.integrate(self.q, self.v, self.workload.dt)
+        self.k += 1
+
+
+def _prefixed(model: pin.Model, prefix: str) -> pin.Model:
+    m = pin.Model(model)
+    for i in range(1, m.njoints):
+        m.names[i] = prefix + m.names[i]
+    for i in range(m.nframes):
+        f = m.frames[i]
+        f.name = prefix + f.name
+        m.frames[i] = f
+    return m
+
+
+@dataclass
+class CombinedModel:
+    """Both robots in one Pinocchio tree, and the maps between its (q, v) and ours.
+
+    A mobile base is a planar joint (q = x, y, cos yaw, sin yaw; v = body vx, vy, w, the same
+    coordinates as our omni base); a fixed base places the arm at ``placement * mount``.
+    ``v_index[i]`` is the combined model's velocity index of our ``v[i]``.
+    """
+
+    model: pin.Model
+    v_index: np.ndarray
+    q_arm: list[tuple[int, int]]  # (our q index, combined q index) for arm joints
+    bases: list[tuple[slice, int]]  # (our q slice x,y,yaw, combined idx_q) for mobile bases
+    ee_a: str
+    ee_b: str
+
+    def to_q(self, q: np.ndarray) -> np.ndarray:
+        qc = np.zeros(self.model.nq)
+        for ours, theirs in self.q_arm:
+            qc[theirs] = q[ours]
+        for sl, iq in self.bases:
+            x, y, yaw = q[sl]
+            qc[iq : iq + 4] = (x, y, math.cos(yaw), math.sin(yaw))
+        return qc
+
+    def from_q(self, qc: np.ndarray, like: np.ndarray) -> np.ndarray:
+        q = like.copy()
+        for ours, theirs in self.q_arm:
+            q[ours] = qc[theirs]
+        for sl, iq in self.bases:
+            q[sl] = (qc[iq], qc[iq + 1], math.atan2(qc[iq + 3], qc[iq + 2]))
+        return q
+
+    def to_v(self, v: np.ndarray) -> np.ndarray:
+        vc = np.zeros(self.model.nv)
+        vc[self.v_index] = v
+        return vc
+
+    def from_v(self, vc: np.ndarray) -> np.ndarray:
+        return vc[self.v_index]
+
+
+def combined_model(system: DualArmSystem) -> CombinedModel:
+    """One tree from the same URDFs, built with ``pin.appendModel`` (fixed and omni bases)."""
+    model = pin.Model()
+    for tag, robot in (("A_", system.robot_a), ("B_", system.robot_b)):
+        if robot.base.kind == "omni":
+            jid = model.addJoint(0, pin.JointModelPlanar(), pin.SE3.Identity(), tag + "base")
+            frame = model.addFrame(
+                pin.Frame(tag + "mount", jid, 0, robot.mount, pin.FrameType.OP_FRAME)
+            )
+            model = pin.appendModel(model, _prefixed(robot.model, tag), frame, pin.SE3.Identity())
+        elif robot.base.kind == "fixed":
+            x, y, yaw = robot.base.placement
+            world_base = pin.SE3(pin.utils.rpyToMatrix(0, 0, yaw), np.array([x, y, 0.0]))
+            model = pin.appendModel(model, _prefixed(robot.model, tag), 0, world_base * robot.mount)
+        else:
+            kind = robot.base.kind
+            raise DualArmError(
+                f"combined model: base '{kind}' has no Pinocchio joint (omni, fixed)"
+            )
+    v_index = np.zeros(system.nv, dtype=int)
+    q_arm, bases = [], []
+    parts = (
+        ("A_", system.robot_a, system.q_slice_a.start, 0),
+        ("B_", system.robot_b, system.q_slice_b.start, system.robot_a.nv),
+    )
+    for tag, robot, q0, v0 in parts:
+        if robot.base.nv:
+            j = model.joints[model.getJointId(tag + "base")]
+            bases.append((slice(q0, q0 + 3), j.idx_q))
+            v_index[v0 : v0 + 3] = range(j.idx_v, j.idx_v + 3)
+            model.velocityLimit[j.idx_v : j.idx_v + 3] = robot.base.velocity_limits()
+        for k, name in enumerate(robot.joint_names):
+            j = model.joints[model.getJointId(tag + name)]
+            q_arm.append((q0 + robot.base.nq + k, j.idx_q))
+            v_index[v0 + robot.base.nv + k] = j.idx_v
+    return CombinedModel(
+        model, v_index, q_arm, bases, "A_" + system.robot_a.ee_frame, "B_" + system.robot_b.ee_frame
+    )
+
+
+class PinkRunner:
+    """pink's ``solve_ik`` on the combined model, posed as the same QP as our weighted mode.
+
+    pink minimises ``sum_i 1/2 ||W_i (J_i dq + alpha_i e_i)||^2 + 1/2 damping ||dq||^2`` over
+    ``dq = v dt``, i.e. ``dt^2/2 [sum_i ||W_i (J_i v + (alpha_i/dt) e_i)||^2 + damping ||v||^2]``.
+    Ours minimises ``1/2 sum_i w_i ||A_i v - b_i||^2`` with ``b_i = -K_i e_i (+ feed-forward)``.
+    Both pose errors are ``log6(T*^-1 T)`` with ``A = Jlog6 * body Jacobian`` (pink's FrameTask
+    uses the opposite sign for e and J, which cancels). So the problems are the same with
+
+    - task cost (pink, per axis) = sqrt(w_i) = our ``task.sqrt_weight`` (relative: weight 1 x
+      slack penalty 1e4 -> cost 100 per axis; reference: 1; posture: sqrt(1e-2) = 0.1 on arm
+      joints, 0 on the bases, which our posture leaves out);
+    - task gain (pink) alpha_i = K_i dt (relative 20/s -> 0.02, reference 10/s -> 0.01,
+      posture 1/s -> 0.001);
+    - base regularisation -> pink ``DampingTask`` with cost sqrt(w) on the base coordinates
+      (1, 1, sqrt(0.5)) and 0 on the arms;
+    - our damping weight (1e-4) -> ``solve_ik(damping=1e-4)``;
+    - joint position limit gain 0.5 -> ``ConfigurationLimit(config_limit_gain=0.5)``; joint and
+      base velocity limits -> ``VelocityLimit`` (base limits written into the model's
+      ``velocityLimit``).
+
+    The gains and weights are read from ``ctrl``'s own tasks, not typed twice. Not the same:
+    pink's tasks take no feed-forward twist (it runs without), and its limits are inequality
+    rows ``G dq <= h`` rather than a box.
+    """
+
+    def __init__(self, system: DualArmSystem, workload: Workload, solver: str, ctrl: Controller):
+        import pink
+        from pink import tasks as pt
+        from pink.limits import ConfigurationLimit, VelocityLimit
+
+        self._pink = pink
+        self.name = f"pink {solver}"
+        self.kind = "pink"
+        self.solver = solver
+        self.system = system
+        self.workload = workload
+        cm = self.cm = combined_model(system)
+        model = cm.model
+        dt = workload.dt
+        rel, ref, post = ctrl.relative_task, ctrl.reference_task, ctrl.posture_task
+        basereg = next(t for t in ctrl.tasks if isinstance(t, BaseRegularizationTask))
+        damp = next(t for t in ctrl.tasks if isinstance(t, DampingTask))
+        self.rel = pt.RelativeFrameTask(
+            cm.ee_b,
+            cm.ee_a,
+            position_cost=rel.sqrt_weight[:3].copy(),
+            orientation_cost=rel.sqrt_weight[3:].copy(),
+            gain=rel.gain * dt,
+        )
+        self.ref = pt.FrameTask(
+            cm.ee_a,
+            position_cost=ref.sqrt_weight[:3].copy(),
+            orientation_cost=ref.sqrt_weight[3:].copy(),
+            gain=ref.gain * dt,
+        )
+        post_cost = np.zeros(model.nv)
+        arm_cols = np.r_[np.arange(system.nv)[system.v_arm_a], np.arange(system.nv)[system.v_arm_b]]
+        post_cost[cm.v_index[arm_cols]] = post.sqrt_weight
+        self.post = pt.PostureTask(cost=post_cost, gain=post.gain * dt)
+        q0 = system.neutral()
+        self.post.set_target(cm.to_q(post.q_ref if hasattr(post, "q_ref") else q0))
+        base_cost = np.zeros(model.nv)
+        base_cols = np.r_[
+            np.arange(system.nv)[system.v_base_a], np.arange(system.nv)[system.v_base_b]
+        ]
+        base_cost[cm.v_index[base_cols]] = basereg.sqrt_weight
+        self.basereg = pt.DampingTask(cost=base_cost)
+        self.damping = float(damp.sqrt_weight[0] ** 2)
+        jpl = next(lim for lim in ctrl.limits if type(lim).__name__ == "JointPositionLimit")
+        self.limits = [ConfigurationLimit(model, config_limit_gain=jpl.gain), VelocityLimit(model)]
+        self.tasks = [self.rel, self.ref, self.post, self.basereg]
+        self.q = cm.to_q(q0)
+        self.config = pink.Configuration(model, model.createData(), self.q)
+        self.v = np.zeros(model.nv)
+        self.k = 0
+
+    def tick(self, tg) -> None:
+        T23, _, T02, _ = tg
+        self.rel.set_target(T23)
+        self.ref.set_target(T02)
+        self.config.update(self.q)
+        self.v = self._pink.solve_ik(
+            self.config,
+            self.tasks,
+            self.workload.dt,
+            solver=self.solver,
+            damping=self.damping,
+            limits=self.limits,
+        )
+
+    def advance(self) -> None:
+        self.q = pin.integrate(self.cm.model, self.q, self.v * self.workload.dt)
+        self.k += 1
+
+
+class KinematicsFloor:
+    """Pinocchio only: one ``computeJointJacobians`` per arm, the end-effector placement and
+    its Jacobian. No composition, no tasks, no QP."""
+
+    def __init__(self, system: DualArmSystem, runner: OursRunner, arms: int = 2):
+        self.name = "floor kinematics only" + ("" if arms == 2 else " (one arm)")
+        self.kind = "floor"
+        self.src = runner
+        robots = (system.robot_a, system.robot_b)[:arms]
+        slices = (system.q_arm_a, system.q_arm_b)[:arms]
+        self.parts = [
+            (r.model, r.model.createData(), r.ee_id, s) for r, s in zip(robots, slices, strict=True)
+        ]
+        self.k = 0
+
+    def tick(self, tg) -> None:
+        q = self.src.q
+        for model, data, fid, sl in self.parts:
+            qa = q[sl]
+            pin.computeJointJacobians(model, data, qa)
+            pin.updateFramePlacement(model, data, fid)
+            pin.getFrameJacobian(model, data, fid, pin.LOCAL_WORLD_ALIGNED)
+
+    def advance(self) -> None:
+        self.k += 1
+
+
+class QPFloor:
+    """The weighted controller's own QPs (recorded), replayed into one solver call per tick."""
+
+    def __init__(self, qps: list, solver: str):
+        if not qps:
+            raise DualArmError("QP floor: no recorded QPs")
+        self.qps = qps
+        self.solver = solver
+        self.kind = "floor"
+        n = qps[0][0].shape[0]
+        self.k = 0
+        if solver == "proxsuite":
+            import proxsuite
+
+            px = proxsuite.proxqp
+            qp = px.dense.QP(n, 0, 0, box_constraints=True)
+            qp.settings.eps_abs = 1e-9
+            qp.settings.eps_rel = 0.0
+            qp.settings.verbose = False
+            H, g, lo, hi = qps[0]
+            qp.init(H, g, None, None, None, None, None, lo, hi)
+            qp.solve()
+            qp.settings.initial_guess = px.InitialGuess.WARM_START_WITH_PREVIOUS_RESULT
+            self._qp = qp
+            self.name = "floor QP only (proxsuite dense, warm)"
+        elif solver == "daqp":
+            import ctypes
+
+            import daqp
+
+            self._daqp = daqp
+            self._A = np.zeros((0, n))
+            self._sense = np.zeros(n, dtype=ctypes.c_int)
+            self._bu = np.empty(n)
+            self._bl = np.empty(n)
+            self.name = "floor QP only (daqp)"
+        else:
+            raise DualArmError(f"QP floor: unknown solver '{solver}'")
+
+    def tick(self, tg) -> None:
+        H, g, lo, hi = self.qps[self.k % len(self.qps)]
+        if self.solver == "proxsuite":
+            self._qp.update(H, g, None, None, None, None, None, lo, hi)
+            self._qp.solve()
+        else:
+            np.clip(hi, -1e30, 1e30, out=self._bu)
+            np.clip(lo, -1e30, 1e30, out=self._bl)
+            self._daqp.solve(H, g, self._A, self._bu, self._bl, self._sense)
+
+    def advance(self) -> None:
+        self.k += 1
+
+
+# -- timing --------------------------------------------------------------------------------
+def _run(runner, workload: Workload, ticks: int, out: list[int], timed: bool = True) -> None:
+    """Run ``ticks`` ticks of ``runner``; append each tick's ns to ``out`` when timed."""
+    clock = time.perf_counter_ns
+    targets = workload.targets
+    tick, advance = runner.tick, runner.advance
+    for _ in range(ticks):
+        tg = targets(runner.k)
+        t0 = clock()
+        tick(tg)
+        t1 = clock()
+        if timed:
+            out.append(t1 - t0)
+        advance()
+
+
+def measure(
+    runners: list, workload: Workload, ticks: int, warmup: int = WARMUP, rounds: int = ROUNDS
+):
+    """Per-tick nanoseconds of each runner: ``warmup`` untimed ticks, then ``ticks`` timed ticks
+    in ``rounds`` interleaved rounds (every runner keeps its own closed loop across rounds)."""
+    times: dict[int, list[int]] = {id(r): [] for r in runners}
+    for r in runners:
+        _run(r, workload, warmup, [], timed=False)
+    rounds = max(1, min(rounds, ticks))
+    per = [ticks // rounds + (1 if i < ticks % rounds else 0) for i in range(rounds)]
+    for n in per:
+        for r in runners:
+            gc.collect()
+            _run(r, workload, n, times[id(r)])
+    return [np.asarray(times[id(r)], dtype=np.int64) for r in runners]
+
+
+def stats(name: str, ns: np.ndarray, **extra) -> dict:
+    us = ns / 1e3
+    row = {
+        "name": name,
+        "median_us": float(np.median(us)),
+        "p99_us": float(np.percentile(us, 99)),
+        "max_us": float(us.max()),
+        "mean_us": float(us.mean()),
+        "ticks": int(us.size),
+    }
+    row.update(extra)
+    return row
+
+
+def _pink_available() -> str | None:
+    try:
+        import pink  # noqa: F401
+    except ImportError as exc:
+        return f"pink not installed ({exc}); pip install 'dualarm-qp[bench]'"
+    return None
+
+
+def main_table(ticks: int, warmup: int = WARMUP, rounds: int = ROUNDS, progress=None) -> dict:
+    """The rows of the comparison table (ours x solvers x hierarchies, pink, floor)."""
+    system = load_system()
+    wl = Workload.for_system(system)
+    runners = []
+    record = max(ticks + warmup, 1)
+    for h in HIERARCHIES:
+        for s in SOLVERS:
+            runners.append(
+                OursRunner(
+                    system, wl, h, s, record=record if (h, s) == ("weighted", "proxsuite") else 0
+                )
+            )
+    missing = _pink_available()
+    if missing is None:
+        # pink runs without feed-forward (its tasks take none): the same targets otherwise.
+        wl_pink = Workload.for_system(system, feedforward=False)
+        pink_runners = [PinkRunner(system, wl_pink, s, runners[0].ctrl) for s in PINK_SOLVERS]
+    else:
+        pink_runners = []
+    kin = KinematicsFloor(system, runners[0])
+    # Run ours first (the QP floor replays what the weighted proxsuite row solved).
+    all_times = measure(runners, wl, ticks, warmup, rounds)
+    if progress:
+        progress("ours done")
+    pink_times = measure(pink_runners, wl_pink, ticks, warmup, rounds) if pink_runners else []
+    if progress:
+        progress("pink done")
+    floors = [kin, QPFloor(runners[0].qps, "proxsuite"), QPFloor(runners[0].qps, "daqp")]
+    floor_times = measure(floors, wl, ticks, warmup, rounds)
+    rows = []
+    for r, ns in zip(runners, all_times, strict=True):
+        h, s = r.ctrl.hierarchy, r.name.split()[-1]
+        failures = int(r.ctrl.last.failures)
+        rows.append(stats(r.name, ns, kind="ours", hierarchy=h, solver=s, failures=failures))
+    for r, ns in zip(pink_runners, pink_times, strict=True):
+        rows.append(stats(r.name, ns, kind="pink", solver=r.solver))
+    for r, ns in zip(floors, floor_times, strict=True):
+        rows.append(stats(r.name, ns, kind="floor"))
+    pink_rows = [r for r in rows if r["kind"] == "pink"]
+    best_pink = min(pink_rows, key=lambda r: r["median_us"]) if pink_rows else None
+    for r in rows:
+        r["speedup_vs_pink"] = best_pink["median_us"] / r["median_us"] if best_pink else None
+    ours_w = [r for r in rows if r["kind"] == "ours" and r["hierarchy"] == "weighted"]
+    best_ours = min(ours_w, key=lambda r: r["median_us"])
+    return {
+        "nv": system.nv,
+        "rows": rows,
+        "speedup_vs_pink": best_ours["speedup_vs_pink"],
+        "speedup_row": best_ours["name"],
+        "best_pink": best_pink["name"] if best_pink else None,
+        "pink_missing": missing,
+    }
+
+
+def _one_arm_system(base: str = "omni") -> DualArmSystem:
+    """Robot A alone, in the dual-arm API: robot B is a two-joint stand-in (the library needs
+    two robots; a one-joint arm trips ``Robot.update``, whose 6x1 Jacobian comes back from
+    Pinocchio as a (6,) vector), on a fixed base, with no task on it."""
+    full = load_system(base=base)
+    d = Path(tempfile.mkdtemp(prefix="dualarm-bench-"))
+    urdf = d / "stub.urdf"
+    urdf.write_text(
+        '<robot name="stub"><link name="root"/><link name="mid"/><link name="tip"/>'
+        '<joint name="j1" type="revolute"><parent link="root"/><child link="mid"/>'
+        '<origin xyz="0 0 0.1"/><axis xyz="0 0 1"/>'
+        '<limit lower="-3" upper="3" velocity="3" effort="1"/></joint>'
+        '<joint name="j2" type="revolute"><parent link="mid"/><child link="tip"/>'
+        '<origin xyz="0 0 0.1"/><axis xyz="0 1 0"/>'
+        '<limit lower="-3" upper="3" velocity="3" effort="1"/></joint></robot>'
+    )
+    stub = Robot("robot_b", urdf, "tip", make_base("fixed", (5.0, 0.0, 0.0)), pin.SE3.Identity())
+    return DualArmSystem(full.robot_a, stub, name="one_arm")
+
+
+def scaling_table(ticks: int, warmup: int = WARMUP, rounds: int = ROUNDS) -> list[dict]:
+    """How the weighted proxsuite tick grows with size (same workload shape on every system)."""
+
+    def a_only():
+        return [FramePoseTask(), PostureTask(), BaseRegularizationTask(), DampingTask()]
+
+    cases = [
+        ("two 6-DOF arms, omni bases, all tasks (default)", load_system(), None),
+        ("one arm (A on its omni base; B a 2-joint stub)", _one_arm_system(), a_only),
+        ("fixed bases", load_system(base="fixed"), None),
+        ("diff-drive bases", load_system(base="diff_drive"), None),
+        ("6-DOF + 7-DOF arms (ur5_srs7_omni)", load_system("ur5_srs7_omni"), None),
+        (
+            "relative task only (+1e-4 damping)",
+            load_system(),
+            lambda: [RelativePoseTask(), DampingTask()],
+        ),
+    ]
+    runners = []
+    for label, system, tasks in cases:
+        wl = Workload.for_system(system)
+        r = OursRunner(
+            system, wl, "weighted", "proxsuite", tasks=tasks() if tasks else None, name=label
+        )
+        r.wl = wl
+        runners.append(r)
+    # Each case has its own targets: measure each with its own workload, interleaved.
+    times: dict[int, list[int]] = {id(r): [] for r in runners}
+    for r in runners:
+        _run(r, r.wl, warmup, [], timed=False)
+    rounds = max(1, min(rounds, ticks))
+    for i in range(rounds):
+        n = ticks // rounds + (1 if i < ticks % rounds else 0)
+        for r in runners:
+            gc.collect()
+            _run(r, r.wl, n, times[id(r)])
+    rows = []
+    for r in runners:
+        p = r.ctrl.problem
+        rows.append(
+            stats(r.name, np.asarray(times[id(r)]), nv=r.system.nv, task_rows=int(p.M.shape[0]))
+        )
+    base = rows[0]["median_us"]
+    for row in rows:
+        row["ratio_vs_default"] = row["median_us"] / base
+    return rows
+
+
+# -- same work, shown --------------------------------------------------------------------------
+def _make(cls, **kw):
+    """``cls(**kw)`` without the keywords this version of ``cls`` does not take."""
+    params = inspect.signature(cls).parameters
+    return cls(**{k: v for k, v in kw.items() if k in params})
+
+
+def agreement(ticks: int = AGREE_TICKS, solver: str = "daqp") -> dict:
+    """Our weighted controller and pink from the same state with the same targets, side by side.
+
+    Both run the workload without feed-forward (pink's tasks have none) and with the target
+    rate limiter of our pose tasks off (``max_target_speed=None``, so the target each task sees
+    is the commanded one on both sides; the workload never moves faster than that limiter
+    anyway), and with our pose tasks' Levenberg-Marquardt damping off (``lm_damping=0``): ours
+    starts past a 2 cm error threshold, pink's (``lm_damping``, 0 by default) has no threshold, so
+    the two cannot be made equal; both are zero here. Our controller uses proxsuite; pink
+    ``solver`` (daqp by default: an exact active set). Reported: the largest |v_ours - v_pink|
+    over all ticks (velocities mapped between the two models), and each task error after
+    ``ticks`` ticks on both sides, measured by our kinematics from each side's own final q.
+    """
+    system = load_system()
+    wl = Workload.for_system(system, feedforward=False)
+    tasks = [
+        _make(RelativePoseTask, max_target_speed=None, lm_damping=0.0),
+        _make(FramePoseTask, max_target_speed=None, lm_damping=0.0),
+        PostureTask(),
+        BaseRegularizationTask(),
+        DampingTask(),
+    ]
+    ours = OursRunner(system, wl, "weighted", "proxsuite", tasks=tasks)
+    theirs = PinkRunner(system, wl, solver, ours.ctrl)
+    cm = theirs.cm
+    dv = 0.0
+    for _ in range(ticks):
+        tg = wl.targets(ours.k)
+        ours.tick(tg)
+        theirs.tick(tg)
+        dv = max(dv, float(np.abs(ours.v - cm.from_v(theirs.v)).max()))
+        ours.advance()
+        theirs.advance()
+    T23, _, T02, _ = wl.targets(ticks)
+
+    def errors(q):
+        e_rel = pin.log6(T23.actInv(system.relative_pose(q))).vector
+        e_ref = pin.log6(T02.actInv(system.reference_pose(q))).vector
+        return {
+            "relative_position_m": float(np.linalg.norm(e_rel[:3])),
+            "relative_rotation_rad": float(np.linalg.norm(e_rel[3:])),
+            "reference_position_m": float(np.linalg.norm(e_ref[:3])),
+            "reference_rotation_rad": float(np.linalg.norm(e_ref[3:])),
+        }
+
+    q_pink = cm.from_q(theirs.q, ours.q)
+    e_ours, e_pink = errors(ours.q), errors(q_pink)
+    derr = max(abs(e_ours[k] - e_pink[k]) for k in e_ours)
+    dq_ = float(np.abs(ours.q - q_pink).max())
+    return {
+        "ticks": ticks,
+        "pink_solver": f"pink {solver}",
+        "ours": e_ours,
+        "pink": e_pink,
+        "max_error_difference": derr,
+        "max_velocity_difference": dv,
+        "max_configuration_difference": dq_,
+        "tolerance_error": AGREE_TOL_ERR,
+        "tolerance_velocity": AGREE_TOL_V,
+        "agree": bool(derr <= AGREE_TOL_ERR and dv <= AGREE_TOL_V),
+    }
+
+
+# -- memory --------------------------------------------------------------------------------
+def memory_growth(ticks: int = 100_000, warmup: int = 1000, top: int = 5) -> dict:
+    """Traced Python memory of the default controller over ``ticks`` ticks (tracemalloc).
+
+    The baseline is taken after ``warmup`` ticks (solver workspaces exist by then); growth is
+    the traced size at the end minus that baseline, with the largest growing lines.
+    """
+    system = load_system()
+    wl = Workload.for_system(system)
+    r = OursRunner(system, wl)
+    _run(r, wl, warmup, [], timed=False)
+    gc.collect()
+    tracemalloc.start(1)
+    try:
+        gc.collect()
+        start_snap = tracemalloc.take_snapshot()
+        start, _ = tracemalloc.get_traced_memory()
+        t0 = time.perf_counter()
+        _run(r, wl, ticks, [], timed=False)
+        wall = time.perf_counter() - t0
+        gc.collect()
+        end, peak = tracemalloc.get_traced_memory()
+        end_snap = tracemalloc.take_snapshot()
+    finally:
+        tracemalloc.stop()
+    diff = end_snap.compare_to(start_snap, "lineno")
+    growers = [
+        {
+            "where": str(d.traceback[0]),
+            "size_diff_bytes": int(d.size_diff),
+            "count_diff": int(d.count_diff),
+        }
+        for d in diff[:top]
+        if d.size_diff > 0
+    ]
+    return {
+        "ticks": ticks,
+        "start_bytes": int(start),
+        "end_bytes": int(end),
+        "growth_bytes": int(end - start),
+        "peak_bytes": int(peak),
+        "growth_per_1k_ticks_bytes": (end - start) * 1000.0 / ticks,
+        "top_growth": growers,
+        "wall_s": wall,
+        "failures": int(r.ctrl.last.failures),
+    }
+
+
+# -- report --------------------------------------------------------------------------------
+def machine() -> dict:
+    import importlib.metadata as md
+
+    def ver(name):
+        try:
+            return md.version(name)
+        except md.PackageNotFoundError:
+            return None
+
+    info = {
+        "python": platform.python_version(),
+        "platform": platform.platform(),
+        "processor": platform.processor() or platform.machine(),
+        "cpus": os.cpu_count(),
+        "loadavg": list(os.getloadavg()) if hasattr(os, "getloadavg") else None,
+    }
+    for pkg in ("numpy", "pin", "proxsuite", "daqp", "osqp", "qpsolvers", "pin-pink"):
+        info[pkg] = ver(pkg)
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    info["processor"] = line.split(":", 1)[1].strip()
+                    break
+    except OSError:
+        pass
+    return info
+
+
+def goals(table: dict, memory: dict | None) -> dict:
+    """The issue's goals, as measured in this run (reported, never asserted)."""
+    rows = [r for r in table["rows"] if r["kind"] == "ours"]
+    best = {
+        h: min((r for r in rows if r["hierarchy"] == h), key=lambda r: r["median_us"])
+        for h in HIERARCHIES
+    }
+    w, st = best["weighted"], best["strict"]
+    sp = table["speedup_vs_pink"]
+    out = {
+        "weighted_median_le_80us": {
+            "row": w["name"],
+            "value": w["median_us"],
+            "ok": w["median_us"] <= 80,
+        },
+        "strict_median_le_150us": {
+            "row": st["name"],
+            "value": st["median_us"],
+            "ok": st["median_us"] <= 150,
+        },
+        "speedup_ge_5x": {
+            "row": table["speedup_row"],
+            "value": sp,
+            "ok": sp is not None and sp >= 5,
+        },
+        "p99_le_3x_median": {
+            "value": {r["name"]: r["p99_us"] / r["median_us"] for r in rows},
+            "ok": all(r["p99_us"] <= 3 * r["median_us"] for r in best.values()),
+            "judged_on": [b["name"] for b in best.values()],
+        },
+    }
+    if memory is not None:
+        # "No growth": under 1 kB over the whole run (allocator noise, tracemalloc's own frames).
+        out["no_memory_growth"] = {
+            "value": memory["growth_bytes"],
+            "ok": memory["growth_bytes"] < 1024,
+        }
+    return out
+
+
+def run(
+    ticks: int = DEFAULT_TICKS,
+    warmup: int = WARMUP,
+    rounds: int = ROUNDS,
+    scaling: bool = True,
+    agree_ticks: int = AGREE_TICKS,
+    memory_ticks: int | None = None,
+    progress=None,
+) -> dict:
+    """Everything ``dualarm-qp bench`` reports, as one dict (the ``--json`` object)."""
+    result = main_table(ticks, warmup, rounds, progress)
+    result["ticks"] = ticks
+    result["warmup"] = warmup
+    result["rounds"] = rounds
+    if progress:
+        progress("scaling")
+    result["scaling"] = scaling_table(ticks, warmup, rounds) if scaling else []
+    if progress:
+        progress("agreement")
+    result["agreement"] = agreement(agree_ticks) if result["pink_missing"] is None else None
+    result["memory"] = None
+    if memory_ticks:
+        if progress:
+            progress("memory")
+        result["memory"] = memory_growth(memory_ticks)
+    result["goals"] = goals(result, result["memory"])
+    result["machine"] = machine()
+    return result
+
+
+def _print(result: dict) -> None:
+    from rich.console import Console
+    from rich.table import Table
+
+    con = Console()
+    m = result["machine"]
+    t = Table(
+        title=f"Tick time, nv = {result['nv']}, {result['ticks']} ticks per row after "
+        f"{result['warmup']} warm-up, {result['rounds']} interleaved rounds",
+        caption=f"{m['processor']}, {m['cpus']} CPUs, load {m['loadavg']}; "
+        "speed-up = best pink median / row median",
+    )
+    for col in ("row", "median µs", "p99 µs", "max µs", "p99/median", "speed-up vs pink"):
+        t.add_column(col, justify="left" if col == "row" else "right")
+    for r in result["rows"]:
+        sp = r["speedup_vs_pink"]
+        t.add_row(
+            r["name"] + (f" ({r['failures']} failed)" if r.get("failures") else ""),
+            f"{r['median_us']:.1f}",
+            f"{r['p99_us']:.1f}",
+            f"{r['max_us']:.0f}",
+            f"{r['p99_us'] / r['median_us']:.2f}",
+            "-" if sp is None else f"{sp:.2f}x",
+        )
+    con.print(t)
+    if result["pink_missing"]:
+        con.print(f"[yellow]{result['pink_missing']}[/yellow]")
+    if result["scaling"]:
+        s = Table(title="Scaling: ours, weighted, proxsuite")
+        for col in ("case", "nv", "task rows", "median µs", "p99 µs", "vs default"):
+            s.add_column(col, justify="left" if col == "case" else "right")
+        for r in result["scaling"]:
+            s.add_row(
+                r["name"], str(r["nv"]), str(r["task_rows"]), f"{r['median_us']:.1f}",
+                f"{r['p99_us']:.1f}", f"{r['ratio_vs_default']:.2f}",
+            )  # fmt: skip
+        con.print(s)
+    a = result["agreement"]
+    if a:
+        verdict = "[green]AGREE[/green]" if a["agree"] else "[red]DISAGREE[/red]"
+        con.print(
+            f"Same work: ours (weighted, proxsuite) vs {a['pink_solver']} over {a['ticks']} ticks, "
+            f"no feed-forward: max |Δv| = {a['max_velocity_difference']:.1e} "
+            f"(tol {a['tolerance_velocity']:.0e}), "
+            f"max |Δ task error| = {a['max_error_difference']:.1e} "
+            f"(tol {a['tolerance_error']:.0e}), "
+            f"max |Δq| = {a['max_configuration_difference']:.1e} -> {verdict}"
+        )
+        e = a["ours"]
+        con.print(
+            f"  task errors after {a['ticks']} ticks (ours): "
+            f"relative {e['relative_position_m'] * 1e3:.3f} mm / "
+            f"{e['relative_rotation_rad'] * 1e3:.3f} mrad, "
+            f"reference {e['reference_position_m'] * 1e3:.3f} mm / "
+            f"{e['reference_rotation_rad'] * 1e3:.3f} mrad"
+        )
+    mem = result["memory"]
+    if mem:
+        con.print(
+            f"Memory over {mem['ticks']} ticks (tracemalloc): {mem['growth_bytes']} B growth "
+            f"({mem['growth_per_1k_ticks_bytes']:.1f} B per 1k ticks), "
+            f"peak {mem['peak_bytes'] / 1e3:.0f} kB"
+        )
+        for g in mem["top_growth"]:
+            con.print(f"  +{g['size_diff_bytes']} B {g['where']}")
+    con.print("Goals (measured in this run, not asserted):")
+    for k, g in result["goals"].items():
+        val = g["value"]
+        if isinstance(val, dict):
+            val = ", ".join(f"{n}: {x:.2f}" for n, x in val.items() if n in g.get("judged_on", val))
+        elif isinstance(val, float):
+            val = f"{val:.2f}"
+        mark = "[green]met[/green]" if g["ok"] else "[red]not met[/red]"
+        con.print(f"  {k}: {val} {('(' + g['row'] + ')') if 'row' in g else ''} {mark}")
+
+
+def main(args) -> int:
+    ticks = int(getattr(args, "ticks", DEFAULT_TICKS) or DEFAULT_TICKS)
+    if ticks < 1:
+        raise DualArmError(f"argument '--ticks' must be >= 1, got {ticks}")
+    memory_ticks = (
+        getattr(args, "memory_ticks", 100_000) if getattr(args, "memory", False) else None
+    )
+    as_json = bool(getattr(args, "json", False))
+    progress = None if as_json else (lambda msg: print(f"... {msg}", file=sys.stderr, flush=True))
+    result = run(
+        ticks=ticks,
+        warmup=int(getattr(args, "warmup", WARMUP)),
+        rounds=int(getattr(args, "rounds", ROUNDS)),
+        scaling=not getattr(args, "no_scaling", False),
+        memory_ticks=memory_ticks,
+        progress=progress,
+    )
+    if as_json:
+        print(json.dumps(result))
+    else:
+        _print(result)
+    return 0
