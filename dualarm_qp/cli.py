@@ -66,7 +66,12 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("bench", help="benchmark the tick against pink")
     p.add_argument("--json", action="store_true", help="print one JSON object")
-    p.add_argument("--ticks", type=int, default=2000)
+    p.add_argument("--ticks", type=int, default=3000, help="timed ticks per row")
+    p.add_argument("--warmup", type=int, default=300, help="untimed ticks per row first")
+    p.add_argument("--rounds", type=int, default=3, help="interleaved rounds over the rows")
+    p.add_argument("--no-scaling", action="store_true", help="skip the scaling table")
+    p.add_argument("--memory", action="store_true", help="also measure memory growth (tracemalloc)")
+    p.add_argument("--memory-ticks", type=int, default=100_000, help="ticks for --memory")
     p.set_defaults(module="dualarm_qp.bench")
 
     p = sub.add_parser("check", help="print finite-difference errors of every Jacobian form")

@@ -66,10 +66,25 @@ class StepInfo:
     reference_rotation_error: float = 0.0  # rad
     solve_time: float = 0.0  # s, QP solve(s) only
     tick_time: float = 0.0  # s, the whole step
-    active_mask: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=bool))
     velocity_names: list = field(default_factory=list)
     ticks: int = 0
     failures: int = 0
+    # The last command and the box it was solved in; active limits are derived on demand.
+    v: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    lo: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    hi: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    free: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=bool))
+    box_valid: bool = False
+
+    @property
+    def active_mask(self) -> np.ndarray:
+        """True where a limit held the last command at a bound (imposed velocities excluded)."""
+        if not self.box_valid:
+            return np.zeros(len(self.v), dtype=bool)
+        tol = 1e-6 * (1.0 + np.abs(self.v))
+        at = (self.v >= self.hi - tol) & np.isfinite(self.hi)
+        at |= (self.v <= self.lo + tol) & np.isfinite(self.lo)
+        return at & self.free
 
     @property
     def active_limits(self) -> list[str]:
@@ -163,12 +178,18 @@ class Controller:
         self._hold = False
         self._vlo, self._vhi = system.velocity_limits()
         self.last = StepInfo(
-            active_mask=np.zeros(nv, dtype=bool), velocity_names=system.velocity_names
+            velocity_names=system.velocity_names,
+            v=np.zeros(nv),
+            lo=np.zeros(nv),
+            hi=np.zeros(nv),
+            free=np.ones(nv, dtype=bool),
         )
         self._l1 = self.problem.levels.get(1)
         self._l2 = self.problem.levels.get(2)
         self._l3 = self.problem.levels.get(3)
         self._eye = np.eye(nv)
+        if self.relative_task is not None:
+            self._rel_rows = self.problem.task_rows[self.tasks.index(self.relative_task)]
         if isinstance(solver, str):
             make_solver(solver, nv)  # fail now, with a clear message, on an unknown name
 
@@ -209,6 +230,8 @@ class Controller:
             if not np.isfinite(value):
                 raise DualArmError(f"argument 'value' must be finite, got {value}")
             self._imposed[int(index)] = float(value)
+        self.last.free[:] = True
+        self.last.free[list(self._imposed)] = False
 
     def hold(self, on: bool = True) -> None:
         """E-stop: while on, every step commands zero velocity at once."""
@@ -257,7 +280,7 @@ class Controller:
         if v is not None and self.solve_timeout is not None and solve_time > self.solve_timeout:
             took, budget = solve_time * 1e3, self.solve_timeout * 1e3
             v, status = None, f"timeout: solve took {took:.2f} ms > {budget:.2f} ms"
-        if v is None or not np.all(np.isfinite(v)):
+        if v is None or not np.isfinite(v).all():
             self._safe_stop()
             kind = "solver_timeout" if status.startswith("timeout") else "solver_failed"
             info.failures += 1
@@ -267,7 +290,7 @@ class Controller:
             return self.v.copy()
         if self.hierarchy != "eq18":
             # Solver tolerances can overshoot a bound by ~1e-9: clip so limits hold exactly.
-            np.clip(v, prob.lo, prob.hi, out=self.v)
+            np.minimum(np.maximum(v, prob.lo, out=self.v), prob.hi, out=self.v)
         else:
             self.v[:] = v
         self._finish(info, "ok", "", t0, solve_time, solved=True)
@@ -370,11 +393,13 @@ class Controller:
         info.solver_ok = status not in ("solver_failed", "solver_timeout")
         info.solve_time = solve_time
         if solved and rel is not None and rel.active and self._l1 is not None:
-            sl = self.problem.task_rows[self.tasks.index(rel)]
-            res = np.abs(self.problem.M[sl] @ self.v - self.problem.r[sl])
-            res = res[self.problem.s[sl] > 0]
-            info.relative_residual = float(res.max()) if res.size else 0.0
-            bmax = float(np.abs(self.problem.r[sl]).max())
+            p = self.problem
+            sl = self._rel_rows
+            res = p.M[sl] @ self.v
+            res -= p.r[sl]
+            res *= p.s[sl] > 0  # rows weighted zero are not part of the task
+            info.relative_residual = float(np.abs(res).max())
+            bmax = float(np.abs(p.r[sl]).max())
             info.relative_task_met = info.relative_residual <= 1e-4 + 1e-2 * bmax
             if not info.relative_task_met and status == "ok":
                 status = "task_unmet"
@@ -384,15 +409,11 @@ class Controller:
                 )
         elif not solved:
             info.relative_task_met = False
-        if solved and self.hierarchy != "eq18":
-            p = self.problem
-            tol = 1e-6 * (1.0 + np.abs(self.v))
-            np.logical_or(self.v >= p.hi - tol, self.v <= p.lo + tol, out=info.active_mask)
-            info.active_mask &= np.isfinite(p.lo) | np.isfinite(p.hi)
-            for i in self._imposed:
-                info.active_mask[i] = False
-        else:
-            info.active_mask[:] = False
+        info.v[:] = self.v
+        info.box_valid = solved and self.hierarchy != "eq18"
+        if info.box_valid:
+            info.lo[:] = self.problem.lo
+            info.hi[:] = self.problem.hi
         info.status = status
         info.message = message
         self.v_prev[:] = self.v

@@ -21,6 +21,9 @@ class ConfigError(DualArmError):
 
 def check_vector(name: str, x: object, size: int) -> np.ndarray:
     """Return ``x`` as a float vector of ``size`` finite entries, or raise naming ``name``."""
+    if type(x) is np.ndarray and x.dtype == np.float64 and x.shape == (size,):
+        if np.isfinite(x).all():  # the fast path of every control tick
+            return x
     try:
         arr = np.asarray(x, dtype=float)
     except (TypeError, ValueError) as exc:

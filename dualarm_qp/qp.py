@@ -40,6 +40,7 @@ class Problem:
         self.limits = sorted(limits, key=lambda lim: lim.priority)
         for lim in self.limits:
             lim.bind(system)
+        self._stages = self._merge_constant_boxes(nv)
         self.n_in = int(sum(lim.n_in for lim in self.limits))
         self.C = np.zeros((self.n_in, nv))
         self.cl = np.zeros(self.n_in)
@@ -77,18 +78,38 @@ class Problem:
                 total += t.lm
         return total
 
+    @staticmethod
+    def _intersect(lo, hi, box_lo, box_hi, tmp) -> None:
+        """Clip the new box into the running one: never empty, the earlier box wins."""
+        # Raw ufuncs: np.clip's Python wrapper costs more than the arithmetic here.
+        np.maximum(box_lo, lo, out=tmp)
+        np.minimum(tmp, hi, out=tmp)
+        np.maximum(box_hi, lo, out=lo)
+        np.minimum(lo, hi, out=hi)
+        lo[:] = tmp
+
+    def _merge_constant_boxes(self, nv: int) -> list:
+        """Runs of consecutive constant limits become one precomputed (lo, hi) stage."""
+        stages: list = []
+        for lim in self.limits:
+            if lim.constant:
+                box = lim.bounds(None, 1.0, None)
+                if stages and isinstance(stages[-1], tuple):
+                    self._intersect(*stages[-1], box[0], box[1], np.empty(nv))
+                else:
+                    stages.append((np.array(box[0], float), np.array(box[1], float)))
+            else:
+                stages.append(lim)
+        return stages
+
     def compute_bounds(self, kin, dt: float, v_prev: np.ndarray) -> None:
         lo, hi, tmp = self.lo, self.hi, self._tmp
         lo[:] = -np.inf
         hi[:] = np.inf
-        for lim in self.limits:
-            box = lim.bounds(kin, dt, v_prev)
-            if box is None:
-                continue
-            # Clip the new box into the running one: never empty, earlier limits win.
-            np.clip(box[0], lo, hi, out=tmp)
-            np.clip(box[1], lo, hi, out=hi)
-            lo[:] = tmp
+        for stage in self._stages:
+            box = stage if isinstance(stage, tuple) else stage.bounds(kin, dt, v_prev)
+            if box is not None:
+                self._intersect(lo, hi, box[0], box[1], tmp)
         row = 0
         for lim in self.limits:
             if lim.n_in:

@@ -17,6 +17,8 @@ class Limit:
     name = "limit"
     priority = 1
     n_in = 0  # number of inequality rows; fixed after bind
+    # A constant box (the same every tick) is merged with its neighbours once, at bind time.
+    constant = False
 
     def bind(self, system) -> None:
         self.system = system

@@ -13,6 +13,7 @@ class JointVelocityLimit(Limit):
 
     name = "joint_velocity"
     priority = 0
+    constant = True
 
     def bind(self, system) -> None:
         super().bind(system)
@@ -34,6 +35,7 @@ class BaseVelocityLimit(Limit):
 
     name = "base_velocity"
     priority = 0
+    constant = True
 
     def bind(self, system) -> None:
         super().bind(system)
