@@ -14,6 +14,8 @@ their own APIs; any other name goes through qpsolvers (slower: it converts on ev
 
 from __future__ import annotations
 
+from typing import ClassVar
+
 import numpy as np
 
 SOLVERS = ("proxsuite", "osqp", "daqp")
@@ -187,7 +189,7 @@ class QpsolversSolver(QPSolver):
     """Any solver that qpsolvers knows, through its generic (converting) interface."""
 
     # Each backend names its tolerance differently; ask for the same accuracy as ours.
-    _TOLERANCES = {
+    _TOLERANCES: ClassVar[dict[str, dict]] = {
         "proxqp": {"eps_abs": 1e-9, "eps_rel": 0.0},
         "osqp": {"eps_abs": 1e-7, "eps_rel": 0.0, "polishing": True},
         "clarabel": {"tol_gap_abs": 1e-9, "tol_gap_rel": 1e-9, "tol_feas": 1e-9},
