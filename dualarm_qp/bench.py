@@ -168,7 +168,7 @@ class OursRunner:
     def advance(self) -> None:
         if len(self.qps) < self.record:
             p = self.ctrl.problem
-            self.qps.append((p.H.copy(), p.g.copy(), p.lo.copy(), p.hi.copy()))
+            self.qps.append((p.H.copy(), p.g.copy(), p.lo.copy(), p.hi.copy(), self.q.copy()))
         self.q = self.system.integrate(self.q, self.v, self.workload.dt)
         self.k += 1
 
@@ -210,11 +210,17 @@ class CombinedModel:
         return qc
 
     def from_q(self, qc: np.ndarray, like: np.ndarray) -> np.ndarray:
+        """Our q from the combined model's; arm joints and yaw windings not stored there come
+        from ``like``."""
         q = like.copy()
         for ours, theirs in self.q_arm:
             q[ours] = qc[theirs]
         for sl, iq in self.bases:
-            q[sl] = (qc[iq], qc[iq + 1], math.atan2(qc[iq + 3], qc[iq + 2]))
+            # The yaw angle nearest ``like``'s: both mean the same heading.
+            yaw = math.atan2(qc[iq + 3], qc[iq + 2])
+            ref = like[sl.start + 2]
+            yaw = ref + math.remainder(yaw - ref, 2 * math.pi)
+            q[sl] = (qc[iq], qc[iq + 1], yaw)
         return q
 
     def to_v(self, v: np.ndarray) -> np.ndarray:
@@ -366,10 +372,10 @@ class KinematicsFloor:
     """Pinocchio only: one ``computeJointJacobians`` per arm, the end-effector placement and
     its Jacobian. No composition, no tasks, no QP."""
 
-    def __init__(self, system: DualArmSystem, runner: OursRunner, arms: int = 2):
+    def __init__(self, system: DualArmSystem, qps: list, arms: int = 2):
         self.name = "floor kinematics only" + ("" if arms == 2 else " (one arm)")
         self.kind = "floor"
-        self.src = runner
+        self.qs = [rec[4] for rec in qps]  # the configurations the controller visited
         robots = (system.robot_a, system.robot_b)[:arms]
         slices = (system.q_arm_a, system.q_arm_b)[:arms]
         self.parts = [
@@ -378,7 +384,7 @@ class KinematicsFloor:
         self.k = 0
 
     def tick(self, tg) -> None:
-        q = self.src.q
+        q = self.qs[self.k % len(self.qs)]
         for model, data, fid, sl in self.parts:
             qa = q[sl]
             pin.computeJointJacobians(model, data, qa)
@@ -408,7 +414,7 @@ class QPFloor:
             qp.settings.eps_abs = 1e-9
             qp.settings.eps_rel = 0.0
             qp.settings.verbose = False
-            H, g, lo, hi = qps[0]
+            H, g, lo, hi, _ = qps[0]
             qp.init(H, g, None, None, None, None, None, lo, hi)
             qp.solve()
             qp.settings.initial_guess = px.InitialGuess.WARM_START_WITH_PREVIOUS_RESULT
@@ -429,7 +435,7 @@ class QPFloor:
             raise DualArmError(f"QP floor: unknown solver '{solver}'")
 
     def tick(self, tg) -> None:
-        H, g, lo, hi = self.qps[self.k % len(self.qps)]
+        H, g, lo, hi, _ = self.qps[self.k % len(self.qps)]
         if self.solver == "proxsuite":
             self._qp.update(H, g, None, None, None, None, None, lo, hi)
             self._qp.solve()
@@ -517,7 +523,6 @@ def main_table(ticks: int, warmup: int = WARMUP, rounds: int = ROUNDS, progress=
         pink_runners = [PinkRunner(system, wl_pink, s, runners[0].ctrl) for s in PINK_SOLVERS]
     else:
         pink_runners = []
-    kin = KinematicsFloor(system, runners[0])
     # Run ours first (the QP floor replays what the weighted proxsuite row solved).
     all_times = measure(runners, wl, ticks, warmup, rounds)
     if progress:
@@ -525,7 +530,11 @@ def main_table(ticks: int, warmup: int = WARMUP, rounds: int = ROUNDS, progress=
     pink_times = measure(pink_runners, wl_pink, ticks, warmup, rounds) if pink_runners else []
     if progress:
         progress("pink done")
-    floors = [kin, QPFloor(runners[0].qps, "proxsuite"), QPFloor(runners[0].qps, "daqp")]
+    floors = [
+        KinematicsFloor(system, runners[0].qps),
+        QPFloor(runners[0].qps, "proxsuite"),
+        QPFloor(runners[0].qps, "daqp"),
+    ]
     floor_times = measure(floors, wl, ticks, warmup, rounds)
     rows = []
     for r, ns in zip(runners, all_times, strict=True):
@@ -652,12 +661,17 @@ def agreement(ticks: int = AGREE_TICKS, solver: str = "daqp") -> dict:
     ours = OursRunner(system, wl, "weighted", "proxsuite", tasks=tasks)
     theirs = PinkRunner(system, wl, solver, ours.ctrl)
     cm = theirs.cm
-    dv = 0.0
+    # pink with proxqp, from the same state each tick: how close its default tolerances get.
+    loose = PinkRunner(system, wl, "proxqp", ours.ctrl)
+    dv = dv_loose = 0.0
     for _ in range(ticks):
         tg = wl.targets(ours.k)
         ours.tick(tg)
         theirs.tick(tg)
+        loose.q = theirs.q
+        loose.tick(tg)
         dv = max(dv, float(np.abs(ours.v - cm.from_v(theirs.v)).max()))
+        dv_loose = max(dv_loose, float(np.abs(theirs.v - loose.v).max()))
         ours.advance()
         theirs.advance()
     T23, _, T02, _ = wl.targets(ticks)
@@ -684,6 +698,7 @@ def agreement(ticks: int = AGREE_TICKS, solver: str = "daqp") -> dict:
         "max_error_difference": derr,
         "max_velocity_difference": dv,
         "max_configuration_difference": dq_,
+        "pink_proxqp_vs_pink_daqp_max_velocity_difference": dv_loose,
         "tolerance_error": AGREE_TOL_ERR,
         "tolerance_velocity": AGREE_TOL_V,
         "agree": bool(derr <= AGREE_TOL_ERR and dv <= AGREE_TOL_V),
@@ -843,6 +858,8 @@ def _print(result: dict) -> None:
     from rich.table import Table
 
     con = Console()
+    if not con.is_terminal:  # piped: do not wrap the table at 80 columns
+        con = Console(width=120)
     m = result["machine"]
     t = Table(
         title=f"Tick time, nv = {result['nv']}, {result['ticks']} ticks per row after "
@@ -886,6 +903,10 @@ def _print(result: dict) -> None:
             f"(tol {a['tolerance_error']:.0e}), "
             f"max |Δq| = {a['max_configuration_difference']:.1e} -> {verdict}"
         )
+        con.print(
+            "  (pink proxqp, at qpsolvers' default tolerances, differs from pink daqp by up to "
+            f"{a['pink_proxqp_vs_pink_daqp_max_velocity_difference']:.1e} in v on the same states)"
+        )
         e = a["ours"]
         con.print(
             f"  task errors after {a['ticks']} ticks (ours): "
@@ -915,18 +936,26 @@ def _print(result: dict) -> None:
 
 
 def main(args) -> int:
-    ticks = int(getattr(args, "ticks", DEFAULT_TICKS) or DEFAULT_TICKS)
-    if ticks < 1:
-        raise DualArmError(f"argument '--ticks' must be >= 1, got {ticks}")
-    memory_ticks = (
-        getattr(args, "memory_ticks", 100_000) if getattr(args, "memory", False) else None
-    )
+    ticks = int(getattr(args, "ticks", DEFAULT_TICKS))
+    warmup = int(getattr(args, "warmup", WARMUP))
+    rounds = int(getattr(args, "rounds", ROUNDS))
+    memory_ticks = int(getattr(args, "memory_ticks", 100_000))
+    for name, value, least in (
+        ("--ticks", ticks, 1),
+        ("--warmup", warmup, 0),
+        ("--rounds", rounds, 1),
+        ("--memory-ticks", memory_ticks, 1),
+    ):
+        if value < least:
+            raise DualArmError(f"argument '{name}' must be >= {least}, got {value}")
+    if not getattr(args, "memory", False):
+        memory_ticks = None
     as_json = bool(getattr(args, "json", False))
     progress = None if as_json else (lambda msg: print(f"... {msg}", file=sys.stderr, flush=True))
     result = run(
         ticks=ticks,
-        warmup=int(getattr(args, "warmup", WARMUP)),
-        rounds=int(getattr(args, "rounds", ROUNDS)),
+        warmup=warmup,
+        rounds=rounds,
         scaling=not getattr(args, "no_scaling", False),
         memory_ticks=memory_ticks,
         progress=progress,
