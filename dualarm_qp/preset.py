@@ -80,6 +80,10 @@ def read_toml(path: Path) -> dict[str, Any]:
         raise ConfigError(path, None, "file not found") from None
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(path, None, f"malformed TOML: {exc}") from None
+    except UnicodeDecodeError:
+        raise ConfigError(path, None, "malformed TOML: the file is not UTF-8 text") from None
+    except IsADirectoryError:
+        raise ConfigError(path, None, "is a directory, not a TOML file") from None
 
 
 def _floats(path: Path, key: str, value: Any, n: int | None = None) -> np.ndarray:
@@ -96,8 +100,8 @@ def _floats(path: Path, key: str, value: Any, n: int | None = None) -> np.ndarra
 
 
 def _positive(path: Path, key: str, value: Any) -> float:
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not value > 0:
-        raise ConfigError(path, key, f"expected a positive number, got {value!r}")
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0 < value < math.inf:
+        raise ConfigError(path, key, f"expected a finite positive number, got {value!r}")
     return float(value)
 
 
@@ -179,6 +183,9 @@ def load_system(preset: str | Path = DEFAULT_PRESET, base: str | None = None) ->
         raise ConfigError(
             path, sorted(unknown)[0], f"unknown key; expected one of {sorted(TOP_KEYS)}"
         )
+    for key in ("name", "description"):
+        if key in cfg and not isinstance(cfg[key], str):
+            raise ConfigError(path, key, f"expected a string, got {cfg[key]!r}")
     for section in ("robot_a", "robot_b"):
         if section not in cfg:
             raise ConfigError(path, section, "missing section")

@@ -24,6 +24,7 @@ velocity constant over ``dt`` and follows the exact arc (the SE(2) exponential).
 from __future__ import annotations
 
 import math
+import xml.etree.ElementTree as ET
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -246,10 +247,61 @@ class Robot:
         return out
 
 
+def validate_urdf(urdf: Path) -> None:
+    """Check what Pinocchio's parser would only report on stderr, naming the joint.
+
+    Every revolute or prismatic joint needs a ``<limit>`` with finite ``lower <= upper`` and
+    ``velocity > 0``, and a non-zero axis: the controller cannot drive anything else.
+    """
+    try:
+        root = ET.parse(urdf).getroot()
+    except ET.ParseError as exc:
+        raise ConfigError(urdf, None, f"malformed URDF: XML error: {exc}") from None
+    except UnicodeDecodeError:
+        raise ConfigError(urdf, None, "malformed URDF: not UTF-8 text") from None
+    if root.tag != "robot":
+        raise ConfigError(urdf, None, f"malformed URDF: root element is <{root.tag}>, not <robot>")
+    for joint in root.iter("joint"):
+        name, kind = joint.get("name", "?"), joint.get("type", "?")
+        if kind not in ("revolute", "prismatic"):
+            continue
+        key = f"joint {name}"
+        limit = joint.find("limit")
+        if limit is None:
+            raise ConfigError(urdf, key, f"{kind} joint has no <limit>")
+        values = {}
+        for attr in ("lower", "upper", "velocity"):
+            try:
+                values[attr] = float(limit.get(attr, "nan"))
+            except ValueError:
+                values[attr] = math.nan
+            if not math.isfinite(values[attr]):
+                raise ConfigError(
+                    urdf, key, f"<limit {attr}> must be a finite number, got {limit.get(attr)!r}"
+                )
+        if values["lower"] > values["upper"]:
+            raise ConfigError(
+                urdf, key, f"<limit> lower {values['lower']} > upper {values['upper']}"
+            )
+        if values["velocity"] <= 0:
+            raise ConfigError(urdf, key, f"<limit velocity> must be > 0, got {values['velocity']}")
+        axis = joint.find("axis")
+        if axis is not None:
+            try:
+                xyz = [float(x) for x in axis.get("xyz", "1 0 0").split()]
+            except ValueError:
+                xyz = []
+            if len(xyz) != 3 or not any(abs(x) > 1e-12 for x in xyz):
+                raise ConfigError(
+                    urdf, key, f"<axis xyz> must be a non-zero 3-vector, got {axis.get('xyz')!r}"
+                )
+
+
 def load_arm_model(urdf: Path) -> pin.Model:
-    """Build an arm model from a URDF, with errors that name the file."""
+    """Build an arm model from a URDF, with errors that name the file (and the joint)."""
     if not urdf.is_file():
         raise ConfigError(urdf, None, "URDF file not found")
+    validate_urdf(urdf)
     try:
         model = pin.buildModelFromUrdf(str(urdf))
     except Exception as exc:  # Pinocchio raises plain RuntimeError/ValueError on parse errors

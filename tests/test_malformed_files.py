@@ -70,9 +70,6 @@ def test_preset_structure(preset_dir, text, key):
     assert "p.toml" in msg and f"'{key}'" in msg
 
 
-@pytest.mark.xfail(
-    strict=True, reason="BUG: read_toml lets UnicodeDecodeError through (no file name, no key)"
-)
 def test_binary_preset_is_malformed_toml(preset_dir):
     p = preset_dir / "p.toml"
     p.write_bytes(b"\xff\xfe\x00\x01garbage\x00")
@@ -133,13 +130,11 @@ def test_robot_b_keys_are_named_too(preset_dir):
     assert "'robot_b.base'" in msg
 
 
-@pytest.mark.xfail(strict=True, reason="BUG: base_velocity = inf passes _positive (inf > 0)")
 def test_infinite_base_speed_is_rejected(preset_dir):
     msg = config_error(edit(preset_dir, BASE_VELOCITY, "base_velocity = { linear = inf }"))
     assert "'robot_a.base_velocity.linear'" in msg
 
 
-@pytest.mark.xfail(strict=True, reason="BUG: a non-string 'name' is accepted and str()-ed")
 def test_name_must_be_a_string(preset_dir):
     msg = config_error(edit(preset_dir, 'name = "dual_ur5_omni"', "name = 5"))
     assert "'name'" in msg
@@ -210,11 +205,6 @@ def test_bad_urdf_names_preset_urdf_and_key(preset_dir, text, words):
     ],
     ids=["no-limit", "non-numeric-limit", "nan-limit"],
 )
-@pytest.mark.xfail(
-    strict=True,
-    reason="BUG/gap: urdfdom's reason (naming joint j1) goes to stderr; the ConfigError only "
-    "says 'does not contain a valid URDF model'",
-)
 def test_urdf_parse_error_names_the_joint(preset_dir, text):
     msg = config_error(with_urdf(preset_dir, text))
     assert "arm.urdf" in msg and "j1" in msg
@@ -230,7 +220,6 @@ def test_urdf_parse_error_names_the_joint(preset_dir, text):
     ],
     ids=["inverted-limits", "zero-velocity", "negative-velocity", "zero-axis"],
 )
-@pytest.mark.xfail(strict=True, reason="BUG: load_arm_model accepts limits/axes it cannot drive")
 def test_urdf_with_undrivable_joint_is_rejected(preset_dir, text):
     msg = config_error(with_urdf(preset_dir, text))
     assert "arm.urdf" in msg and "j1" in msg
