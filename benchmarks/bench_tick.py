@@ -1,0 +1,87 @@
+"""The tick benchmark, for pytest-benchmark or as a plain script.
+
+pytest-benchmark (``pip install 'dualarm-qp[bench]'``)::
+
+    pytest benchmarks/bench_tick.py --benchmark-only -p no:randomly
+    pytest benchmarks/bench_tick.py --benchmark-only --benchmark-compare   # against a saved run
+
+Plain runner (the same tables as ``dualarm-qp bench``)::
+
+    python benchmarks/bench_tick.py [--ticks N] [--json] [--memory]
+
+Every benchmark is one row of :mod:`dualarm_qp.bench`: the same workload and closed loop.
+pytest-benchmark times ``tick`` only; the simulation step (``advance``) and the next targets run
+in its untimed ``setup``.
+"""
+
+from __future__ import annotations
+
+import sys
+
+import pytest
+
+from dualarm_qp import bench
+
+ROUNDS = 2000
+WARMUP = 200
+
+
+def _pedantic(benchmark, runner, workload):
+    state = {"first": True}
+
+    def setup():
+        if not state["first"]:
+            runner.advance()
+        state["first"] = False
+        return (workload.targets(runner.k),), {}
+
+    benchmark.pedantic(runner.tick, setup=setup, rounds=ROUNDS, warmup_rounds=WARMUP, iterations=1)
+
+
+@pytest.fixture(scope="module")
+def system():
+    return bench.load_system()
+
+
+@pytest.mark.parametrize("solver", bench.SOLVERS)
+@pytest.mark.parametrize("hierarchy", bench.HIERARCHIES)
+def test_tick_ours(benchmark, system, hierarchy, solver):
+    wl = bench.Workload.for_system(system)
+    benchmark.group = "tick"
+    _pedantic(benchmark, bench.OursRunner(system, wl, hierarchy, solver), wl)
+
+
+@pytest.mark.parametrize("solver", bench.PINK_SOLVERS)
+def test_tick_pink(benchmark, system, solver):
+    pytest.importorskip("pink")
+    wl = bench.Workload.for_system(system, feedforward=False)
+    ours = bench.OursRunner(system, wl)
+    benchmark.group = "tick"
+    _pedantic(benchmark, bench.PinkRunner(system, wl, solver, ours.ctrl), wl)
+
+
+@pytest.fixture(scope="module")
+def recorded(system):
+    """The weighted controller's QPs and configurations over ROUNDS + WARMUP ticks."""
+    wl = bench.Workload.for_system(system)
+    n = ROUNDS + WARMUP
+    r = bench.OursRunner(system, wl, record=n)
+    bench._run(r, wl, n, [], timed=False)
+    return r.qps
+
+
+def test_floor_kinematics(benchmark, system, recorded):
+    benchmark.group = "floor"
+    _pedantic(benchmark, bench.KinematicsFloor(system, recorded), bench.Workload.for_system(system))
+
+
+@pytest.mark.parametrize("solver", ["proxsuite", "daqp"])
+def test_floor_qp(benchmark, system, recorded, solver):
+    benchmark.group = "floor"
+    _pedantic(benchmark, bench.QPFloor(recorded, solver), bench.Workload.for_system(system))
+
+
+if __name__ == "__main__":
+    from dualarm_qp.cli import main
+
+    sys.exit(main(["bench", *sys.argv[1:]]))
