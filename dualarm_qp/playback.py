@@ -1,0 +1,148 @@
+"""``dualarm-qp run SCENARIO.toml [--out DIR] [--quiet]``: play a scenario, write its outputs.
+
+Into DIR (default ``runs/<name>-<timestamp>``):
+
+- ``metrics.json``: ``{"scenario", "file", "runs": {variant: metrics}}`` (written atomically);
+- ``log-<variant>.npz``: every tick (see :class:`~dualarm_qp.scenario.TickLog`);
+- ``errors.png``, ``velocities-<variant>.png``, ``topview.png``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+
+from rich.console import Console
+from rich.progress import (
+    BarColumn,
+    MofNCompleteColumn,
+    Progress,
+    TextColumn,
+    TimeElapsedColumn,
+    TimeRemainingColumn,
+)
+from rich.table import Table
+
+from . import plots
+from .scenario import Scenario, ScenarioResult
+
+
+def default_out(name: str, root: str | Path = "runs") -> Path:
+    return Path(root) / f"{name}-{time.strftime('%Y%m%d-%H%M%S')}"
+
+
+def write_json_atomic(path: str | Path, data: object) -> Path:
+    """Write JSON to a temp file in the same folder, then ``os.replace`` it into place: a
+    reader never sees half a file."""
+    path = Path(path)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "w") as f:
+            json.dump(data, f, indent=2, allow_nan=False, default=_jsonable)
+            f.write("\n")
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return path
+
+
+def _jsonable(x):
+    if hasattr(x, "tolist"):
+        return x.tolist()
+    raise TypeError(f"not JSON serialisable: {type(x).__name__}")
+
+
+@contextmanager
+def progress_bar(quiet: bool, console: Console | None = None) -> Iterator:
+    """A rich progress bar; yields ``update(label, tick, ticks)`` (a no-op when quiet)."""
+    if quiet:
+        yield lambda label, k, n: None
+        return
+    bar = Progress(
+        TextColumn("[bold]{task.description}"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TextColumn("ticks"),
+        TimeElapsedColumn(),
+        TimeRemainingColumn(),
+        console=console or Console(stderr=True),
+    )
+    tasks: dict[str, int] = {}
+
+    def update(label: str, k: int, n: int) -> None:
+        if label not in tasks:
+            tasks[label] = bar.add_task(label, total=n)
+        bar.update(tasks[label], completed=k)
+
+    with bar:
+        yield update
+
+
+def write_outputs(result: ScenarioResult, out: Path) -> list[Path]:
+    """metrics.json, one npz log per variant and the PNG plots."""
+    out.mkdir(parents=True, exist_ok=True)
+    written = [write_json_atomic(out / "metrics.json", result.metrics)]
+    for name, run in result.runs.items():
+        path = out / f"log-{name}.npz"
+        run.log.save(path)
+        written.append(path)
+    name = result.scenario.name
+    written.append(plots.errors_plot(result.runs, out / "errors.png", title=name))
+    for vname, run in result.runs.items():
+        written.append(
+            plots.velocities_plot(
+                run, out / f"velocities-{vname}.png", title=f"{name} ({vname}): v / v_max"
+            )
+        )
+    written.append(plots.topview_plot(result.runs, out / "topview.png", title=f"{name}: top view"))
+    return written
+
+
+def summary_table(result: ScenarioResult) -> Table:
+    table = Table(title=f"{result.scenario.name}: {result.scenario.description}")
+    for col in (
+        "variant",
+        "rel RMS mm",
+        "rel max mm",
+        "rot max deg",
+        "ref RMS mm",
+        "violations",
+        "unmet",
+        "solve ms p50/p99",
+    ):
+        table.add_column(col, justify="right")
+
+    def f(x, fmt="{:.3g}"):
+        return "-" if x is None else fmt.format(x)
+
+    for name, run in result.runs.items():
+        m = run.metrics
+        table.add_row(
+            name,
+            f(m["relative_position_rms_mm"]),
+            f(m["relative_position_max_mm"]),
+            f(m["relative_rotation_max_deg"]),
+            f(m["reference_position_rms_mm"]),
+            str(m["limit_violations"]),
+            str(m["task_unmet_ticks"]),
+            f"{m['solve_time_median_ms']:.3f} / {m['solve_time_p99_ms']:.3f}",
+        )
+    return table
+
+
+def main(args) -> int:
+    scenario = Scenario.load(args.scenario)  # every ConfigError is raised here, before running
+    out = Path(args.out) if args.out else default_out(scenario.name)
+    console = Console()
+    with progress_bar(args.quiet) as update:
+        result = scenario.run(progress=update)
+    write_outputs(result, out)
+    console.print(summary_table(result))
+    console.print(f"wrote {out}/metrics.json, log-*.npz, errors.png, velocities-*.png, topview.png")
+    return 0

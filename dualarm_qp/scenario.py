@@ -1,0 +1,1015 @@
+"""Scripted scenarios: a TOML file -> plain dataclasses -> a closed-loop run -> log and metrics.
+
+``Scenario.load(path).run()`` plays a scenario and returns a :class:`ScenarioResult`: one
+:class:`RunResult` (per-tick :class:`TickLog` and a metrics dict) per variant. Every key of the
+file is checked before anything runs; a bad file raises :class:`~dualarm_qp.errors.ConfigError`
+naming the file, the key and what was expected. The format (every key optional unless noted)::
+
+    name = "paper_spin3"            # default: the file's stem
+    description = "..."
+    system = "dual_ur5_omni"        # preset name, or a path relative to this file
+    base = "fixed"                  # optional override of both bases: fixed | omni | diff_drive
+    dt = 0.001                      # s, control period (required)
+    duration = 10.0                 # s (required)
+
+    [initial]
+    q = [...]                       # start configuration (nq); default system.neutral()
+    settle = false                  # first converge (weighted QP, limits on) onto the t = 0
+                                    # targets, then start from rest there
+
+    [metrics]
+    start = 0.0                     # window of the error metrics (default: the whole run)
+    end = 10.0
+
+    [controller]                    # Controller options, see dualarm_qp.controller
+    hierarchy = "weighted"          # weighted | strict | eq18
+    solver = "proxsuite"
+    form = "exact"                  # exact | paper | no_wrench
+    secondary = "projected"         # projected | lexicographic (strict only)
+    acceleration_limit = false
+    solve_timeout = 0.01            # s, optional
+    limits = ["joint_velocity", "base_velocity", "joint_position"]
+    [controller.relative]           # RelativePoseTask
+    gain = 20.0; weight = 1.0; axis_weights = [1, 1, 1, 1, 1, 1]; hard = true
+    max_target_speed = [1.0, 3.0]   # optional (m/s, rad/s); default: follow the target exactly
+    [controller.reference]          # FramePoseTask: gain = 10.0, weight, axis_weights, ...
+    [controller.posture]            # gain = 1.0, weight = 0.01
+    [controller.base_regularization]  # linear = 1.0, angular = 0.5
+    [controller.damping]            # weight = 1e-4
+
+    [relative]                      # B's tool in A's end-effector frame {2}; origin: start pose
+    offset = [0, 0, 0]              # m, shifts the origin
+    [[relative.segments]]           # hold | line | circle | waypoints (see dualarm_qp.trajectory)
+    type = "circle"; start = 1.0; end = 10.0; radius = 0.1; plane = "xy"; turns = 1
+
+    [reference]                     # A's end-effector in the world; absent: no reference task
+    [[reference.segments]]          # hold | line | circle | square | waypoints
+    type = "square"; start = 1.0; end = 10.0; side = 0.2; plane = "yz"
+
+    [[base_a]]                      # impose base A's velocity in a window; absent: QP decides
+    type = "drive"                  # drive | hold
+    start = 2.0; end = 8.0; velocity = [0.0, -0.1, 0.4]; ramp_in = 0.5; ramp_out = 0.5
+    [[base_b]]                      # same for base B
+
+    [[spin]]                        # impose a joint speed, as the paper spins A's joint six
+    joint = "A.joint6"; rev_s = 3.0; start = 0.0; end = 10.0; ramp_in = 1.0
+
+    [[variant]]                     # optional: run the scenario once per variant
+    name = "with_psi"
+    controller = { form = "exact" } # merged over [controller]
+
+Imposed velocities (spins, base drives and holds) go through
+:meth:`~dualarm_qp.controller.Controller.set_joint_velocity`; they are excluded from the limit
+violation counts. Trajectory targets are continuous, so by default the tasks follow them
+exactly (``max_target_speed`` unset) with their feed-forward twist.
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import math
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pinocchio as pin
+
+from .controller import HIERARCHIES, Controller
+from .errors import ConfigError, DualArmError
+from .limits import AccelerationLimit, BaseVelocityLimit, JointPositionLimit, JointVelocityLimit
+from .preset import load_system
+from .resources import scenarios_dir
+from .robot import BASE_TYPES
+from .solvers import available_solvers
+from .system import FORMS, DualArmSystem
+from .tasks import (
+    BaseRegularizationTask,
+    DampingTask,
+    FramePoseTask,
+    PostureTask,
+    RelativePoseTask,
+)
+from .trajectory import (
+    Circle,
+    Hold,
+    Line,
+    PoseTrajectory,
+    Segment,
+    Square,
+    VelocityWindow,
+    Waypoints,
+    imposed_velocities,
+)
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pragma: no cover
+    import tomli as tomllib
+
+LIMIT_NAMES = ("joint_velocity", "base_velocity", "joint_position")
+STATUSES = ("ok", "task_unmet", "solver_failed", "solver_timeout", "hold", "idle")
+_SEGMENTS: dict[str, type[Segment]] = {
+    "hold": Hold,
+    "line": Line,
+    "circle": Circle,
+    "square": Square,
+    "waypoints": Waypoints,
+}
+_RELATIVE_TYPES = ("hold", "line", "circle", "waypoints")
+
+
+# -- the dataclasses ----------------------------------------------------------------------------
+@dataclass
+class TaskOptions:
+    """Gain (1/s), weight, per-axis weights ``[linear xyz, angular xyz]`` of a pose task."""
+
+    gain: float
+    weight: float = 1.0
+    axis_weights: tuple[float, ...] = (1.0,) * 6
+    max_target_speed: tuple[float, float] | None = None
+    hard: bool = True  # relative task only
+
+
+@dataclass
+class ControllerOptions:
+    hierarchy: str = "weighted"
+    solver: str = "proxsuite"
+    form: str = "exact"
+    secondary: str = "projected"
+    acceleration_limit: bool = False
+    solve_timeout: float | None = None
+    limits: tuple[str, ...] = LIMIT_NAMES
+    relative: TaskOptions = field(default_factory=lambda: TaskOptions(gain=20.0))
+    reference: TaskOptions = field(default_factory=lambda: TaskOptions(gain=10.0))
+    posture_gain: float = 1.0
+    posture_weight: float = 1e-2
+    base_linear: float = 1.0
+    base_angular: float = 0.5
+    damping: float = 1e-4
+
+    def build(self, system: DualArmSystem, dt: float, with_reference: bool) -> Controller:
+        """A :class:`Controller` with these options and freshly built tasks and limits."""
+        r, f = self.relative, self.reference
+        tasks = [
+            RelativePoseTask(
+                gain=r.gain,
+                weight=r.weight,
+                axis_weights=r.axis_weights,
+                hard=r.hard,
+                form=self.form,
+                max_target_speed=r.max_target_speed,
+            )
+        ]
+        if with_reference:
+            tasks.append(
+                FramePoseTask(
+                    gain=f.gain,
+                    weight=f.weight,
+                    axis_weights=f.axis_weights,
+                    max_target_speed=f.max_target_speed,
+                )
+            )
+        tasks += [
+            PostureTask(gain=self.posture_gain, weight=self.posture_weight),
+            BaseRegularizationTask(linear=self.base_linear, angular=self.base_angular),
+            DampingTask(weight=self.damping),
+        ]
+        makers = {
+            "joint_velocity": JointVelocityLimit,
+            "base_velocity": BaseVelocityLimit,
+            "joint_position": JointPositionLimit,
+        }
+        limits = [makers[n]() for n in self.limits]
+        return Controller(
+            system,
+            dt=dt,
+            tasks=tasks,
+            limits=limits,
+            hierarchy=self.hierarchy,
+            solver=self.solver,
+            form=self.form,
+            secondary=self.secondary,
+            acceleration_limit=AccelerationLimit() if self.acceleration_limit else False,
+            solve_timeout=self.solve_timeout,
+        )
+
+
+@dataclass
+class Variant:
+    name: str
+    controller: ControllerOptions
+
+
+@dataclass
+class Spin:
+    """Impose ``rev_s`` revolutions per second on the v component ``joint`` (e.g. A.joint6)."""
+
+    joint: str
+    rev_s: float
+    start: float
+    end: float
+    ramp_in: float = 0.0
+    ramp_out: float = 0.0
+
+
+@dataclass
+class TickLog:
+    """Every tick of one run, as arrays (row k: the state at ``t[k]`` and the command sent).
+
+    Saved with :meth:`save` as an ``.npz``; quaternions are ``(x, y, z, w)``.
+    """
+
+    t: np.ndarray  # (N,)
+    q: np.ndarray  # (N, nq) configuration at t
+    v: np.ndarray  # (N, nv) velocity commanded for [t, t + dt]
+    relative_target: np.ndarray  # (N, 7) 2T3* as xyz + quaternion
+    reference_target: np.ndarray  # (N, 7) 0T2* (NaN when no reference task)
+    relative_position_error: np.ndarray  # (N,) m, |2p3 - 2p3*|
+    relative_rotation_error: np.ndarray  # (N,) rad, |log3(2R3*^T 2R3)|
+    reference_position_error: np.ndarray  # (N,) m (NaN when no reference task)
+    reference_rotation_error: np.ndarray  # (N,) rad, over the axes the task weighs
+    status: np.ndarray  # (N,) int index into STATUSES
+    solve_time: np.ndarray  # (N,) s
+    tick_time: np.ndarray  # (N,) s
+    imposed: np.ndarray  # (N, nv) bool: component imposed (spin, base drive/hold)
+    base_a: np.ndarray  # (N, 3) base A (x, y, yaw) in the world
+    base_b: np.ndarray  # (N, 3)
+    ee_a: np.ndarray  # (N, 3) A's end-effector in the world
+    tool_b: np.ndarray  # (N, 3) B's tool in the world
+    velocity_names: list[str]
+    v_lower: np.ndarray
+    v_upper: np.ndarray
+
+    def save(self, path: str | Path) -> None:
+        arrays = {k: v for k, v in dataclasses.asdict(self).items() if k != "velocity_names"}
+        np.savez_compressed(
+            path,
+            velocity_names=np.array(self.velocity_names),
+            statuses=np.array(STATUSES),
+            **arrays,
+        )
+
+
+@dataclass
+class RunResult:
+    name: str
+    log: TickLog
+    metrics: dict[str, Any]
+
+
+@dataclass
+class ScenarioResult:
+    scenario: Scenario
+    runs: dict[str, RunResult]
+
+    def __getitem__(self, variant: str) -> RunResult:
+        return self.runs[variant]
+
+    @property
+    def log(self) -> TickLog:
+        """The first (or only) variant's log."""
+        return next(iter(self.runs.values())).log
+
+    @property
+    def metrics(self) -> dict[str, Any]:
+        """``{"scenario": name, "runs": {variant: metrics}}``, what metrics.json holds."""
+        return {
+            "scenario": self.scenario.name,
+            "file": str(self.scenario.file),
+            "runs": {k: r.metrics for k, r in self.runs.items()},
+        }
+
+
+@dataclass
+class Scenario:
+    """A parsed scenario. Build with :meth:`load`; change with :func:`dataclasses.replace`."""
+
+    name: str
+    file: Path
+    system: DualArmSystem = field(repr=False)
+    preset: str
+    base: str | None
+    dt: float
+    duration: float
+    relative: PoseTrajectory
+    reference: PoseTrajectory | None
+    base_windows: list[VelocityWindow]
+    spins: list[Spin]
+    variants: list[Variant]
+    description: str = ""
+    initial_q: np.ndarray | None = None
+    settle: bool = False
+    metrics_window: tuple[float, float] | None = None
+
+    @classmethod
+    def load(cls, path: str | Path) -> Scenario:
+        """Parse and check a scenario file (a path, or the name of a shipped scenario)."""
+        return load_scenario(path)
+
+    # -- playback ----------------------------------------------------------------------------
+    @property
+    def ticks(self) -> int:
+        return round(self.duration / self.dt)
+
+    def start_configuration(self) -> tuple[np.ndarray, PoseTrajectory, PoseTrajectory | None]:
+        """The start q and both pose channels with their origins filled in."""
+        system = self.system
+        q0 = system.neutral() if self.initial_q is None else self.initial_q.copy()
+        rel = self.relative.with_origin(system.relative_pose(q0))
+        ref = self.reference.with_origin(system.reference_pose(q0)) if self.reference else None
+        if self.settle:
+            q0 = settle(system, q0, rel, ref, self.variants[0].controller, self.file)
+        return q0, rel, ref
+
+    def run(
+        self,
+        variants: list[str] | None = None,
+        progress: Callable[[str, int, int], None] | None = None,
+    ) -> ScenarioResult:
+        """Play every variant (or the named ones); ``progress(variant, tick, ticks)`` is called
+        every 100 ticks."""
+        chosen = self.variants
+        if variants is not None:
+            names = [v.name for v in self.variants]
+            unknown = [v for v in variants if v not in names]
+            if unknown:
+                raise DualArmError(f"argument 'variants': unknown {unknown}; expected {names}")
+            chosen = [v for v in self.variants if v.name in variants]
+        q0, rel, ref = self.start_configuration()
+        runs = {}
+        for var in chosen:
+            runs[var.name] = self._run_variant(var, q0, rel, ref, progress)
+        return ScenarioResult(self, runs)
+
+    def _run_variant(self, var, q0, rel, ref, progress) -> RunResult:
+        system, dt, n = self.system, self.dt, self.ticks
+        ctrl = var.controller.build(system, dt, with_reference=ref is not None)
+        nv, nq = system.nv, system.nq
+        vlo, vhi = system.velocity_limits()
+        names = system.velocity_names
+        spin_windows = [
+            VelocityWindow(
+                s.start,
+                s.end,
+                (names.index(s.joint),),
+                np.array([2.0 * math.pi * s.rev_s]),
+                s.ramp_in,
+                s.ramp_out,
+                kind="spin",
+            )
+            for s in self.spins
+        ]
+        windows = self.base_windows + spin_windows
+        ref_mask = np.asarray(var.controller.reference.axis_weights[3:]) > 0
+        log = _empty_log(n, nq, nv, names, vlo, vhi)
+        kin = ctrl.kin
+        q = q0.copy()
+        imposed_now: dict[int, float] = {}
+        wall0 = time.perf_counter()
+        for k in range(n):
+            t = k * dt
+            T23, tw23 = rel.sample(t)
+            ctrl.set_relative_target(T23, tw23)
+            if ref is not None:
+                T02, tw02 = ref.sample(t)
+                ctrl.set_reference_target(T02, tw02)
+            new = imposed_velocities(windows, t, nv)
+            for i in imposed_now.keys() - new.keys():
+                ctrl.set_joint_velocity(i, None)
+            for i, val in new.items():
+                ctrl.set_joint_velocity(i, val)
+            imposed_now = new
+            v = ctrl.step(q)
+            info = ctrl.last
+            # Errors against the scenario's own target, from the kinematics step() computed at q.
+            log.t[k] = t
+            log.q[k] = q
+            log.v[k] = v
+            log.relative_target[k] = pin.SE3ToXYZQUAT(T23)
+            log.relative_position_error[k] = np.linalg.norm(kin.p23 - T23.translation)
+            log.relative_rotation_error[k] = np.linalg.norm(pin.log3(T23.rotation.T @ kin.R23))
+            if ref is not None:
+                log.reference_target[k] = pin.SE3ToXYZQUAT(T02)
+                log.reference_position_error[k] = np.linalg.norm(kin.a.p_we - T02.translation)
+                e = pin.log3(T02.rotation.T @ kin.a.R_we)
+                log.reference_rotation_error[k] = np.linalg.norm(e[ref_mask])
+            log.status[k] = STATUSES.index(info.status) if info.status in STATUSES else 0
+            log.solve_time[k] = info.solve_time
+            log.tick_time[k] = info.tick_time
+            for i in new:
+                log.imposed[k, i] = True
+            log.base_a[k] = _base_pose(system, kin.a)
+            log.base_b[k] = _base_pose(system, kin.b)
+            log.ee_a[k] = kin.a.p_we
+            log.tool_b[k] = kin.b.p_we
+            q = system.integrate(q, v, dt)
+            if progress is not None and (k % 100 == 0 or k == n - 1):
+                progress(var.name, k + 1, n)
+        metrics = compute_metrics(self, var, log, system, time.perf_counter() - wall0)
+        return RunResult(var.name, log, metrics)
+
+
+def _base_pose(system: DualArmSystem, st) -> np.ndarray:
+    """(x, y, yaw) of a robot's base, from its arm root {1} (mount offsets are vertical)."""
+    R = st.R_w1
+    return np.array([st.p_w1[0], st.p_w1[1], math.atan2(R[1, 0], R[0, 0])])
+
+
+def _empty_log(n, nq, nv, names, vlo, vhi) -> TickLog:
+    nan = np.full
+    return TickLog(
+        t=np.zeros(n),
+        q=np.zeros((n, nq)),
+        v=np.zeros((n, nv)),
+        relative_target=np.zeros((n, 7)),
+        reference_target=nan((n, 7), np.nan),
+        relative_position_error=np.zeros(n),
+        relative_rotation_error=np.zeros(n),
+        reference_position_error=nan(n, np.nan),
+        reference_rotation_error=nan(n, np.nan),
+        status=np.zeros(n, dtype=np.int8),
+        solve_time=np.zeros(n),
+        tick_time=np.zeros(n),
+        imposed=np.zeros((n, nv), dtype=bool),
+        base_a=np.zeros((n, 3)),
+        base_b=np.zeros((n, 3)),
+        ee_a=np.zeros((n, 3)),
+        tool_b=np.zeros((n, 3)),
+        velocity_names=list(names),
+        v_lower=vlo,
+        v_upper=vhi,
+    )
+
+
+# -- metrics ------------------------------------------------------------------------------------
+def _rms(x: np.ndarray) -> float | None:
+    x = x[np.isfinite(x)]
+    return float(np.sqrt(np.mean(x**2))) if x.size else None
+
+
+def _max(x: np.ndarray) -> float | None:
+    x = x[np.isfinite(x)]
+    return float(x.max()) if x.size else None
+
+
+def _scaled(x: float | None, k: float) -> float | None:
+    return None if x is None else x * k
+
+
+def compute_metrics(
+    scenario: Scenario, var: Variant, log: TickLog, system: DualArmSystem, wall: float
+) -> dict[str, Any]:
+    """The metrics of one run. Errors run over the metrics window; RMS is over ticks of the
+    instantaneous error norm. Limit violations count (tick, component) pairs outside the
+    velocity or position limits by more than 1e-9, excluding imposed components."""
+    t = log.t
+    lo_t, hi_t = scenario.metrics_window or (0.0, scenario.duration)
+    win = (t >= lo_t - 1e-12) & (t <= hi_t + 1e-12)
+    deg = 180.0 / math.pi
+    rp, rr = log.relative_position_error[win], log.relative_rotation_error[win]
+    fp, fr = log.reference_position_error[win], log.reference_rotation_error[win]
+    tol = 1e-9
+    free_v = ~log.imposed
+    v_bad = ((log.v > log.v_upper + tol) | (log.v < log.v_lower - tol)) & free_v
+    qlo, qhi = system.position_limits()
+    # A joint whose velocity was ever imposed may leave its position range: it is excluded.
+    ever = log.imposed.any(axis=0)
+    q_names = _q_component_names(system)
+    q_excl = np.array([q_names[i] in _imposed_names(log, ever) for i in range(system.nq)])
+    q_bad = ((log.q > qhi + tol) | (log.q < qlo - tol)) & ~q_excl
+    bad_names = sorted(
+        {log.velocity_names[i] for i in np.flatnonzero(v_bad.any(axis=0))}
+        | {q_names[i] for i in np.flatnonzero(q_bad.any(axis=0))}
+    )
+    counts = {s: int(np.sum(log.status == i)) for i, s in enumerate(STATUSES)}
+    counts = {s: c for s, c in counts.items() if c}
+    opts = var.controller
+    solve_ms = log.solve_time * 1e3
+    return {
+        "variant": var.name,
+        "hierarchy": opts.hierarchy,
+        "form": opts.form,
+        "solver": opts.solver if opts.hierarchy != "eq18" else "pinv",
+        "dt": scenario.dt,
+        "duration": scenario.duration,
+        "ticks": len(t),
+        "metrics_window": [lo_t, hi_t],
+        "relative_position_rms_mm": _scaled(_rms(rp), 1e3),
+        "relative_position_max_mm": _scaled(_max(rp), 1e3),
+        "relative_rotation_rms_deg": _scaled(_rms(rr), deg),
+        "relative_rotation_max_deg": _scaled(_max(rr), deg),
+        "reference_position_rms_mm": _scaled(_rms(fp), 1e3),
+        "reference_position_max_mm": _scaled(_max(fp), 1e3),
+        "reference_rotation_rms_deg": _scaled(_rms(fr), deg),
+        "reference_rotation_max_deg": _scaled(_max(fr), deg),
+        "final_relative_position_mm": float(log.relative_position_error[-1] * 1e3),
+        "limit_violations": int(v_bad.sum() + q_bad.sum()),
+        "velocity_limit_violations": int(v_bad.sum()),
+        "position_limit_violations": int(q_bad.sum()),
+        "violating_components": bad_names,
+        "imposed_components": [log.velocity_names[i] for i in np.flatnonzero(ever)],
+        "max_velocity_fraction": _max_fraction(log, free_v),
+        "solve_time_median_ms": float(np.median(solve_ms)),
+        "solve_time_p99_ms": float(np.percentile(solve_ms, 99)),
+        "tick_time_median_ms": float(np.median(log.tick_time) * 1e3),
+        "status_counts": counts,
+        "task_unmet": counts.get("task_unmet", 0) > 0,
+        "task_unmet_ticks": counts.get("task_unmet", 0),
+        "solver_failures": counts.get("solver_failed", 0) + counts.get("solver_timeout", 0),
+        "base_a_travel_m": _travel(log.base_a),
+        "base_b_travel_m": _travel(log.base_b),
+        "base_a_yaw_change_deg": float(np.ptp(np.unwrap(log.base_a[:, 2])) * deg),
+        "base_b_yaw_change_deg": float(np.ptp(np.unwrap(log.base_b[:, 2])) * deg),
+        "wall_time_s": wall,
+    }
+
+
+def _travel(xy_yaw: np.ndarray) -> float:
+    return float(np.sum(np.linalg.norm(np.diff(xy_yaw[:, :2], axis=0), axis=1)))
+
+
+def _max_fraction(log: TickLog, free_v: np.ndarray) -> float:
+    """Largest |v_i| / limit_i over free components (1.0: at the limit)."""
+    lim = np.maximum(np.abs(log.v_upper), 1e-12)
+    frac = np.where(free_v, np.abs(log.v) / lim, 0.0)
+    return float(frac.max()) if frac.size else 0.0
+
+
+def _q_component_names(system: DualArmSystem) -> list[str]:
+    """A name per q entry: bases as A.x, A.y, A.yaw; joints as in velocity_names."""
+    names = []
+    for tag, robot in (("A", system.robot_a), ("B", system.robot_b)):
+        names += [f"{tag}.{n}" for n in ("x", "y", "yaw")[: robot.base.nq]]
+        names += [f"{tag}.{n}" for n in robot.joint_names]
+    return names
+
+
+def _imposed_names(log: TickLog, ever: np.ndarray) -> set[str]:
+    return {log.velocity_names[i] for i in np.flatnonzero(ever)}
+
+
+# -- settling onto the t = 0 targets ------------------------------------------------------------
+def settle(
+    system: DualArmSystem,
+    q: np.ndarray,
+    rel: PoseTrajectory,
+    ref: PoseTrajectory | None,
+    options: ControllerOptions,
+    file: Path,
+    dt: float = 0.01,
+    max_ticks: int = 3000,
+) -> np.ndarray:
+    """Converge from ``q`` onto the targets at t = 0 with a weighted QP (limits on): the
+    configuration the robots start from, at rest."""
+    opts = dataclasses.replace(
+        options,
+        hierarchy="weighted",
+        form="exact",
+        solver="proxsuite",
+        acceleration_limit=False,
+        solve_timeout=None,
+        limits=LIMIT_NAMES,
+        posture_weight=0.0,  # no pull toward neutral: the tasks alone decide, and v -> 0
+        relative=dataclasses.replace(options.relative, gain=20.0, max_target_speed=(0.5, 1.0)),
+        reference=dataclasses.replace(options.reference, gain=20.0, max_target_speed=(0.5, 1.0)),
+    )
+    ctrl = opts.build(system, dt, with_reference=ref is not None)
+    T23, _ = rel.sample(0.0)
+    T02 = ref.sample(0.0)[0] if ref is not None else None
+    ctrl.set_relative_target(T23)
+    if T02 is not None:
+        ctrl.set_reference_target(T02)
+    mask = np.asarray(options.reference.axis_weights) > 0
+    for _ in range(max_ticks):
+        v = ctrl.step(q)
+        q = system.integrate(q, v, dt)
+        kin = ctrl.kin
+        E = pin.log6(T23.actInv(pin.SE3(kin.R23, kin.p23))).vector
+        err = np.abs(E).max()
+        if T02 is not None:
+            e2 = pin.log6(T02.actInv(pin.SE3(kin.a.R_we, kin.a.p_we))).vector
+            err = max(err, np.abs(e2[mask]).max())
+        if err < 1e-9 and np.abs(v).max() < 1e-7:
+            return q
+    raise ConfigError(
+        file,
+        "initial.settle",
+        f"could not settle onto the t = 0 targets (error {err:.2e} after {max_ticks * dt:.0f} s); "
+        "expected a reachable start",
+    )
+
+
+# -- the loader ---------------------------------------------------------------------------------
+class _Reader:
+    """Typed access to one TOML table, with errors naming the file and the dotted key."""
+
+    def __init__(self, file: Path, table: dict, prefix: str = ""):
+        self.file, self.table, self.prefix = file, table, prefix
+        self.used: set[str] = set()
+
+    def key(self, k: str) -> str:
+        return f"{self.prefix}{k}"
+
+    def error(self, k: str | None, message: str) -> ConfigError:
+        return ConfigError(
+            self.file, self.key(k) if k else (self.prefix.rstrip(".") or None), message
+        )
+
+    def has(self, k: str) -> bool:
+        return k in self.table
+
+    def raw(self, k: str, default=None):
+        self.used.add(k)
+        return self.table.get(k, default)
+
+    def number(self, k, default=None, *, positive=False, nonneg=False, required=False) -> float:
+        if k not in self.table:
+            if required:
+                raise self.error(k, "missing; expected a number")
+            self.used.add(k)
+            return default
+        x = self.raw(k)
+        if isinstance(x, bool) or not isinstance(x, (int, float)) or not math.isfinite(x):
+            raise self.error(k, f"expected a finite number, got {x!r}")
+        if positive and not x > 0:
+            raise self.error(k, f"expected a number > 0, got {x!r}")
+        if nonneg and not x >= 0:
+            raise self.error(k, f"expected a number >= 0, got {x!r}")
+        return float(x)
+
+    def integer(self, k, default) -> int:
+        x = self.raw(k, default)
+        if isinstance(x, bool) or not isinstance(x, int):
+            raise self.error(k, f"expected an integer, got {x!r}")
+        return x
+
+    def string(self, k, default=None, choices=None, required=False) -> str:
+        if k not in self.table and required:
+            raise self.error(k, "missing; expected a string")
+        x = self.raw(k, default)
+        if x is None:
+            return None
+        if not isinstance(x, str):
+            raise self.error(k, f"expected a string, got {x!r}")
+        if choices is not None and x not in choices:
+            raise self.error(k, f"expected one of {list(choices)}, got {x!r}")
+        return x
+
+    def boolean(self, k, default) -> bool:
+        x = self.raw(k, default)
+        if not isinstance(x, bool):
+            raise self.error(k, f"expected true or false, got {x!r}")
+        return x
+
+    def vector(self, k, n=None, default=None, nonneg=False) -> np.ndarray | None:
+        if k not in self.table:
+            self.used.add(k)
+            return default
+        x = self.raw(k)
+        ok = isinstance(x, (list, tuple)) and all(
+            isinstance(e, (int, float)) and not isinstance(e, bool) and math.isfinite(e) for e in x
+        )
+        if not ok or (n is not None and len(x) != n):
+            size = f"{n} " if n is not None else ""
+            raise self.error(k, f"expected a list of {size}finite numbers, got {x!r}")
+        arr = np.asarray(x, dtype=float)
+        if nonneg and np.any(arr < 0):
+            raise self.error(k, f"expected numbers >= 0, got {x!r}")
+        return arr
+
+    def matrix(self, k, cols, default=None) -> np.ndarray | None:
+        if k not in self.table:
+            self.used.add(k)
+            return default
+        x = self.raw(k)
+        try:
+            arr = np.asarray(x, dtype=float)
+        except (TypeError, ValueError):
+            arr = None
+        if arr is None or arr.ndim != 2 or arr.shape[1] != cols or not np.all(np.isfinite(arr)):
+            raise self.error(k, f"expected a list of [{', '.join('xyz'[:cols])}] rows, got {x!r}")
+        return arr
+
+    def sub(self, k, required=False) -> _Reader | None:
+        if k not in self.table:
+            if required:
+                raise self.error(k, "missing table")
+            self.used.add(k)
+            return None
+        x = self.raw(k)
+        if not isinstance(x, dict):
+            raise self.error(k, f"expected a table, got {x!r}")
+        return _Reader(self.file, x, f"{self.prefix}{k}.")
+
+    def tables(self, k) -> list[_Reader]:
+        x = self.raw(k, [])
+        if not isinstance(x, list) or not all(isinstance(e, dict) for e in x):
+            raise self.error(k, f"expected an array of tables ([[{self.key(k)}]]), got {x!r}")
+        return [_Reader(self.file, e, f"{self.prefix}{k}[{i}].") for i, e in enumerate(x)]
+
+    def done(self) -> None:
+        extra = sorted(set(self.table) - self.used)
+        if extra:
+            raise self.error(extra[0], f"unknown key; expected one of {sorted(self.used)}")
+
+
+def resolve_scenario(path: str | Path) -> Path:
+    """A scenario file path, or the name of a shipped one (``"paper_spin3"``)."""
+    p = Path(path)
+    if p.is_file():
+        return p
+    if p.suffix != ".toml" and "/" not in str(path):
+        candidate = scenarios_dir() / f"{path}.toml"
+        if candidate.is_file():
+            return candidate
+        shipped = sorted(x.stem for x in scenarios_dir().glob("*.toml"))
+        raise ConfigError(candidate, None, f"unknown scenario '{path}'; shipped: {shipped}")
+    raise ConfigError(p, None, "scenario file not found")
+
+
+def load_scenario(path: str | Path) -> Scenario:
+    file = resolve_scenario(path)
+    try:
+        with open(file, "rb") as f:
+            data = tomllib.load(f)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(file, None, f"not valid TOML: {exc}") from None
+    except OSError as exc:
+        raise ConfigError(file, None, f"cannot read: {exc.strerror}") from None
+    top = _Reader(file, data)
+    name = top.string("name", file.stem)
+    description = top.string("description", "")
+    preset = top.string("system", "dual_ur5_omni")
+    base = top.string("base", None, choices=BASE_TYPES)
+    dt = top.number("dt", positive=True, required=True)
+    duration = top.number("duration", positive=True, required=True)
+    if dt > duration:
+        raise top.error("dt", f"expected dt <= duration ({duration}), got {dt}")
+    preset_arg: str | Path = preset
+    if preset.endswith(".toml") or "/" in preset:
+        preset_arg = (file.parent / preset).resolve()
+    try:
+        system = load_system(preset_arg, base=base)
+    except DualArmError as exc:
+        raise ConfigError(file, "system", f"cannot load preset {preset!r}: {exc}") from None
+
+    initial_q, settle_flag = None, False
+    ini = top.sub("initial")
+    if ini is not None:
+        initial_q = ini.vector("q", system.nq)
+        if initial_q is not None:
+            lo, hi = system.position_limits()
+            if np.any(initial_q < lo) or np.any(initial_q > hi):
+                raise ini.error("q", "expected a configuration within the joint limits")
+        settle_flag = ini.boolean("settle", False)
+        ini.done()
+
+    window = None
+    met = top.sub("metrics")
+    if met is not None:
+        a = met.number("start", 0.0, nonneg=True)
+        b = met.number("end", duration, positive=True)
+        if not a < b <= duration + 1e-9:
+            raise met.error("end", f"expected start < end <= duration ({duration}), got [{a}, {b}]")
+        window = (a, b)
+        met.done()
+
+    ctrl_table = top.raw("controller", {})
+    if not isinstance(ctrl_table, dict):
+        raise top.error("controller", "expected a table")
+    base_opts = _controller(file, ctrl_table, "controller.", system, dt)
+    variants = []
+    for vr in top.tables("variant"):
+        vname = vr.string("name", required=True)
+        over = vr.raw("controller", {})
+        if not isinstance(over, dict):
+            raise vr.error("controller", "expected a table")
+        merged = _merge(ctrl_table, over)
+        variants.append(
+            Variant(vname, _controller(file, merged, f"{vr.prefix}controller.", system, dt))
+        )
+        vr.done()
+    if not variants:
+        variants = [Variant("default", base_opts)]
+    names = [v.name for v in variants]
+    if len(set(names)) != len(names):
+        raise top.error("variant", f"expected unique variant names, got {names}")
+
+    relative = _pose_channel(top, "relative", _RELATIVE_TYPES, duration, required=False)
+    if relative is None:
+        relative = PoseTrajectory([])
+    reference = _pose_channel(top, "reference", tuple(_SEGMENTS), duration, required=False)
+
+    base_windows = []
+    for tag, robot, sl in (
+        ("base_a", system.robot_a, system.v_base_a),
+        ("base_b", system.robot_b, system.v_base_b),
+    ):
+        for br in top.tables(tag):
+            kind = br.string("type", required=True, choices=("drive", "hold"))
+            if robot.base.nv == 0:
+                raise br.error(
+                    "type", f"robot {tag[-1].upper()}'s base is fixed; nothing to {kind}"
+                )
+            start, end = _window(br, duration)
+            nb = robot.base.nv
+            if kind == "drive":
+                vel = br.vector("velocity", nb)
+                if vel is None:
+                    raise br.error(
+                        "velocity", f"missing; expected {nb} numbers {robot.base.velocity_names}"
+                    )
+                lim = robot.base.velocity_limits()
+                if np.any(np.abs(vel) > lim + 1e-12):
+                    raise br.error(
+                        "velocity",
+                        f"expected |velocity| <= the base limits {lim.tolist()} "
+                        f"({robot.base.velocity_names}), got {vel.tolist()}",
+                    )
+            else:
+                vel = np.zeros(nb)
+            ramp_in = br.number("ramp_in", 0.0, nonneg=True)
+            ramp_out = br.number("ramp_out", 0.0, nonneg=True)
+            br.done()
+            try:
+                base_windows.append(
+                    VelocityWindow(
+                        start, end, tuple(range(sl.start, sl.stop)), vel, ramp_in, ramp_out, kind
+                    )
+                )
+            except DualArmError as exc:
+                raise br.error(None, str(exc)) from None
+
+    spins = []
+    for sr in top.tables("spin"):
+        joint = sr.string("joint", required=True)
+        if joint not in system.velocity_names:
+            raise sr.error("joint", f"expected one of {system.velocity_names}, got {joint!r}")
+        rev_s = sr.number("rev_s", required=True)
+        start, end = _window(sr, duration)
+        ramp_in = sr.number("ramp_in", 0.0, nonneg=True)
+        ramp_out = sr.number("ramp_out", 0.0, nonneg=True)
+        sr.done()
+        if ramp_in + ramp_out > end - start + 1e-12:
+            raise sr.error("ramp_in", f"ramp_in + ramp_out exceeds the window ({end - start} s)")
+        spins.append(Spin(joint, rev_s, start, end, ramp_in, ramp_out))
+    top.done()
+    return Scenario(
+        name=name,
+        file=file,
+        system=system,
+        preset=preset,
+        base=base,
+        dt=dt,
+        duration=duration,
+        relative=relative,
+        reference=reference,
+        base_windows=base_windows,
+        spins=spins,
+        variants=variants,
+        description=description,
+        initial_q=initial_q,
+        settle=settle_flag,
+        metrics_window=window,
+    )
+
+
+def _merge(a: dict, b: dict) -> dict:
+    out = copy.deepcopy(a)
+    for k, v in b.items():
+        if isinstance(v, dict) and isinstance(out.get(k), dict):
+            out[k] = _merge(out[k], v)
+        else:
+            out[k] = copy.deepcopy(v)
+    return out
+
+
+def _window(r: _Reader, duration: float) -> tuple[float, float]:
+    start = r.number("start", 0.0, nonneg=True)
+    end = r.number("end", duration, positive=True)
+    if end <= start:
+        raise r.error("end", f"expected end > start ({start}), got {end}")
+    if end > duration + 1e-9:
+        raise r.error("end", f"expected end <= the scenario's duration ({duration}), got {end}")
+    return start, end
+
+
+def _pose_channel(top: _Reader, key: str, types, duration, required) -> PoseTrajectory | None:
+    ch = top.sub(key, required=required)
+    if ch is None:
+        return None
+    offset = ch.vector("offset", 3, np.zeros(3))
+    segments = []
+    for sr in ch.tables("segments"):
+        kind = sr.string("type", required=True, choices=types)
+        start, end = _window(sr, duration)
+        kw: dict[str, Any] = {}
+        if kind == "line":
+            kw["to"] = sr.vector("to", 3, np.zeros(3))
+            kw["rotate"] = sr.vector("rotate", 3, np.zeros(3))
+            kw["profile"] = sr.string("profile", "smooth")
+        elif kind == "circle":
+            kw["radius"] = sr.number("radius", required=True, positive=True)
+            kw["plane"] = sr.string("plane", "xy")
+            kw["turns"] = sr.number("turns", 1.0, positive=True)
+            kw["direction"] = sr.integer("direction", 1)
+            kw["profile"] = sr.string("profile", "smooth")
+        elif kind == "square":
+            kw["side"] = sr.number("side", required=True, positive=True)
+            kw["plane"] = sr.string("plane", "yz")
+            kw["direction"] = sr.integer("direction", 1)
+            kw["profile"] = sr.string("profile", "smooth")
+        elif kind == "waypoints":
+            pts = sr.matrix("points", 3)
+            if pts is None:
+                raise sr.error("points", "missing; expected a list of [x, y, z]")
+            kw["points"] = pts
+            kw["rotations"] = sr.matrix("rotations", 3)
+            kw["times"] = sr.vector("times")
+        sr.done()
+        try:
+            segments.append(_SEGMENTS[kind](start, end, **kw))
+        except DualArmError as exc:
+            raise sr.error(None, str(exc)) from None
+    ch.done()
+    return PoseTrajectory(segments, None, offset)
+
+
+def _task(r: _Reader | None, gain: float, relative: bool, dt: float) -> TaskOptions:
+    if r is None:
+        return TaskOptions(gain=gain)
+    g = r.number("gain", gain, positive=True)
+    if g * dt >= 2.0:
+        raise r.error("gain", f"expected gain * dt < 2 (a stable discrete loop), got {g} * {dt}")
+    w = r.number("weight", 1.0, nonneg=True)
+    aw = r.vector("axis_weights", 6, np.ones(6), nonneg=True)
+    mts = r.vector("max_target_speed", 2, None)
+    if mts is not None and np.any(mts <= 0):
+        raise r.error("max_target_speed", f"expected two numbers > 0, got {mts.tolist()}")
+    hard = r.boolean("hard", True) if relative else True
+    r.done()
+    return TaskOptions(
+        gain=g,
+        weight=w,
+        axis_weights=tuple(float(x) for x in aw),
+        max_target_speed=None if mts is None else (float(mts[0]), float(mts[1])),
+        hard=hard,
+    )
+
+
+def _controller(file: Path, table: dict, prefix: str, system, dt) -> ControllerOptions:
+    r = _Reader(file, table, prefix)
+    hierarchy = r.string("hierarchy", "weighted", choices=HIERARCHIES)
+    solver = r.string("solver", "proxsuite")
+    if solver not in available_solvers():
+        raise r.error("solver", f"expected one of {available_solvers()}, got {solver!r}")
+    form = r.string("form", "exact", choices=FORMS)
+    secondary = r.string("secondary", "projected", choices=("projected", "lexicographic"))
+    accel = r.boolean("acceleration_limit", False)
+    timeout = r.number("solve_timeout", None, positive=True)
+    limits = r.raw("limits", list(LIMIT_NAMES))
+    if not isinstance(limits, list) or any(x not in LIMIT_NAMES for x in limits):
+        raise r.error(
+            "limits", f"expected a list of names from {list(LIMIT_NAMES)}, got {limits!r}"
+        )
+    rel = _task(r.sub("relative"), 20.0, True, dt)
+    ref = _task(r.sub("reference"), 10.0, False, dt)
+    post = r.sub("posture")
+    pg, pw = 1.0, 1e-2
+    if post is not None:
+        pg = post.number("gain", pg, nonneg=True)
+        pw = post.number("weight", pw, nonneg=True)
+        post.done()
+    breg = r.sub("base_regularization")
+    bl, ba = 1.0, 0.5
+    if breg is not None:
+        bl = breg.number("linear", bl, nonneg=True)
+        ba = breg.number("angular", ba, nonneg=True)
+        breg.done()
+    damp = r.sub("damping")
+    dw = 1e-4
+    if damp is not None:
+        dw = damp.number("weight", dw, nonneg=True)
+        damp.done()
+    r.done()
+    return ControllerOptions(
+        hierarchy=hierarchy,
+        solver=solver,
+        form=form,
+        secondary=secondary,
+        acceleration_limit=accel,
+        solve_timeout=timeout,
+        limits=tuple(limits),
+        relative=rel,
+        reference=ref,
+        posture_gain=pg,
+        posture_weight=pw,
+        base_linear=bl,
+        base_angular=ba,
+        damping=dw,
+    )
