@@ -55,6 +55,9 @@ class ProxsuiteSolver(QPSolver):
         qp.settings.eps_rel = 0.0
         qp.settings.verbose = False
         qp.settings.max_iter = 1000
+        # A small proximal step: our Hessians are damped already, and the default (1e-6)
+        # costs ~3x the iterations at 1e-9 accuracy on the 18-DoF tick.
+        qp.settings.default_rho = 1e-8
         return qp
 
     def solve(self, H, g, lo, hi, E=None, e=None, C=None, cl=None, cu=None):
@@ -63,7 +66,8 @@ class ProxsuiteSolver(QPSolver):
             self._qp = self._new()
             self._qp.init(H, g, E, e, C, cl, cu, lo, hi)
         else:
-            self._qp.update(H, g, E, e, C, cl, cu, lo, hi)
+            # Keep the first tick's equilibration: recomputing it every tick doubles the cost.
+            self._qp.update(H, g, E, e, C, cl, cu, lo, hi, update_preconditioner=False)
         self._qp.solve()
         res = self._qp.results
         if res.info.status != self._proxqp.QPSolverOutput.PROXQP_SOLVED:
