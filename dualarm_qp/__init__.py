@@ -15,6 +15,7 @@ __all__ = [
     "DualArmSystem",
     "Kinematics",
     "Robot",
+    "Scenario",
     "StepInfo",
     "limits",
     "list_presets",
@@ -22,3 +23,12 @@ __all__ = [
     "tasks",
 ]
 __version__ = "0.1.0"
+
+
+def __getattr__(name: str):
+    # Scenario playback pulls in SciPy's interpolators: load it only when asked for.
+    if name == "Scenario":
+        from .scenario import Scenario
+
+        return Scenario
+    raise AttributeError(f"module 'dualarm_qp' has no attribute {name!r}")
