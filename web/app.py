@@ -1,0 +1,175 @@
+"""``dualarm-qp web``: the viser viewer process, the control process, and the publisher.
+
+The viewer process holds viser (scene + GUI) and a publisher thread that, ~30 times a second,
+copies the control process's state out of shared memory and moves the scene inside
+``server.atomic()`` (so a client never draws half an update). The control loop itself runs in
+a separate process (:mod:`.control_process`), so nothing here can delay a tick.
+
+Browsers come and go without touching the controller: the scene and GUI are server-wide, every
+client sees the same robot, and a client that connects late gets the current state.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import signal
+import threading
+import time
+from pathlib import Path
+
+from .control_process import ControlProcess, Settings
+from .shared_state import BASE_CHOICES
+
+log = logging.getLogger("dualarm_qp.web")
+
+PUBLISH_HZ = 30.0
+
+
+class WebApp:
+    """The whole viewer. ``start()`` returns the real URL (viser may move off a busy port)."""
+
+    def __init__(
+        self,
+        system: str = "dual_ur5_omni",
+        base: str | None = None,
+        host: str = "127.0.0.1",
+        port: int = 8080,
+        rate: float = 1000.0,
+        scenario_folder: str | Path | None = None,
+        verbose: bool = True,
+    ):
+        import dualarm_qp as dq
+
+        if base is not None and base not in BASE_CHOICES[1:]:
+            raise dq.DualArmError(
+                f"argument '--base' must be one of {BASE_CHOICES[1:]}, got {base!r}"
+            )
+        self.preset = system
+        self.system = dq.load_system(system, base=base)  # validates the preset, for the scene
+        self.host = host
+        self.requested_port = int(port)
+        self.rate = float(rate)
+        self.verbose = verbose
+        self.scenario_folder = scenario_folder
+        self.server = None
+        self.proc: ControlProcess | None = None
+        self.scene = None
+        self.panel = None
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self.publish_count = 0
+        self._base = base
+
+    # -- lifecycle ---------------------------------------------------------------------------
+    def start(self) -> str:
+        import viser
+
+        from .gui import Panel
+        from .scenarios import list_scenarios
+        from .scene import Scene
+
+        entries, skipped = list_scenarios(self.system, self.scenario_folder)
+        for note in skipped:
+            log.info("scenario not listed: %s", note)
+        settings = Settings(base=self._base or "preset")
+        self.proc = ControlProcess(
+            self.preset, self.rate, settings, scenarios=[e.spec() for e in entries]
+        )
+        self.proc.start()
+        self.server = viser.ViserServer(host=self.host, port=self.requested_port, verbose=False)
+        self.server.gui.set_panel_label("dualarm-qp")
+        self.scene = Scene(self.server, self.system)
+        self.panel = Panel(self.server, self.proc, self.scene, entries)
+        self._thread = threading.Thread(target=self._publish_loop, name="publisher", daemon=True)
+        self._thread.start()
+        return self.url
+
+    @property
+    def port(self) -> int:
+        """The port viser actually bound (it moves up from the requested one if busy)."""
+        return self.server.get_port()
+
+    @property
+    def url(self) -> str:
+        host = "localhost" if self.host in ("0.0.0.0", "") else self.host
+        return f"http://{host}:{self.port}"
+
+    def wait_ready(self, timeout: float = 60.0) -> bool:
+        return self.proc.wait_ready(timeout)
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(2.0)
+        if self.proc is not None:
+            self.proc.close()
+        if self.server is not None:
+            self.server.stop()
+
+    def __enter__(self) -> WebApp:
+        self.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.stop()
+
+    # -- the publisher ---------------------------------------------------------------------
+    def _publish_loop(self) -> None:
+        period = 1.0 / PUBLISH_HZ
+        next_t = time.perf_counter()
+        while not self._stop.is_set():
+            try:
+                self.publish_once()
+            except Exception:  # never let one bad frame stop the viewer
+                log.exception("publishing the scene failed")
+            next_t += period
+            delay = next_t - time.perf_counter()
+            if delay < -period:
+                next_t = time.perf_counter()  # fell behind: skip frames, do not burst
+            elif delay > 0:
+                self._stop.wait(delay)
+
+    def publish_once(self) -> None:
+        m = self.proc.read()
+        now = time.monotonic()
+        if m.f.ready[()] or m.f.tick[()] > 0:
+            with self.server.atomic():
+                self.scene.update(m)
+                self.panel.sync_gizmos(m)
+        self.panel.update(m, now)
+        self.publish_count += 1
+
+
+def main(args: argparse.Namespace) -> int:
+    """``dualarm-qp web``: serve until Ctrl-C."""
+    logging.basicConfig(level=logging.INFO, format="dualarm-qp web: %(message)s")
+    app = WebApp(
+        system=args.system,
+        base=args.base,
+        host=args.host,
+        port=args.port,
+        rate=args.rate,
+        scenario_folder=getattr(args, "scenarios", None),
+    )
+    url = app.start()
+    if app.port != app.requested_port:
+        print(f"dualarm-qp web: port {app.requested_port} is busy; using {app.port}", flush=True)
+    print(f"dualarm-qp web: open {url}  (Ctrl-C stops)", flush=True)
+    stop = threading.Event()
+
+    def on_signal(signum, frame) -> None:
+        stop.set()
+
+    signal.signal(signal.SIGTERM, on_signal)
+    try:
+        if not app.wait_ready(60.0):
+            log.error("the control process did not start: %s", app.proc.read().text("error"))
+        while not stop.wait(0.5):
+            pass
+    except KeyboardInterrupt:
+        pass
+    finally:
+        print("dualarm-qp web: stopping", flush=True)
+        app.stop()
+    return 0

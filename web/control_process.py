@@ -1,0 +1,973 @@
+"""The control process: the 1 kHz loop on its own interpreter, fed through shared memory.
+
+A control thread beside viser shares viser's GIL and showed p99 tick periods of ~5 ms; a
+separate process (``multiprocessing``, spawn) does not. The loop holds its rate with absolute
+deadlines: tick ``k`` starts at ``t0 + k * period``; it sleeps until shortly before the deadline
+and busy-waits the rest, because ``time.sleep`` alone wakes up tens of microseconds late. If the
+loop ever falls more than a few periods behind (a rebuild, a stall) it restarts the schedule
+from now instead of bursting to catch up.
+
+Every tick:
+
+1. if the command block's sequence number moved, copy it (seqlock) and apply what changed;
+2. feed the targets: scenario playback, or the teleop goals through :class:`GoalInterpolator`
+   (the watchdog holds the last target when a drag goes stale);
+3. ``v = ctrl.step(q)``; ``q = system.integrate(q, v, dt)``: the robot is simulated;
+4. write the state block (seqlock).
+
+Nothing the viewer sends can crash the loop: every command is validated and clamped here again
+(the viewer validates first), rejected values are logged and ignored, and an exception in a
+tick is logged, commands a stop (zero velocity) and the loop carries on.
+
+:class:`ControlProcess` is the viewer's side: it owns the shared memory, spawns the process,
+writes commands under a lock and reads the state.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import ctypes
+import gc
+import logging
+import math
+import multiprocessing as mp
+import os
+import sys
+import threading
+import time
+import traceback
+from dataclasses import dataclass, fields, replace
+from pathlib import Path
+
+import numpy as np
+import pinocchio as pin
+
+from .shared_state import (
+    BASE_CHOICES,
+    BASE_KINDS,
+    COMMAND_LAYOUT,
+    FORMS,
+    HIERARCHIES,
+    NMAX,
+    RING,
+    SOLVERS,
+    STATE_LAYOUT,
+    STATUS_CODES,
+    Mirror,
+    SharedBlock,
+    get_text,
+    pose_from7,
+    pose_to7,
+    set_text,
+    valid_pose7,
+)
+from .teleop import BasePoseTask, GoalInterpolator
+
+log = logging.getLogger("dualarm_qp.web.control")
+
+# name: (lowest, highest, default). Values outside are clamped (and logged); NaN is rejected.
+RANGES: dict[str, tuple[float, float, float]] = {
+    "rel_gain": (0.5, 200.0, 20.0),  # 1/s
+    "ref_gain": (0.1, 100.0, 10.0),  # 1/s
+    "max_lin_speed": (0.01, 3.0, 0.5),  # m/s, the targets' speed cap
+    "max_ang_speed": (0.05, 10.0, 2.0),  # rad/s
+    "velocity_scale": (0.05, 1.0, 1.0),  # fraction of every velocity limit
+    "stale_timeout": (0.02, 10.0, 0.25),  # s without a drag update before holding
+}
+SPIN_RANGE = (-5.0, 5.0)  # rev/s on A's joint six
+STATUS_INDEX = {name: i for i, name in enumerate(STATUS_CODES)}
+UNREACHABLE_WINDOW = 0.25  # s: unmet and no progress over this long -> "out of reach"
+UNREACHABLE_PROGRESS = 5e-4  # m: less progress than this per window counts as stuck
+
+
+@dataclass
+class Settings:
+    """The GUI settings the control process applies (validated)."""
+
+    hierarchy: str = "weighted"
+    form: str = "exact"
+    solver: str = "proxsuite"
+    base: str = "preset"
+    acceleration_limit: bool = False
+    rel_gain: float = 20.0
+    ref_gain: float = 10.0
+    max_lin_speed: float = 0.5
+    max_ang_speed: float = 2.0
+    velocity_scale: float = 1.0
+    stale_timeout: float = 0.25
+
+    def structural(self) -> tuple:
+        """What needs a new controller (or a new system, for the base) when it changes."""
+        return (self.hierarchy, self.form, self.solver, self.base, self.acceleration_limit)
+
+
+def clamp_setting(name: str, value: float, problems: list[str]) -> float | None:
+    """``value`` clamped into RANGES[name]; None (and a problem) when it is not a number."""
+    lo, hi, _ = RANGES[name]
+    try:
+        x = float(value)
+    except (TypeError, ValueError):
+        problems.append(f"{name}: not a number ({value!r}), ignored")
+        return None
+    if not math.isfinite(x):
+        problems.append(f"{name}: {x} is not finite, ignored")
+        return None
+    if x < lo or x > hi:
+        problems.append(f"{name}: {x:g} outside [{lo:g}, {hi:g}], clamped")
+        x = min(max(x, lo), hi)
+    return x
+
+
+def _choice(name, options, index, previous, problems):
+    i = int(index)
+    if 0 <= i < len(options):
+        return options[i]
+    problems.append(f"{name}: index {i} is not one of {len(options)} options, ignored")
+    return previous
+
+
+def settings_from_commands(f, previous: Settings) -> tuple[Settings, list[str]]:
+    """Read and validate the settings in command fields ``f``; keep ``previous`` for bad ones."""
+    problems: list[str] = []
+    new = replace(previous)
+    new.hierarchy = _choice("hierarchy", HIERARCHIES, f.hierarchy, previous.hierarchy, problems)
+    new.form = _choice("form", FORMS, f.form, previous.form, problems)
+    new.solver = _choice("solver", SOLVERS, f.solver, previous.solver, problems)
+    new.base = _choice("base", BASE_CHOICES, f.base, previous.base, problems)
+    new.acceleration_limit = bool(f.acceleration_limit)
+    for name in RANGES:
+        x = clamp_setting(name, getattr(f, name)[()], problems)
+        if x is not None:
+            setattr(new, name, x)
+    return new, problems
+
+
+def write_settings(f, s: Settings) -> None:
+    """Write ``s`` into command fields ``f`` (the viewer's side)."""
+    f.hierarchy[()] = HIERARCHIES.index(s.hierarchy)
+    f.form[()] = FORMS.index(s.form)
+    f.solver[()] = SOLVERS.index(s.solver)
+    f.base[()] = BASE_CHOICES.index(s.base)
+    f.acceleration_limit[()] = int(s.acceleration_limit)
+    for name in RANGES:
+        getattr(f, name)[()] = getattr(s, name)
+
+
+def spin_joint_name(system) -> str:
+    """A's joint six (the paper's), or A's last joint for an arm without one."""
+    names = system.robot_a.joint_names
+    return "A." + ("joint6" if "joint6" in names else names[-1])
+
+
+def _set_timer_slack() -> None:
+    """Ask Linux for 1 us timer slack (default 50 us), so sleeps end closer to the deadline."""
+    if sys.platform.startswith("linux"):
+        with contextlib.suppress(Exception):
+            ctypes.CDLL(None, use_errno=True).prctl(29, 1000, 0, 0, 0)  # PR_SET_TIMERSLACK, ns
+
+
+def sleep_until(deadline: float, spin: float = 2e-4) -> None:
+    """Sleep to ``spin`` seconds before ``deadline`` (perf_counter), then busy-wait to it."""
+    remaining = deadline - time.perf_counter()
+    if remaining > spin:
+        time.sleep(remaining - spin)
+    while time.perf_counter() < deadline:
+        pass
+
+
+class ControlLoop:
+    """The simulated robot, its controller, and the tick that connects them to the blocks."""
+
+    def __init__(
+        self,
+        preset: str,
+        rate: float,
+        state: SharedBlock,
+        cmd: SharedBlock,
+        scenarios: list[str] | None = None,
+    ):
+        import dualarm_qp as dq  # noqa: F401  (imported here: the viewer's import stays light)
+
+        self.preset = preset
+        self.rate = float(rate)
+        self.dt = 1.0 / self.rate
+        self.state = state
+        self.cmd = cmd
+        self.scenario_specs = list(scenarios or [])  # "path::variant", see .scenarios
+        self.cm = Mirror(COMMAND_LAYOUT)  # the last consistent copy of the commands
+        self.applied = Mirror(COMMAND_LAYOUT)  # the commands as last applied, for diffs
+        self.applied.f.reset[()] = -1  # so that the first read applies everything once
+        self.settings = Settings()
+        self.rel = GoalInterpolator()
+        self.ref = GoalInterpolator()
+        self.sim_time = 0.0
+        self.ticks = 0
+        self.rel_goal_version = 0
+        self.ref_goal_version = 0
+        self.clamped = 0
+        self.notice_id = 0
+        self.notice = ""
+        self.error = ""
+        self.stale = False
+        self.unmet_since: float | None = None
+        self.unmet_err0 = 0.0
+        self.unreachable = False
+        self.ref_enabled = True
+        self.base_cmd = [False, False]
+        self.base_goal = np.zeros((2, 3))
+        self.spin = 0.0
+        self.hold = False
+        self.quit = False
+        self.scenario = None  # the ScenarioPlayer loaded (playing, paused or done), if any
+        self.scenario_owns = False  # True while a scenario's controller drives the robot
+        self.scenario_index = -1
+        self.scenario_playing = False
+        self._last_log: dict[str, float] = {}
+        self.generation = 0
+        self.period = 0.0  # s, start-to-start of the last tick (set by run)
+        self.rate_hz = 0.0
+        self.overruns = 0
+        self.kin_rel_p = np.zeros(3)
+        self.full_every = max(1, int(self.rate // 250))
+        if self.cmd.read_into(self.cm, retries=1000, pause=1e-4):
+            self.settings, problems = settings_from_commands(self.cm.f, self.settings)
+            for p in problems:
+                self._warn(p)
+        self.build(carry=False)
+
+    # -- building ------------------------------------------------------------------------
+    def build(self, carry: bool = True) -> None:
+        """(Re)build the system and controller from the settings; keep the robot where it is
+        (joints and base poses) when ``carry``, else start from the preset's neutral pose."""
+        import dualarm_qp as dq
+        from dualarm_qp.tasks import (
+            BaseRegularizationTask,
+            DampingTask,
+            FramePoseTask,
+            PostureTask,
+            RelativePoseTask,
+        )
+
+        s = self.settings
+        base = None if s.base == "preset" else s.base
+        system = dq.load_system(self.preset, base=base)
+        q = system.neutral()
+        if carry:
+            old, old_q = self.system, self.q
+            for r_old, r_new, qs_old, qs_new, qa_old, qa_new in (
+                (old.robot_a, system.robot_a, old.q_base_a, system.q_base_a, old.q_arm_a,
+                 system.q_arm_a),
+                (old.robot_b, system.robot_b, old.q_base_b, system.q_base_b, old.q_arm_b,
+                 system.q_arm_b),
+            ):  # fmt: skip
+                pose = np.array(r_old.base.xy_yaw(old_q[qs_old]))
+                if r_new.base.nq:
+                    q[qs_new] = pose
+                else:
+                    r_new.base.placement = pose  # a base made fixed stays where it is
+                q[qa_new] = old_q[qa_old]
+        self.base_task = BasePoseTask()
+        tasks = [
+            RelativePoseTask(form=s.form),
+            FramePoseTask(),
+            PostureTask(),
+            BaseRegularizationTask(),
+            DampingTask(),
+        ]
+        if system.robot_a.base.nq or system.robot_b.base.nq:
+            tasks.append(self.base_task)
+        ctrl = dq.Controller(
+            system,
+            dt=self.dt,
+            tasks=tasks,
+            hierarchy=s.hierarchy,
+            solver=s.solver,
+            form=s.form,
+            acceleration_limit=s.acceleration_limit,
+        )
+        self.adopt(system, ctrl, q, scenario=False)
+        self._apply_gains()
+        self._apply_spin()
+        if carry:
+            if self.rel.end is not None:
+                ctrl.set_relative_target(self.rel.end)
+            if self.ref_enabled and self.ref.end is not None:
+                ctrl.set_reference_target(self.ref.end)
+        if not self.ref_enabled:
+            ctrl.set_reference_target(None)
+        for i in range(2):
+            self._apply_base(i)
+
+    def adopt(self, system, ctrl, q: np.ndarray, scenario: bool = True) -> None:
+        """Drive ``system`` with ``ctrl`` from ``q`` (the viewer's own, or a scenario's)."""
+        if system.nq > NMAX or system.nv > NMAX:
+            from dualarm_qp.errors import DualArmError
+
+            raise DualArmError(f"the viewer holds at most {NMAX} joints, got nq = {system.nq}")
+        self.system, self.ctrl, self.q = system, ctrl, np.array(q, dtype=float)
+        self.scenario_owns = scenario
+        self.spin_index = system.velocity_names.index(spin_joint_name(system))
+        _, vhi = system.velocity_limits()
+        self.v_nominal = vhi
+        self.v_limit = vhi.copy()
+        self.imposed = np.zeros(system.nv, dtype=bool)
+        self.mobile = [bool(system.robot_a.base.nq), bool(system.robot_b.base.nq)]
+        self.base_kind = [BASE_KINDS.index(system.robot_a.base.kind),
+                          BASE_KINDS.index(system.robot_b.base.kind)]  # fmt: skip
+        self.generation += 1
+        self.unmet_since = None
+        self.unreachable = False
+        ctrl.hold(self.hold)
+
+    def take_over_from_scenario(self) -> None:
+        """The viewer's controller again, from where the scenario left the robot and its
+        targets."""
+        ctrl = self.ctrl
+        rel = ctrl.relative_task.target.goal if ctrl.relative_task is not None else None
+        ref = ctrl.reference_task.target.goal if ctrl.reference_task is not None else None
+        self.rel.reset(rel if rel is not None else self.system.relative_pose(self.q))
+        self.ref.reset(ref if ref is not None else self.system.reference_pose(self.q))
+        self.build(carry=True)
+        self.rel_goal_version += 1
+        self.ref_goal_version += 1
+
+    def _apply_gains(self) -> None:
+        s, ctrl = self.settings, self.ctrl
+        ctrl.relative_task.gain = s.rel_gain
+        ctrl.reference_task.gain = s.ref_gain
+        for task in (ctrl.relative_task, ctrl.reference_task):
+            task.target.max_speed = (s.max_lin_speed, s.max_ang_speed)
+        # Scale the velocity limits' boxes (bound once at construction) in place.
+        from dualarm_qp.limits import BaseVelocityLimit, JointVelocityLimit
+
+        scale = s.velocity_scale
+        for lim in ctrl.limits:
+            if isinstance(lim, (JointVelocityLimit, BaseVelocityLimit)):
+                if not hasattr(lim, "_web_nominal"):
+                    lim._web_nominal = (lim.lo.copy(), lim.hi.copy())
+                lo, hi = lim._web_nominal
+                np.multiply(lo, scale, out=lim.lo)
+                np.multiply(hi, scale, out=lim.hi)
+        self.v_limit = self.v_nominal * scale
+
+    def _apply_spin(self) -> None:
+        rad_s = self.spin * 2.0 * math.pi
+        self.ctrl.set_joint_velocity(self.spin_index, rad_s if self.spin else None)
+        self.imposed[:] = False
+        if self.spin:
+            self.imposed[self.spin_index] = True
+
+    def _apply_base(self, i: int) -> None:
+        if not self.mobile[i]:
+            return
+        self.base_task.set_goal(i, self.base_goal[i] if self.base_cmd[i] else None)
+
+    # -- messages --------------------------------------------------------------------------
+    def _notify(self, text: str) -> None:
+        self.notice = text
+        self.notice_id += 1
+
+    def _warn(self, text: str, key: str | None = None) -> None:
+        """Log (at most once a second per key) and show it to the user."""
+        now = time.monotonic()
+        k = key or text
+        if now - self._last_log.get(k, -1e9) >= 1.0:
+            log.warning(text)
+            self._last_log[k] = now
+        self._notify(text)
+
+    # -- commands --------------------------------------------------------------------------
+    def poll_commands(self) -> None:
+        if self.cmd.seq == self.cm.seq:
+            return
+        if not self.cmd.read_into(self.cm, retries=3):
+            return  # the viewer is mid-write: try again next tick
+        try:
+            self.apply_commands(self.cm.f, self.applied.f)
+        finally:
+            np.copyto(self.applied.raw, self.cm.raw)
+
+    def apply_commands(self, f, old) -> None:
+        if f.quit[()]:
+            self.quit = True
+            return
+        if f.settings_version[()] != old.settings_version[()]:
+            new, problems = settings_from_commands(f, self.settings)
+            for p in problems:
+                self._warn(f"ignored bad setting: {p}", key=p.split(":")[0])
+            rebuild = new.structural() != self.settings.structural()
+            self.settings = new
+            if self.scenario_owns:
+                pass  # applied when the viewer's controller takes over again
+            elif rebuild:
+                self.build(carry=True)
+                self._notify(f"rebuilt: {new.hierarchy}, {new.form}, {new.solver}, base {new.base}")
+            else:
+                self._apply_gains()
+        if f.reset[()] != old.reset[()]:
+            self.do_reset()
+        if f.hold[()] != old.hold[()]:
+            self.hold = bool(f.hold[()])
+            self.ctrl.hold(self.hold)
+        if f.spin[()] != old.spin[()]:
+            x = float(f.spin[()])
+            if math.isfinite(x):
+                lo, hi = SPIN_RANGE
+                if not lo <= x <= hi:
+                    self._warn(f"spin {x:g} rev/s outside [{lo:g}, {hi:g}], clamped")
+                self.spin = min(max(x, lo), hi)
+                if not self.scenario_owns:
+                    self._apply_spin()
+            else:
+                self._warn(f"ignored bad spin value {x}")
+        if f.ref_enabled[()] != old.ref_enabled[()]:
+            self.ref_enabled = bool(f.ref_enabled[()])
+            if self.scenario_owns:
+                pass
+            elif not self.ref_enabled:
+                self.ctrl.set_reference_target(None)
+            else:
+                T = self.ref.end
+                if T is None:
+                    T = self.system.reference_pose(self.q)
+                self.ref.reset(T)
+                self.ctrl.set_reference_target(T)
+                self.ref_goal_version += 1
+        if f.rel_version[()] != old.rel_version[()]:
+            self._push_goal(self.rel, f.rel_goal, "relative")
+        if f.ref_version[()] != old.ref_version[()] and self.ref_enabled:
+            self._push_goal(self.ref, f.ref_goal, "reference")
+        if f.rel_drag[()] != old.rel_drag[()] and not f.rel_drag[()]:
+            self.stale = False
+        if f.base_version[()] != old.base_version[()] or np.any(f.base_cmd != old.base_cmd):
+            for i in range(2):
+                g = np.array(f.base_goal[i], dtype=float)
+                if not np.all(np.isfinite(g)):
+                    self._warn(f"ignored a non-finite goal for base {'AB'[i]}")
+                    continue
+                self.base_goal[i] = g
+                self.base_cmd[i] = bool(f.base_cmd[i])
+                if not self.scenario_owns:
+                    self._apply_base(i)
+        if (
+            f.scenario_index[()] != old.scenario_index[()]
+            or f.scenario_play[()] != old.scenario_play[()]
+            or f.scenario_restart[()] != old.scenario_restart[()]
+        ):
+            self._scenario_command(f, old)
+
+    def _push_goal(self, interp: GoalInterpolator, x: np.ndarray, which: str) -> None:
+        if not valid_pose7(x):
+            self._warn(f"ignored a malformed {which} target {np.round(x, 3).tolist()}")
+            return
+        if self.scenario_owns:
+            self.stop_scenario()  # grabbing a gizmo takes the robot back from a scenario
+            self._notify("scenario stopped: teleoperation took over")
+        T = pose_from7(x)
+        if np.linalg.norm(T.translation) > 100.0:
+            self._warn(f"ignored a {which} target {np.linalg.norm(T.translation):.0f} m away")
+            return
+        interp.push(T, self.sim_time)
+
+    def do_reset(self) -> None:
+        """The preset's start pose, targets dropped (latched again at the first tick)."""
+        self.stop_scenario()
+        self.rel.reset(None)
+        self.ref.reset(None)
+        self.hold = bool(self.cm.f.hold[()])
+        self.build(carry=False)
+        self.ctrl.reset()
+        self.ctrl.hold(self.hold)
+        self.stale = False
+        self.unmet_since = None
+        self.unreachable = False
+        self.sim_time = 0.0
+        self._notify("reset to the start pose")
+
+    # -- scenarios -------------------------------------------------------------------------
+    def _scenario_command(self, f, old) -> None:
+        from .scenarios import ScenarioPlayer
+
+        idx = int(f.scenario_index[()])
+        play = bool(f.scenario_play[()])
+        restart = f.scenario_restart[()] != old.scenario_restart[()]
+        if not 0 <= idx < len(self.scenario_specs):
+            if idx != -1:
+                self._warn(f"ignored scenario index {idx}")
+            self.stop_scenario()
+            return
+        sc = self.scenario
+        if idx != self.scenario_index or restart or sc is None or sc.done:
+            if not play:
+                return  # nothing to pause
+            self.stop_scenario()
+            spec = self.scenario_specs[idx]
+            try:
+                self.scenario = ScenarioPlayer.load(spec)
+            except Exception as exc:  # a bad file is reported, never fatal
+                self._warn(f"cannot play {Path(spec.split('::')[0]).name}: {exc}")
+                return
+            self.scenario_index = idx
+            self.scenario.start(self)
+            self._notify(f"scenario {self.scenario.name}: started")
+        self.scenario_playing = play and not self.scenario.done
+        if not self.scenario_playing:
+            self.scenario.pause(self)
+
+    def stop_scenario(self) -> None:
+        if self.scenario is not None and self.scenario_owns:
+            self.scenario.stop(self)
+        self.scenario = None
+        self.scenario_index = -1
+        self.scenario_playing = False
+
+    # -- the tick --------------------------------------------------------------------------
+    def feed_targets(self) -> None:
+        t = self.sim_time
+        ctrl = self.ctrl
+        if self.scenario_playing:
+            if not self.hold:
+                self.scenario.advance(self, self.dt)
+                if self.scenario.done:
+                    self.scenario_playing = False
+                    self._notify(f"scenario {self.scenario.name}: finished")
+            return
+        if self.scenario_owns:
+            return  # paused: the scenario's last targets stay
+        # Watchdog: a drag with no update for stale_timeout holds the last target.
+        dragging = bool(self.cm.f.rel_drag[()])
+        last = self.rel.last_sample
+        stale = dragging and last is not None and t - last > self.settings.stale_timeout
+        if stale and not self.stale:
+            self.rel.finish()
+            ctrl.set_relative_target(self.rel.end)
+            self._warn(
+                f"teleop input stale (no update for {self.settings.stale_timeout * 1e3:.0f} ms "
+                "during a drag): holding the last target"
+            )
+        self.stale = stale
+        for interp, setter in ((self.rel, ctrl.set_relative_target),
+                               (self.ref, ctrl.set_reference_target)):  # fmt: skip
+            if interp.end is None:
+                continue
+            if setter is ctrl.set_reference_target and not self.ref_enabled:
+                continue
+            if interp.pending:
+                T, twist = interp.sample(t)
+                setter(T, twist)
+                if twist is None:
+                    interp.finish()  # arrived: nothing more to hand over until a new sample
+
+    def check_reach(self, info) -> None:
+        """Flag a relative target the robot cannot reach; once the user let go, pull the goal
+        back to the closest pose the robot reached, so the gizmo shows what is reachable."""
+        t = self.sim_time
+        if info.status != "task_unmet" or self.scenario_owns:
+            self.unmet_since = None
+            self.unreachable = False
+            return
+        err = self._goal_distance()
+        if self.unmet_since is None:
+            self.unmet_since, self.unmet_err0 = t, err
+            return
+        if t - self.unmet_since < UNREACHABLE_WINDOW:
+            return
+        stuck = self.unmet_err0 - err < UNREACHABLE_PROGRESS
+        self.unmet_since, self.unmet_err0 = t, err
+        self.unreachable = stuck
+        dragging = bool(self.cm.f.rel_drag[()])
+        if stuck and not dragging:
+            T = self.system.relative_pose(self.q)
+            self.rel.reset(T)
+            self.ctrl.set_relative_target(T)
+            self.rel_goal_version += 1
+            self.clamped += 1
+            self._notify(
+                f"relative target out of reach: moved it to the closest reachable pose, "
+                f"{err * 1e3:.0f} mm from the request"
+            )
+            self.unmet_since = None
+            self.unreachable = False
+
+    def _goal_distance(self) -> float:
+        goal = self.ctrl.relative_task.target.goal
+        if goal is None:
+            return 0.0
+        return float(np.linalg.norm(self.kin_rel_p - goal.translation))
+
+    def tick(self) -> None:
+        self.poll_commands()
+        if self.quit:
+            return
+        self.feed_targets()
+        ctrl = self.ctrl
+        q = self.q
+        v = ctrl.step(q)
+        info = ctrl.last
+        kin = ctrl.kin
+        self.kin_rel_p = kin.p23
+        self.check_reach(info)
+        self.write_state(q, v, info, kin)
+        self.q = self.system.integrate(q, v, self.dt)
+        self.sim_time += self.dt
+        self.ticks += 1
+
+    def safe_tick(self) -> None:
+        """A tick that never raises: an exception stops the robot and is reported."""
+        try:
+            self.tick()
+        except Exception as exc:
+            msg = f"{type(exc).__name__}: {exc}"
+            if msg != self.error:
+                log.error("control tick failed: %s\n%s", msg, traceback.format_exc())
+            self.error = msg
+            with self.state.write() as s:
+                s.v[:] = 0.0
+                s.status[()] = STATUS_INDEX["error"]
+                set_text(s.error, msg)
+                s.heartbeat[()] = time.monotonic()
+            self.sim_time += self.dt
+            self.ticks += 1
+
+    def write_state(self, q, v, info, kin) -> None:
+        """Every tick: the timing rings, tick count and heartbeat. Every ``full_every`` ticks
+        (and on events): everything else, at >= 200 Hz, far above the viewer's 30 Hz."""
+        if self.ticks % self.full_every and not self.hold:
+            with self.state.write() as s:
+                self._write_rings(s, info)
+            return
+        self._write_full(q, v, info, kin)
+
+    def _write_rings(self, s, info) -> None:
+        k = self.ticks % RING
+        s.period_ring[k] = self.period
+        s.solve_ring[k] = info.solve_time
+        s.tick_ring[k] = info.tick_time
+        s.ring_index[()] = self.ticks + 1
+        s.tick[()] = self.ticks
+        s.sim_time[()] = self.sim_time
+        s.heartbeat[()] = time.monotonic()
+
+    def _write_full(self, q, v, info, kin) -> None:
+        nq, nv = self.system.nq, self.system.nv
+        ctrl = self.ctrl
+        ratio = np.abs(v) / self.v_limit
+        ratio[self.imposed] = 0.0
+        j = int(np.argmax(ratio)) if nv else 0
+        rel_goal = ctrl.relative_task.target.goal
+        rel_cur = ctrl.relative_task.target.current
+        ref_task = ctrl.reference_task
+        ref_goal = ref_task.target.goal if ref_task is not None and ref_task.active else None
+        if rel_goal is not None and self.rel.end is None:
+            # The controller latched its first target at the current pose: adopt it.
+            self.rel.reset(rel_goal)
+            self.rel_goal_version += 1
+        if ref_goal is not None and self.ref.end is None and self.ref_enabled:
+            self.ref.reset(ref_goal)
+            self.ref_goal_version += 1
+        with self.state.write() as s:
+            self._write_rings(s, info)
+            s.generation[()] = self.generation
+            s.nq[()], s.nv[()] = nq, nv
+            s.base_kind[:] = self.base_kind
+            s.q[:nq] = q
+            s.v[:nv] = v
+            s.v_limit[:nv] = self.v_limit
+            s.active[:nv] = info.active_mask
+            s.status[()] = STATUS_INDEX.get(info.status, 0)
+            set_text(s.message, info.message)
+            s.failures[()] = info.failures
+            s.rel_pos_err[()] = info.relative_position_error
+            s.rel_rot_err[()] = info.relative_rotation_error
+            s.ref_pos_err[()] = info.reference_position_error
+            s.ref_rot_err[()] = info.reference_rotation_error
+            s.solve_time[()] = info.solve_time
+            s.tick_time[()] = info.tick_time
+            s.vel_ratio[()] = ratio[j] if nv else 0.0
+            s.vel_ratio_index[()] = j
+            a, b = kin.a, kin.b
+            _pose7(a.R_we, a.p_we, s.ee_a)
+            _pose7(b.R_we, b.p_we, s.ee_b)
+            _pose7(kin.R23, kin.p23, s.rel_pose)
+            if rel_goal is not None:
+                pose_to7(rel_goal, s.rel_goal)
+                pose_to7(rel_cur, s.rel_tracked)
+            s.rel_goal_version[()] = self.rel_goal_version
+            if ref_goal is not None:
+                pose_to7(ref_goal, s.ref_goal)
+            s.ref_goal_version[()] = self.ref_goal_version
+            s.ref_enabled[()] = int(ref_goal is not None)
+            for i, (r, qs) in enumerate(((self.system.robot_a, self.system.q_base_a),
+                                         (self.system.robot_b, self.system.q_base_b))):  # fmt: skip
+                s.base_pose[i] = r.base.xy_yaw(q[qs])
+            s.base_goal[:] = self.base_goal
+            s.base_cmd[:] = self.base_cmd
+            s.hold[()] = int(self.hold)
+            s.stale[()] = int(self.stale)
+            s.unreachable[()] = int(self.unreachable)
+            s.clamped[()] = self.clamped
+            s.spin[()] = self.spin
+            sc = self.scenario
+            s.scenario_index[()] = self.scenario_index
+            s.scenario_playing[()] = int(self.scenario_playing)
+            s.scenario_time[()] = sc.time if sc else 0.0
+            s.scenario_duration[()] = sc.duration if sc else 0.0
+            s.scenario_done[()] = int(bool(sc and sc.done))
+            s.settings_version[()] = self.cm.f.settings_version[()]
+            if self.notice_id != s.notice_id[()]:
+                set_text(s.notice, self.notice)
+                s.notice_id[()] = self.notice_id
+            if self.error:
+                set_text(s.error, self.error)
+            s.rate_hz[()] = self.rate_hz
+            s.overruns[()] = self.overruns
+            s.ready[()] = 1
+
+    # -- the loop --------------------------------------------------------------------------
+    def run(self) -> None:
+        _set_timer_slack()
+        gc.collect()
+        gc.freeze()  # the long-lived objects built so far never need scanning again
+        period = self.dt
+        self.period = 0.0
+        self.rate_hz = 0.0
+        self.overruns = 0
+        count, count_t0 = 0, time.perf_counter()
+        deadline = time.perf_counter()
+        last_start = None
+        while not self.quit:
+            start = time.perf_counter()
+            if last_start is not None:
+                self.period = start - last_start
+            last_start = start
+            if start - deadline > period:
+                self.overruns += 1
+            self.safe_tick()
+            count += 1
+            if start - count_t0 >= 1.0:
+                self.rate_hz = count / (start - count_t0)
+                count, count_t0 = 0, start
+            deadline += period
+            if time.perf_counter() - deadline > 5 * period:
+                deadline = time.perf_counter()  # far behind: restart the schedule, no burst
+            sleep_until(deadline)
+        with self.state.write() as s:
+            s.ready[()] = 0
+            s.heartbeat[()] = time.monotonic()
+
+
+def _pose7(R: np.ndarray, p: np.ndarray, out: np.ndarray) -> None:
+    q = pin.Quaternion(R)
+    out[:3] = p
+    out[3], out[4], out[5], out[6] = q.w, q.x, q.y, q.z
+
+
+def run(preset: str, rate: float, state_name: str, cmd_name: str, scenarios: list[str]) -> None:
+    """The control process's entry point (spawned by :class:`ControlProcess`)."""
+    logging.basicConfig(
+        level=logging.INFO, format="dualarm-qp web [control] %(levelname)s: %(message)s"
+    )
+    state = SharedBlock.attach(STATE_LAYOUT, state_name)
+    cmd = SharedBlock.attach(COMMAND_LAYOUT, cmd_name)
+    try:
+        _mark(state, pid=os.getpid(), rate_target=rate)
+        loop = ControlLoop(preset, rate, state, cmd, scenarios)
+        loop.run()
+    except Exception as exc:
+        log.error("control process failed: %s\n%s", exc, traceback.format_exc())
+        _mark(state, ready=0, error=f"{type(exc).__name__}: {exc}")
+        raise
+    finally:
+        state.close()
+        cmd.close()
+
+
+def _mark(block: SharedBlock, **values) -> None:
+    """Write a few fields under the seqlock (strings go through set_text)."""
+    with block.write() as f:
+        for name, value in values.items():
+            if isinstance(value, str):
+                set_text(getattr(f, name), value)
+            else:
+                getattr(f, name)[()] = value
+
+
+class ControlProcess:
+    """The viewer's handle on the control process: shared memory, spawn, commands, state."""
+
+    def __init__(
+        self,
+        preset: str,
+        rate: float = 1000.0,
+        settings: Settings | None = None,
+        scenarios: list[str] | None = None,
+    ):
+        if not (math.isfinite(rate) and 1.0 <= rate <= 10000.0):
+            from dualarm_qp.errors import DualArmError
+
+            raise DualArmError(f"argument '--rate' must be in [1, 10000] Hz, got {rate}")
+        self.preset = str(preset)
+        self.rate = float(rate)
+        self.scenarios = [str(p) for p in (scenarios or [])]
+        self.state = SharedBlock.create(STATE_LAYOUT)
+        self.cmd = SharedBlock.create(COMMAND_LAYOUT)
+        self.settings = settings or Settings()
+        self._lock = threading.Lock()
+        self.mirror = Mirror(STATE_LAYOUT)
+        self.process: mp.Process | None = None
+        with self.commands() as f:
+            write_settings(f, self.settings)
+            f.ref_enabled[()] = 1
+            f.scenario_index[()] = -1
+            f.settings_version[()] = 1
+
+    # -- lifecycle ---------------------------------------------------------------------------
+    def start(self) -> None:
+        ctx = mp.get_context("spawn")
+        with self.commands() as f:
+            f.quit[()] = 0
+        with self.state.write() as s:
+            s.ready[()] = 0
+            set_text(s.error, "")
+        self.process = ctx.Process(
+            target=run,
+            args=(self.preset, self.rate, self.state.name, self.cmd.name, self.scenarios),
+            name="dualarm-qp-control",
+            daemon=True,
+        )
+        self.process.start()
+
+    def wait_ready(self, timeout: float = 60.0) -> bool:
+        t_end = time.monotonic() + timeout
+        while time.monotonic() < t_end:
+            if self.state.f.ready[()] and self.state.f.tick[()] > 0:
+                return True
+            if self.process is not None and not self.process.is_alive():
+                return False
+            time.sleep(0.02)
+        return False
+
+    @property
+    def alive(self) -> bool:
+        return self.process is not None and self.process.is_alive()
+
+    @property
+    def exitcode(self) -> int | None:
+        return None if self.process is None else self.process.exitcode
+
+    def heartbeat_age(self) -> float:
+        return time.monotonic() - float(self.state.f.heartbeat[()])
+
+    def stop(self, timeout: float = 3.0) -> None:
+        """Ask the loop to quit; terminate (then kill) it if it does not within ``timeout``."""
+        p = self.process
+        if p is None:
+            return
+        if p.is_alive():
+            with self.commands() as f:
+                f.quit[()] = 1
+            p.join(timeout)
+        if p.is_alive():
+            p.terminate()
+            p.join(1.0)
+        if p.is_alive():
+            p.kill()
+            p.join(1.0)
+        self.process = None
+
+    def restart(self) -> None:
+        self.stop()
+        with self.commands() as f:
+            f.reset[()] = 0
+            f.hold[()] = 0
+        self.start()
+
+    def close(self) -> None:
+        self.stop()
+        self.state.close()
+        self.cmd.close()
+
+    # -- commands ------------------------------------------------------------------------------
+    @contextlib.contextmanager
+    def commands(self):
+        """Write commands: ``with proc.commands() as f: f.hold[()] = 1``."""
+        with self._lock, self.cmd.write() as f:
+            yield f
+
+    def set_relative_goal(self, pose7) -> None:
+        with self.commands() as f:
+            f.rel_goal[:] = pose7
+            f.rel_version[()] += 1
+
+    def set_reference_goal(self, pose7) -> None:
+        with self.commands() as f:
+            f.ref_goal[:] = pose7
+            f.ref_version[()] += 1
+
+    def set_drag(self, which: str, active: bool) -> None:
+        with self.commands() as f:
+            getattr(f, f"{which}_drag")[()] = int(active)
+
+    def set_base(self, i: int, goal=None, commanded: bool | None = None) -> None:
+        with self.commands() as f:
+            if goal is not None:
+                f.base_goal[i] = goal
+            if commanded is not None:
+                f.base_cmd[i] = int(commanded)
+            f.base_version[()] += 1
+
+    def set_reference_enabled(self, on: bool) -> None:
+        with self.commands() as f:
+            f.ref_enabled[()] = int(on)
+
+    def hold(self, on: bool) -> None:
+        with self.commands() as f:
+            f.hold[()] = int(on)
+
+    def reset(self) -> None:
+        with self.commands() as f:
+            f.reset[()] += 1
+            f.hold[()] = 0
+            f.scenario_play[()] = 0
+            f.scenario_index[()] = -1
+
+    def set_spin(self, rev_s: float) -> None:
+        with self.commands() as f:
+            f.spin[()] = rev_s
+
+    def update_settings(self, **changes) -> Settings:
+        """Apply validated settings (names of :class:`Settings`)."""
+        known = {fl.name for fl in fields(Settings)}
+        bad = set(changes) - known
+        if bad:
+            raise KeyError(f"unknown settings {sorted(bad)}")
+        self.settings = replace(self.settings, **changes)
+        with self.commands() as f:
+            write_settings(f, self.settings)
+            f.settings_version[()] += 1
+        return self.settings
+
+    def scenario(self, index: int, play: bool, restart: bool = False) -> None:
+        with self.commands() as f:
+            f.scenario_index[()] = index
+            f.scenario_play[()] = int(play)
+            if restart:
+                f.scenario_restart[()] += 1
+
+    # -- state ---------------------------------------------------------------------------------
+    def read(self) -> Mirror:
+        """A consistent copy of the state (the last good one if every try raced a write)."""
+        self.state.read_into(self.mirror, retries=50, pause=5e-5)
+        return self.mirror
+
+    def periods(self, last: int = RING) -> np.ndarray:
+        """The last ``last`` tick periods (s), oldest first, from a consistent copy."""
+        m = self.read()
+        n = int(m.f.ring_index[()])
+        k = min(n, last, RING)
+        idx = (np.arange(n - k, n)) % RING
+        out = m.f.period_ring[idx].copy()
+        return out[out > 0]
+
+
+__all__ = ["ControlLoop", "ControlProcess", "Settings", "get_text", "run"]

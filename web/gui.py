@@ -1,0 +1,554 @@
+"""The GUI panel and the gizmo callbacks: what a browser can send, validated, to the controller.
+
+Every control is shared by all clients (``server.gui``), so every browser sees and drives the
+same robot. Callbacks are ``async``: viser runs them in order on its event loop, so the phases
+of a drag (start, updates, end) and fast slider moves reach the control process in the order
+they were made. Each value is checked here before it is written to shared memory (and checked
+again by the control process): a value that is not a number, not finite, out of range or not
+one of a dropdown's options is logged, ignored, and the widget is put back to its last good
+value.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+
+import numpy as np
+import viser
+
+from .control_process import RANGES, SPIN_RANGE, ControlProcess, Settings
+from .scene import Scene, wxyz_yaw, yaw_wxyz
+from .shared_state import (
+    BASE_CHOICES,
+    BASE_KINDS,
+    FORM_LABELS,
+    FORMS,
+    HIERARCHIES,
+    RING,
+    SOLVERS,
+    STATUS_CODES,
+    Mirror,
+    valid_pose7,
+)
+
+log = logging.getLogger("dualarm_qp.web")
+
+PLOT_POINTS = 200  # samples per plot (20 s at 10 Hz)
+STATUS_PERIOD = 0.2  # s between status-text refreshes
+PLOT_PERIOD = 0.1  # s between plot refreshes
+NOTICE_SECONDS = 10.0  # how long an event stays in the status text
+DEAD_AFTER = 3.0  # s without a heartbeat before the viewer calls the controller unresponsive
+
+
+def _solver_choices() -> tuple[str, ...]:
+    try:
+        from dualarm_qp.solvers import available_solvers
+
+        have = set(available_solvers())
+        return tuple(s for s in SOLVERS if s in have) or SOLVERS
+    except Exception:
+        return SOLVERS
+
+
+class Panel:
+    """Builds the panel, wires every control and gizmo to the :class:`ControlProcess`, and
+    refreshes the status text and plots from the published state."""
+
+    def __init__(self, server: viser.ViserServer, proc: ControlProcess, scene: Scene, entries):
+        self.server = server
+        self.proc = proc
+        self.scene = scene
+        self.entries = entries
+        self.bad_inputs = 0
+        self.dragging = {"rel": False, "ref": False, "base0": False, "base1": False}
+        self._seen_rel = -1
+        self._seen_ref = -1
+        self._last_status = 0.0
+        self._last_plot = 0.0
+        self._last_notice_id = 0
+        self._notice = ("", 0.0)
+        self._ring_seen = 0
+        self._dead_reported = False
+        self._timing = (0.0, 0.0)
+        self._last_sim_time = 0.0
+        self.hist_t = np.zeros(0)
+        self.hist = {k: np.zeros(0) for k in ("rel_mm", "solve_ms", "solve_max_ms", "vel_pct")}
+        gui = server.gui
+        gui.configure_theme(control_width="medium", dark_mode=False)
+        self.status = gui.add_markdown("**dualarm-qp** — starting the controller…")
+        self._build_teleop(gui)
+        self._build_scenarios(gui)
+        self._build_controller(gui, proc.settings)
+        self._build_plots(gui)
+        self._wire_gizmos(scene)
+
+    # -- validation ----------------------------------------------------------------------------
+    def reject(self, what: str, value) -> None:
+        """Log and count a value a browser sent that we do not accept."""
+        self.bad_inputs += 1
+        log.warning("ignored bad GUI value %r for %s", value, what)
+        with self.proc.commands() as f:
+            f.bad_input[()] += 1
+
+    def _number(self, handle, what: str, lo: float, hi: float, apply) -> None:
+        """Wire a numeric input: finite and within [lo, hi], else rejected and reverted."""
+        good = [handle.value]
+
+        @handle.on_update
+        async def _(event) -> None:
+            x = handle.value
+            ok = isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
+            if not ok or not lo <= x <= hi:
+                self.reject(what, x)
+                handle.value = good[0]
+                return
+            if x == good[0] and event.client is None:
+                return  # our own revert
+            good[0] = x
+            apply(float(x))
+
+    def _choice(self, handle, what: str, options, apply) -> None:
+        good = [handle.value]
+
+        @handle.on_update
+        async def _(event) -> None:
+            x = handle.value
+            if x not in options:
+                self.reject(what, x)
+                handle.value = good[0]
+                return
+            good[0] = x
+            apply(x)
+
+    def _checkbox(self, handle, apply) -> None:
+        @handle.on_update
+        async def _(event) -> None:
+            apply(bool(handle.value))
+
+    # -- the panel -------------------------------------------------------------------------
+    def _build_teleop(self, gui) -> None:
+        proc = self.proc
+        with gui.add_folder("Teleoperation"):
+            self.hold_button = gui.add_button(
+                "Hold (E-stop)", color="red", hint="Zero velocity at once, until released"
+            )
+            self.release_button = gui.add_button("Release hold", color="green")
+            self.reset_button = gui.add_button(
+                "Reset", hint="Back to the start pose; targets dropped"
+            )
+            self.reference_box = gui.add_checkbox(
+                "A's world target (secondary)",
+                True,
+                hint="A's end-effector pose in the world, the paper's secondary task",
+            )
+            self.base_boxes = [
+                gui.add_checkbox("Command base A", False, hint="Follow base A's gizmo"),
+                gui.add_checkbox("Command base B", False, hint="Follow base B's gizmo"),
+            ]
+            self.spin = gui.add_slider(
+                "Spin A's joint six (rev/s)",
+                min=-3.0,
+                max=3.0,
+                step=0.05,
+                initial_value=0.0,
+                hint="Impose a speed on A's joint six; try it with the 'no Psi' form",
+            )
+            self.restart_button = gui.add_button(
+                "Restart controller", hint="Start a new control process", visible=False
+            )
+
+        @self.hold_button.on_click
+        async def _(event) -> None:
+            proc.hold(True)
+
+        @self.release_button.on_click
+        async def _(event) -> None:
+            proc.hold(False)
+
+        @self.reset_button.on_click
+        async def _(event) -> None:
+            proc.reset()
+
+        @self.restart_button.on_click
+        async def _(event) -> None:
+            log.info("restarting the control process")
+            self._dead_reported = False
+            self.proc.restart()
+
+        self._checkbox(self.reference_box, self._set_reference)
+        for i, box in enumerate(self.base_boxes):
+            self._checkbox(box, lambda on, i=i: proc.set_base(i, commanded=on))
+        self._number(self.spin, "spin (rev/s)", SPIN_RANGE[0], SPIN_RANGE[1], proc.set_spin)
+
+    def _set_reference(self, on: bool) -> None:
+        self.proc.set_reference_enabled(on)
+        self.scene.reference_gizmo.visible = on
+
+    def _build_scenarios(self, gui) -> None:
+        with gui.add_folder("Scenarios"):
+            labels = tuple(e.label for e in self.entries) or ("(none for these robots)",)
+            self.scenario_menu = gui.add_dropdown("Scenario", labels, initial_value=labels[0])
+            self.play_button = gui.add_button("Play", disabled=not self.entries, icon=None)
+            self.pause_button = gui.add_button("Pause", disabled=not self.entries)
+            self.stop_button = gui.add_button("Stop", disabled=not self.entries)
+            self.scenario_text = gui.add_markdown("")
+        self._scenario_labels = labels
+
+        @self.play_button.on_click
+        async def _(event) -> None:
+            label = self.scenario_menu.value
+            if label not in self._scenario_labels or not self.entries:
+                self.reject("scenario", label)
+                return
+            self.proc.scenario(self._scenario_labels.index(label), play=True)
+
+        @self.pause_button.on_click
+        async def _(event) -> None:
+            m = self.proc.mirror
+            self.proc.scenario(int(m.f.scenario_index[()]), play=False)
+
+        @self.stop_button.on_click
+        async def _(event) -> None:
+            self.proc.scenario(-1, play=False)
+
+        self._choice(self.scenario_menu, "scenario", labels, lambda x: None)
+
+    def _build_controller(self, gui, s: Settings) -> None:
+        proc = self.proc
+        solvers = _solver_choices()
+        with gui.add_folder("Controller", expand_by_default=False):
+            hier = gui.add_dropdown("Hierarchy", HIERARCHIES, initial_value=s.hierarchy)
+            form = gui.add_dropdown(
+                "Jacobian", FORM_LABELS, initial_value=FORM_LABELS[FORMS.index(s.form)]
+            )
+            solver = gui.add_dropdown("Solver", solvers, initial_value=s.solver)
+            base = gui.add_dropdown("Base type", BASE_CHOICES, initial_value=s.base)
+            accel = gui.add_checkbox("Acceleration limit", s.acceleration_limit)
+            sliders = {}
+            specs = {
+                "rel_gain": ("Relative gain (1/s)", 0.5),
+                "ref_gain": ("Secondary gain (1/s)", 0.1),
+                "max_lin_speed": ("Target speed cap (m/s)", 0.01),
+                "max_ang_speed": ("Target turn cap (rad/s)", 0.05),
+                "velocity_scale": ("Velocity limits (×)", 0.05),
+                "stale_timeout": ("Stale input hold (s)", 0.01),
+            }
+            for name, (label, step) in specs.items():
+                lo, hi, _ = RANGES[name]
+                sliders[name] = gui.add_slider(
+                    label, min=lo, max=hi, step=step, initial_value=getattr(s, name)
+                )
+        self.controls = {"hierarchy": hier, "form": form, "solver": solver, "base": base}
+        self.controls.update(sliders)
+        self._choice(hier, "hierarchy", HIERARCHIES, lambda x: proc.update_settings(hierarchy=x))
+        self._choice(
+            form,
+            "Jacobian form",
+            FORM_LABELS,
+            lambda x: proc.update_settings(form=FORMS[FORM_LABELS.index(x)]),
+        )
+        self._choice(solver, "solver", solvers, lambda x: proc.update_settings(solver=x))
+        self._choice(base, "base type", BASE_CHOICES, lambda x: proc.update_settings(base=x))
+        self._checkbox(accel, lambda on: proc.update_settings(acceleration_limit=on))
+        for name, handle in sliders.items():
+            lo, hi, _ = RANGES[name]
+            self._number(
+                handle, name, lo, hi, lambda x, name=name: proc.update_settings(**{name: x})
+            )
+
+    def _build_plots(self, gui) -> None:
+        t = np.zeros(2)
+        z = np.zeros(2)
+        common = {"aspect": 2.2, "legend": {"show": True}}
+        with gui.add_folder("Plots"):
+            self.plot_err = gui.add_uplot(
+                (t, z),
+                ({"label": "t (s)"}, {"label": "relative error (mm)", "stroke": "#1f9bb0"}),
+                title="Relative position error",
+                **common,
+            )
+            self.plot_solve = gui.add_uplot(
+                (t, z, z),
+                (
+                    {"label": "t (s)"},
+                    {"label": "median (ms)", "stroke": "#555"},
+                    {"label": "max (ms)", "stroke": "#e07020"},
+                ),
+                title="QP solve time per 100 ms",
+                **common,
+            )
+            self.plot_vel = gui.add_uplot(
+                (t, z, z),
+                (
+                    {"label": "t (s)"},
+                    {"label": "max |v|/limit (%)", "stroke": "#c03070"},
+                    {"label": "limit", "stroke": "#999", "dash": (4.0, 4.0)},
+                ),
+                title="Largest joint velocity vs its limit",
+                scales={"y": {"auto": False, "range": (0.0, 110.0)}},
+                **common,
+            )
+
+    # -- gizmos ----------------------------------------------------------------------------
+    def _wire_gizmos(self, scene: Scene) -> None:
+        proc = self.proc
+
+        def pose_handler(gizmo, key: str, send) -> None:
+            good = [np.r_[gizmo.position, gizmo.wxyz]]
+
+            @gizmo.on_update
+            async def _(event) -> None:
+                x = np.r_[gizmo.position, gizmo.wxyz]
+                if event.phase == "start":
+                    self.dragging[key] = True
+                    proc.set_drag(key, True)
+                if valid_pose7(x) and np.abs(x[:3]).max() < 100.0:
+                    good[0] = x
+                    send(x)
+                else:
+                    self.reject(f"{key} gizmo pose", x.tolist())
+                    gizmo.position, gizmo.wxyz = tuple(good[0][:3]), tuple(good[0][3:])
+                if event.phase == "end":
+                    self.dragging[key] = False
+                    proc.set_drag(key, False)
+
+        pose_handler(scene.relative_gizmo, "rel", proc.set_relative_goal)
+
+        def send_reference(x) -> None:
+            if not self.reference_box.value:
+                self.reference_box.value = True  # grabbing the gizmo turns the task on
+            proc.set_reference_goal(x)
+
+        pose_handler(scene.reference_gizmo, "ref", send_reference)
+
+        for i, gizmo in enumerate(scene.base_gizmos):
+
+            def base_handler(gizmo=gizmo, i=i) -> None:
+                key = f"base{i}"
+
+                @gizmo.on_update
+                async def _(event) -> None:
+                    if event.phase == "start":
+                        self.dragging[key] = True
+                    p, wxyz = np.asarray(gizmo.position), np.asarray(gizmo.wxyz)
+                    if not (np.all(np.isfinite(p)) and np.all(np.isfinite(wxyz))):
+                        self.reject(f"base {'AB'[i]} gizmo pose", [*p, *wxyz])
+                    else:
+                        goal = (float(p[0]), float(p[1]), wxyz_yaw(wxyz))
+                        if not self.base_boxes[i].value:
+                            self.base_boxes[i].value = True  # grabbing it commands the base
+                        proc.set_base(i, goal=goal, commanded=True)
+                    if event.phase == "end":
+                        self.dragging[key] = False
+
+            base_handler()
+
+    def sync_gizmos(self, m: Mirror) -> None:
+        """Put the gizmos where the controller's goals are, unless the user is dragging them:
+        after a reset, a scenario tick, or when an unreachable target was pulled back."""
+        f = m.f
+        sc = self.scene
+        v = int(f.rel_goal_version[()])
+        if v != self._seen_rel and not self.dragging["rel"] and valid_pose7(f.rel_goal):
+            sc.relative_gizmo.position = tuple(f.rel_goal[:3])
+            sc.relative_gizmo.wxyz = tuple(f.rel_goal[3:])
+            self._seen_rel = v
+        v = int(f.ref_goal_version[()])
+        if v != self._seen_ref and not self.dragging["ref"] and valid_pose7(f.ref_goal):
+            sc.reference_gizmo.position = tuple(f.ref_goal[:3])
+            sc.reference_gizmo.wxyz = tuple(f.ref_goal[3:])
+            self._seen_ref = v
+        for i, gizmo in enumerate(sc.base_gizmos):
+            if self.dragging[f"base{i}"]:
+                continue
+            pose = f.base_goal[i] if f.base_cmd[i] else f.base_pose[i]
+            gizmo.position = (float(pose[0]), float(pose[1]), 0.02)
+            gizmo.wxyz = yaw_wxyz(float(pose[2]))
+            mobile = BASE_KINDS[int(f.base_kind[i])] != "fixed"
+            if self.base_boxes[i].disabled == mobile:
+                self.base_boxes[i].disabled = not mobile
+
+    # -- live status -----------------------------------------------------------------------
+    def update(self, m: Mirror, now: float) -> None:
+        """Refresh status text (5 Hz) and plots (10 Hz) from the state ``m``."""
+        f = m.f
+        if f.notice_id[()] != self._last_notice_id:
+            self._last_notice_id = int(f.notice_id[()])
+            self._notice = (m.text("notice"), now)
+        if now - self._last_plot >= PLOT_PERIOD and f.ready[()]:
+            self._last_plot = now
+            self._update_plots(m)
+        if now - self._last_status >= STATUS_PERIOD:
+            self._last_status = now
+            self.status.content = self.status_text(m, now)
+            self._update_scenario_text(m)
+
+    def _ring_window(self, m: Mirror, ring: str, since: int) -> np.ndarray:
+        n = int(m.f.ring_index[()])
+        k = max(0, min(n - since, RING))
+        idx = np.arange(n - k, n) % RING
+        return getattr(m.f, ring)[idx]
+
+    def _update_plots(self, m: Mirror) -> None:
+        f = m.f
+        t = float(f.sim_time[()])
+        if t < self._last_sim_time:  # reset: start the plots afresh
+            self.hist_t = np.zeros(0)
+            self.hist = {k: np.zeros(0) for k in self.hist}
+            self.scene.reset_trails(m)
+        self._last_sim_time = t
+        n = int(f.ring_index[()])
+        solves = self._ring_window(m, "solve_ring", self._ring_seen) * 1e3
+        self._ring_seen = n
+        med = float(np.median(solves)) if solves.size else 0.0
+        mx = float(solves.max()) if solves.size else 0.0
+        sample = {
+            "rel_mm": float(f.rel_pos_err[()]) * 1e3,
+            "solve_ms": med,
+            "solve_max_ms": mx,
+            "vel_pct": float(f.vel_ratio[()]) * 100.0,
+        }
+        self.hist_t = np.r_[self.hist_t, t][-PLOT_POINTS:]
+        for k, val in sample.items():
+            self.hist[k] = np.r_[self.hist[k], val][-PLOT_POINTS:]
+        if self.hist_t.size < 2:
+            return
+        tt = self.hist_t
+        self.plot_err.data = (tt, self.hist["rel_mm"])
+        self.plot_solve.data = (tt, self.hist["solve_ms"], self.hist["solve_max_ms"])
+        self.plot_vel.data = (tt, self.hist["vel_pct"], np.full(tt.size, 100.0))
+
+    def timing(self, m: Mirror) -> tuple[float, float]:
+        """(p50, p99) of the tick period over the last second, in seconds."""
+        n = int(m.f.ring_index[()])
+        rate = float(m.f.rate_target[()]) or 1000.0
+        per = self._ring_window(m, "period_ring", n - int(rate))
+        per = per[per > 0]
+        if per.size < 10:
+            return self._timing
+        self._timing = (float(np.percentile(per, 50)), float(np.percentile(per, 99)))
+        return self._timing
+
+    def status_text(self, m: Mirror, now: float) -> str:
+        f = m.f
+        proc = self.proc
+        lines = []
+        if not proc.alive:
+            code = proc.exitcode
+            lines.append(
+                "### ⛔ Control process stopped"
+                + (f" (exit code {code})" if code is not None else "")
+                + "\nThe robot is not being controlled. Press **Restart controller**."
+            )
+            self._report_dead(
+                "the control process stopped" + (f" (exit code {code})" if code is not None else "")
+            )
+        elif not f.ready[()]:
+            lines.append("**Starting the controller…**")
+        elif proc.heartbeat_age() > DEAD_AFTER:
+            lines.append(f"### ⚠ Control process not responding ({proc.heartbeat_age():.0f} s)")
+            self._report_dead("the control process is not responding")
+        if self.restart_button.visible == proc.alive:
+            self.restart_button.visible = not proc.alive
+        if f.ready[()]:
+            p50, p99 = self.timing(m)
+            status = (
+                STATUS_CODES[int(f.status[()])] if 0 <= f.status[()] < len(STATUS_CODES) else "?"
+            )
+            lines.append(
+                f"**Tick** {f.rate_hz[()]:.0f} Hz (target {f.rate_target[()]:.0f}) · "
+                f"period p50 {p50 * 1e3:.2f} ms, p99 {p99 * 1e3:.2f} ms"
+            )
+            lines.append(
+                f"**QP** `{status}` · solve {f.solve_time[()] * 1e3:.2f} ms · "
+                f"tick {f.tick_time[()] * 1e3:.2f} ms · failures {int(f.failures[()])}"
+            )
+            lines.append(
+                f"**Relative error** {f.rel_pos_err[()] * 1e3:.2f} mm · "
+                f"{math.degrees(f.rel_rot_err[()]):.2f}°"
+            )
+            if f.ref_enabled[()]:
+                lines.append(
+                    f"**A's world error** {f.ref_pos_err[()] * 1e3:.2f} mm · "
+                    f"{math.degrees(f.ref_rot_err[()]):.2f}°"
+                )
+            nv = int(f.nv[()])
+            active = [i for i in range(nv) if f.active[i]]
+            names_now = _velocity_names(m, self.scene)
+            act = ", ".join(names_now[i] for i in active[:8]) or "none"
+            if len(active) > 8:
+                act += f" (+{len(active) - 8})"
+            lines.append(f"**Active limits** {act}")
+            j = int(f.vel_ratio_index[()])
+            jn = names_now[j] if 0 <= j < len(names_now) else "?"
+            lines.append(f"**Largest |v|/limit** {f.vel_ratio[()] * 100:.0f} % ({jn})")
+            if f.hold[()]:
+                lines.append("### 🛑 HOLD: zero velocity commanded")
+            if f.stale[()]:
+                lines.append(
+                    "**⚠ Teleop input stale**: no update during the drag, holding the last target"
+                )
+            if f.unreachable[()]:
+                err = np.linalg.norm(f.rel_goal[:3] - f.rel_pose[:3]) * 1e3
+                lines.append(
+                    f"**⚠ Target out of reach**: moving as close as the limits allow "
+                    f"({err:.0f} mm short); released, the target moves to the reachable pose"
+                )
+            err = m.text("error")
+            if err:
+                lines.append(f"**Controller error** `{err}`")
+        text, t0 = self._notice
+        if text and now - t0 < NOTICE_SECONDS:
+            lines.append(f"*{text}*")
+        return "\n\n".join(lines)
+
+    def _report_dead(self, what: str) -> None:
+        if self._dead_reported:
+            return
+        self._dead_reported = True
+        log.error("%s: the viewer keeps running; press 'Restart controller'", what)
+        for client in self.server.get_clients().values():
+            try:
+                client.add_notification(
+                    title="Controller stopped",
+                    body=f"{what}. Press 'Restart controller'.",
+                    color="red",
+                    with_close_button=True,
+                )
+            except Exception:  # a client that left mid-call is not our problem
+                pass
+
+    def _update_scenario_text(self, m: Mirror) -> None:
+        f = m.f
+        idx = int(f.scenario_index[()])
+        if idx < 0 or idx >= len(self.entries):
+            self.scenario_text.content = ""
+            return
+        e = self.entries[idx]
+        state = (
+            "finished"
+            if f.scenario_done[()]
+            else ("playing" if f.scenario_playing[()] else "paused")
+        )
+        self.scenario_text.content = (
+            f"**{e.label}** {state}: {f.scenario_time[()]:.1f} / {f.scenario_duration[()]:.1f} s"
+            + (f"\n\n{e.description}" if e.description else "")
+        )
+
+
+def _velocity_names(m: Mirror, scene: Scene) -> list[str]:
+    """Names of v's components for the base kinds in force."""
+    out = []
+    kinds = [BASE_KINDS[int(k)] for k in m.f.base_kind]
+    base_names = {"fixed": (), "omni": ("vx", "vy", "w_yaw"), "diff_drive": ("v_forward", "w_yaw")}
+    for tag, kind, robot in (
+        ("A", kinds[0], scene.system.robot_a),
+        ("B", kinds[1], scene.system.robot_b),
+    ):
+        out += [f"{tag}.{n}" for n in base_names[kind]]
+        out += [f"{tag}.{n}" for n in robot.joint_names]
+    return out
+
+
+__all__ = ["Panel"]

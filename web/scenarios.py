@@ -1,0 +1,167 @@
+"""Shipped scenarios played live in the browser, through :mod:`dualarm_qp.scenario`.
+
+The viewer lists the scenarios whose robots are the ones on screen (same arm and base URDFs),
+one entry per variant (e.g. the paper runs "with_psi" and "without_psi"). The control process
+plays an entry in real time: it adopts the scenario's system and controller, starts from the
+scenario's start configuration, and every tick hands the controller the trajectory's targets
+and feed-forward twists and imposes the scenario's spins and base drives, exactly as
+``Scenario.run()`` does offline. When it finishes (or is stopped) the viewer's own controller
+takes over again where the robot is.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+
+@dataclass
+class ScenarioEntry:
+    """One playable (scenario, variant): what the dropdown shows and the control process loads."""
+
+    path: Path
+    variant: str
+    label: str
+    description: str
+    duration: float
+
+    def spec(self) -> str:
+        return f"{self.path}::{self.variant}"
+
+
+def _same_robots(a, b) -> bool:
+    def key(system):
+        return [
+            (r.urdf.resolve(), r.base_urdf.resolve() if r.base_urdf else None, r.ee_frame)
+            for r in (system.robot_a, system.robot_b)
+        ]
+
+    return key(a) == key(b)
+
+
+def list_scenarios(system, folder: Path | None = None) -> tuple[list[ScenarioEntry], list[str]]:
+    """Entries playable on ``system``'s robots, and a note per file skipped (and why)."""
+    from dualarm_qp.resources import scenarios_dir
+    from dualarm_qp.scenario import Scenario
+
+    folder = folder or scenarios_dir()
+    entries, skipped = [], []
+    for path in sorted(Path(folder).glob("*.toml")):
+        try:
+            sc = Scenario.load(path)
+        except Exception as exc:  # a broken shipped file must not take the viewer down
+            skipped.append(f"{path.name}: {exc}")
+            continue
+        if not _same_robots(sc.system, system):
+            skipped.append(f"{path.name}: other robots ({sc.preset})")
+            continue
+        for var in sc.variants:
+            label = sc.name if len(sc.variants) == 1 else f"{sc.name} · {var.name}"
+            entries.append(ScenarioEntry(path, var.name, label, sc.description, sc.duration))
+    return entries, skipped
+
+
+class ScenarioPlayer:
+    """Plays one scenario variant inside the :class:`~.control_process.ControlLoop`."""
+
+    def __init__(self, scenario, variant):
+        self.scenario = scenario
+        self.variant = variant
+        self.name = (
+            scenario.name if len(scenario.variants) == 1 else (f"{scenario.name} · {variant.name}")
+        )
+        self.duration = float(scenario.duration)
+        self.time = 0.0
+        self.done = False
+        self.rel = self.ref = None
+        self.windows = []
+        self.imposed_now: dict[int, float] = {}
+
+    @classmethod
+    def load(cls, spec: str | Path) -> ScenarioPlayer:
+        """``"path::variant"`` (or a path: its first variant)."""
+        from dualarm_qp.errors import DualArmError
+        from dualarm_qp.scenario import Scenario
+
+        path, _, name = str(spec).partition("::")
+        sc = Scenario.load(path)
+        names = [v.name for v in sc.variants]
+        if name and name not in names:
+            raise DualArmError(f"{path}: no variant {name!r}; expected one of {names}")
+        var = sc.variants[names.index(name) if name else 0]
+        return cls(sc, var)
+
+    def start(self, loop) -> None:
+        from dualarm_qp.trajectory import VelocityWindow
+
+        sc = self.scenario
+        q0, self.rel, self.ref = sc.start_configuration()
+        ctrl = self.variant.controller.build(
+            sc.system, loop.dt, with_reference=self.ref is not None
+        )
+        loop.adopt(sc.system, ctrl, q0)
+        names = sc.system.velocity_names
+        spins = [
+            VelocityWindow(
+                s.start,
+                s.end,
+                (names.index(s.joint),),
+                np.array([2.0 * math.pi * s.rev_s]),
+                s.ramp_in,
+                s.ramp_out,
+                kind="spin",
+            )
+            for s in sc.spins
+        ]
+        self.windows = list(sc.base_windows) + spins
+        self.imposed_now = {}
+        self.time = 0.0
+        self.done = False
+        self._apply(loop, 0.0)
+
+    def _apply(self, loop, t: float) -> None:
+        from dualarm_qp.trajectory import imposed_velocities
+
+        ctrl = loop.ctrl
+        T23, tw23 = self.rel.sample(t)
+        ctrl.set_relative_target(T23, tw23)
+        if self.ref is not None:
+            T02, tw02 = self.ref.sample(t)
+            ctrl.set_reference_target(T02, tw02)
+        new = imposed_velocities(self.windows, t, loop.system.nv)
+        self._impose(loop, new)
+        loop.rel_goal_version += 1  # the gizmos follow the scenario's targets
+        loop.ref_goal_version += 1
+
+    def _impose(self, loop, new: dict[int, float]) -> None:
+        for i in self.imposed_now.keys() - new.keys():
+            loop.ctrl.set_joint_velocity(i, None)
+        for i, val in new.items():
+            loop.ctrl.set_joint_velocity(i, val)
+        self.imposed_now = new
+        loop.imposed[:] = False
+        for i in new:
+            loop.imposed[i] = True
+
+    def advance(self, loop, dt: float) -> None:
+        """One tick of playback (the loop's dt: real time, whatever the file's dt)."""
+        if self.done:
+            return
+        self.time = min(self.time + dt, self.duration)
+        if self.time >= self.duration - 1e-12:
+            self.done = True
+            self.stop(loop)
+            return
+        self._apply(loop, self.time)
+
+    def pause(self, loop) -> None:
+        """Targets stay; imposed spins and drives stop until play resumes."""
+        self._impose(loop, {})
+
+    def stop(self, loop) -> None:
+        """Hand the robot back to the viewer's controller, where it is now."""
+        self._impose(loop, {})
+        loop.take_over_from_scenario()

@@ -1,0 +1,213 @@
+"""The 3D scene: ground grid, both robots from their URDFs, end-effector frames, base trails
+and the teleoperation gizmos.
+
+Scene tree (viser names; poses are parent-from-child, metres and ``wxyz`` quaternions):
+
+- ``/robot_a`` (``/robot_b``): the base frame on the ground, moved to the base's ``(x, y, yaw)``;
+  under it ``base`` (the base URDF) and ``mount`` (the arm root {1} / {4}, at the preset's
+  mount pose) holding the arm URDF.
+- ``/ee_a``: A's end-effector {2}; ``/ee_b``: B's tool {3}, both in the world.
+- ``/ee_a/relative_target``: the gizmo of ``2T3*``, parented under {2}, so its local pose *is*
+  the relative target and it rides along when A moves.
+- ``/reference_target``: the gizmo of ``0T2*`` (A's end-effector in the world, the secondary).
+- ``/base_target_a`` (``_b``): planar gizmos (x, y, yaw) for commanding the bases.
+- ``/trail_a`` (``_b``): the fading path of each base.
+
+The robots get one colour each (teal A, orange B), so they are told apart at a glance (and a
+test can find both by pixel colour).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import viser
+from viser.extras import ViserUrdf
+
+from .shared_state import BASE_KINDS, Mirror
+
+ARM_COLORS = ((0.10, 0.62, 0.70), (0.95, 0.50, 0.10))  # A teal, B orange
+BASE_COLORS = ((0.06, 0.36, 0.42), (0.60, 0.30, 0.05))
+TRAIL_COLORS = ((60, 70, 200), (200, 50, 130))  # distinct from the robots' own hues
+BACKGROUND = np.array([245, 245, 245], dtype=float)
+TRAIL_POINTS = 240  # samples kept per trail
+TRAIL_SPACING = 0.01  # m between samples
+
+
+def yaw_wxyz(yaw: float) -> tuple[float, float, float, float]:
+    return (math.cos(yaw / 2.0), 0.0, 0.0, math.sin(yaw / 2.0))
+
+
+def wxyz_yaw(wxyz) -> float:
+    w, x, y, z = (float(c) for c in wxyz)
+    return math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+
+
+def se3_wxyz(R: np.ndarray) -> tuple[float, float, float, float]:
+    import pinocchio as pin
+
+    q = pin.Quaternion(R)
+    return (q.w, q.x, q.y, q.z)
+
+
+class Trail:
+    """A fading polyline of the last ``TRAIL_POINTS`` base positions, newest brightest."""
+
+    def __init__(self, server: viser.ViserServer, name: str, color, start_xy):
+        self.pts = np.tile(np.array([start_xy[0], start_xy[1], 0.005]), (TRAIL_POINTS, 1))
+        fade = np.linspace(0.0, 1.0, TRAIL_POINTS - 1)[:, None]  # oldest 0 .. newest 1
+        c = BACKGROUND + (np.array(color, dtype=float) - BACKGROUND) * fade
+        self.colors = np.repeat(c[:, None, :], 2, axis=1).astype(np.uint8)
+        self.handle = server.scene.add_line_segments(
+            name, self._segments(), self.colors, thickness=0.012
+        )
+
+    def _segments(self) -> np.ndarray:
+        return np.stack([self.pts[:-1], self.pts[1:]], axis=1).astype(np.float32)
+
+    def push(self, xy) -> bool:
+        """Add the base position if it moved; True if the trail changed."""
+        if math.hypot(xy[0] - self.pts[-1, 0], xy[1] - self.pts[-1, 1]) < TRAIL_SPACING:
+            return False
+        self.pts[:-1] = self.pts[1:]
+        self.pts[-1, :2] = xy
+        self.handle.points = self._segments()
+        return True
+
+    def reset(self, xy) -> None:
+        self.pts[:, 0], self.pts[:, 1] = xy[0], xy[1]
+        self.handle.points = self._segments()
+
+
+class RobotView:
+    """One robot: base frame, base URDF, mount frame, arm URDF; updated from q."""
+
+    def __init__(self, server: viser.ViserServer, tag: str, robot, index: int):
+        self.tag = tag
+        self.index = index
+        self.robot = robot
+        root = f"/robot_{tag}"
+        x, y, yaw = robot.base.placement
+        self.frame = server.scene.add_frame(
+            root, show_axes=False, position=(x, y, 0.0), wxyz=yaw_wxyz(yaw)
+        )
+        self.base_urdf = None
+        if robot.base_urdf is not None:
+            server.scene.add_frame(f"{root}/base", show_axes=False)
+            self.base_urdf = ViserUrdf(
+                server,
+                robot.base_urdf,
+                root_node_name=f"{root}/base",
+                mesh_color_override=BASE_COLORS[index],
+            )
+        m = robot.mount
+        server.scene.add_frame(
+            f"{root}/mount",
+            show_axes=False,
+            position=tuple(m.translation),
+            wxyz=se3_wxyz(m.rotation),
+        )
+        self.arm = ViserUrdf(
+            server,
+            robot.urdf,
+            root_node_name=f"{root}/mount",
+            mesh_color_override=ARM_COLORS[index],
+        )
+        # The URDF's actuated joints, in the order update_cfg wants, from Pinocchio's order.
+        names = list(self.arm.get_actuated_joint_names())
+        self.order = np.array([robot.joint_names.index(n) for n in names], dtype=int)
+        self.n_arm = len(robot.joint_names)
+        self._last_q = None
+        self._last_pose = None
+
+    def update(self, pose_xy_yaw, q_arm: np.ndarray) -> None:
+        x, y, yaw = (float(c) for c in pose_xy_yaw)
+        pose = (round(x, 5), round(y, 5), round(yaw, 5))
+        if pose != self._last_pose:
+            self.frame.position = (x, y, 0.0)
+            self.frame.wxyz = yaw_wxyz(yaw)
+            self._last_pose = pose
+        # update_cfg costs ~2 ms: only when the joints moved.
+        if self._last_q is None or np.max(np.abs(q_arm - self._last_q)) > 1e-5:
+            self.arm.update_cfg(q_arm[self.order])
+            self._last_q = q_arm.copy()
+
+
+class Scene:
+    """Everything in the 3D view, and the gizmos' handles for the GUI to wire up."""
+
+    def __init__(self, server: viser.ViserServer, system):
+        self.server = server
+        self.system = system
+        sc = server.scene
+        sc.set_up_direction("+z")
+        sc.add_grid(
+            "/grid",
+            width=12.0,
+            height=12.0,
+            cell_size=0.25,
+            section_size=1.0,
+            position=(0.6, 0.0, 0.0),
+        )
+        self.robots = [
+            RobotView(server, "a", system.robot_a, 0),
+            RobotView(server, "b", system.robot_b, 1),
+        ]
+        self.ee_a = sc.add_frame("/ee_a", axes_length=0.08, axes_radius=0.006)
+        self.ee_b = sc.add_frame("/ee_b", axes_length=0.08, axes_radius=0.006)
+        self.relative_gizmo = sc.add_transform_controls(
+            "/ee_a/relative_target", scale=0.22, line_width=3.0, depth_test=False
+        )
+        self.reference_gizmo = sc.add_transform_controls(
+            "/reference_target", scale=0.16, line_width=2.0, opacity=0.7, depth_test=False
+        )
+        self.base_gizmos = []
+        for tag, r in (("a", system.robot_a), ("b", system.robot_b)):
+            x, y, yaw = r.base.placement
+            self.base_gizmos.append(
+                sc.add_transform_controls(
+                    f"/base_target_{tag}",
+                    scale=0.45,
+                    active_axes=(True, True, False),
+                    disable_sliders=True,
+                    depth_test=False,
+                    opacity=0.8,
+                    position=(x, y, 0.02),
+                    wxyz=yaw_wxyz(yaw),
+                    visible=bool(r.base.nq),
+                )
+            )
+        self.trails = [
+            Trail(server, f"/trail_{tag}", TRAIL_COLORS[i], r.base.placement[:2])
+            for i, (tag, r) in enumerate((("a", system.robot_a), ("b", system.robot_b)))
+        ]
+        server.initial_camera.position = (-0.9, -2.4, 1.7)
+        server.initial_camera.look_at = (0.6, 0.0, 0.45)
+
+    def arm_slices(self, m: Mirror) -> tuple[slice, slice, list[int]]:
+        """Where each arm's joints sit in the published q, for the base kinds in force."""
+        kinds = [BASE_KINDS[int(k)] for k in m.f.base_kind]
+        nb = [0 if k == "fixed" else 3 for k in kinds]
+        na, nb_arm = self.robots[0].n_arm, self.robots[1].n_arm
+        sa = slice(nb[0], nb[0] + na)
+        start_b = nb[0] + na + nb[1]
+        return sa, slice(start_b, start_b + nb_arm), nb
+
+    def update(self, m: Mirror) -> None:
+        """Move everything to the published state (call inside ``server.atomic()``)."""
+        f = m.f
+        sa, sb, nb = self.arm_slices(m)
+        q = f.q
+        for robot, sl, i in ((self.robots[0], sa, 0), (self.robots[1], sb, 1)):
+            robot.update(f.base_pose[i], q[sl])
+            self.trails[i].push(f.base_pose[i][:2])
+            self.base_gizmos[i].visible = bool(nb[i])
+        self.ee_a.position = tuple(f.ee_a[:3])
+        self.ee_a.wxyz = tuple(f.ee_a[3:])
+        self.ee_b.position = tuple(f.ee_b[:3])
+        self.ee_b.wxyz = tuple(f.ee_b[3:])
+
+    def reset_trails(self, m: Mirror) -> None:
+        for i in range(2):
+            self.trails[i].reset(m.f.base_pose[i][:2])

@@ -1,0 +1,181 @@
+"""Teleoperation inputs for the control process: smooth goals from ~20 Hz drags, and bases.
+
+- :class:`GoalInterpolator` turns gizmo samples that arrive every ~50 ms into a target that
+  moves smoothly every tick (a first-order hold, one sample interval behind), with the
+  feed-forward twist of that motion. The controller's :class:`~dualarm_qp.tasks.pose.PoseTarget`
+  then caps the speed (``max_speed``), so a fast drag never jerks the arms.
+- :class:`BasePoseTask` drives a mobile base to a planar goal ``(x, y, yaw)`` from its gizmo,
+  as one more weighted task in the same QP. A base that is not commanded is left to the QP.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pinocchio as pin
+
+from dualarm_qp.tasks import Task
+
+
+class GoalInterpolator:
+    """Piecewise-geodesic interpolation between teleop samples.
+
+    A new sample ``T_k`` received at time ``t_k`` starts a ramp from wherever the output is now
+    to ``T_k``, lasting the interval since the previous sample (clipped to
+    ``[min_interval, max_interval]``; ``default_interval`` for the first sample of a drag).
+    Translation is linear and rotation follows ``R0 exp(s log(R0^T R1))``, so the feed-forward
+    twist is constant over the ramp: ``[(p1 - p0) / D; R0 log(R0^T R1) / D]`` in the parent
+    frame of the pose ({2} for the relative target, the world for the reference target).
+    Without new samples the output stops at the last one: the interpolator never extrapolates.
+    """
+
+    def __init__(
+        self,
+        default_interval: float = 0.05,
+        min_interval: float = 1e-3,
+        max_interval: float = 0.15,
+    ):
+        self.default_interval = default_interval
+        self.min_interval = min_interval
+        self.max_interval = max_interval
+        self.reset(None)
+
+    def reset(self, T: pin.SE3 | None) -> None:
+        """Jump to ``T`` (or forget everything with None)."""
+        self.end = None if T is None else pin.SE3(T)
+        self._p0 = None if T is None else T.translation.copy()
+        self._R0 = None if T is None else T.rotation.copy()
+        self._dp = np.zeros(3)
+        self._w = np.zeros(3)
+        self.t0 = self.t1 = 0.0
+        self.last_sample = None
+        self.pending = False  # a sample not yet handed to the controller
+
+    @property
+    def ramping(self) -> bool:
+        return self.t1 > self.t0
+
+    def push(self, T: pin.SE3, now: float) -> None:
+        """A new sample ``T`` arrived at ``now`` (seconds, the control process's clock)."""
+        if self.end is None:
+            self.reset(T)
+            self.last_sample = now
+            self.pending = True
+            return
+        start, _ = self.sample(now)
+        gap = self.default_interval if self.last_sample is None else now - self.last_sample
+        if gap > self.max_interval:  # the first sample after a pause: assume the nominal rate
+            gap = self.default_interval
+        duration = min(max(gap, self.min_interval), self.max_interval)
+        self._p0 = start.translation.copy()
+        self._R0 = start.rotation.copy()
+        self._dp = T.translation - self._p0
+        self._w = pin.log3(self._R0.T @ T.rotation)
+        self.end = pin.SE3(T)
+        self.t0, self.t1 = now, now + duration
+        self.last_sample = now
+        self.pending = True
+
+    def finish(self) -> None:
+        """Stop the ramp at its end: the output holds the last sample from now on."""
+        if self.end is not None:
+            self.t0 = self.t1 = 0.0
+        self.pending = False
+
+    def sample(self, now: float) -> tuple[pin.SE3 | None, np.ndarray | None]:
+        """``(pose, twist)`` at ``now``; the twist is None when the output is at rest."""
+        if self.end is None or now >= self.t1 or not self.ramping:
+            return self.end, None
+        D = self.t1 - self.t0
+        s = max(0.0, (now - self.t0) / D)
+        R = self._R0 @ pin.exp3(s * self._w)
+        p = self._p0 + s * self._dp
+        twist = np.concatenate([self._dp / D, self._R0 @ self._w / D])
+        return pin.SE3(R, p), twist
+
+
+def wrap_angle(a: float) -> float:
+    return (a + math.pi) % (2.0 * math.pi) - math.pi
+
+
+class BasePoseTask(Task):
+    """Each commanded mobile base to its planar goal: ``d/dt [x, y, yaw] = K e``, speed-capped.
+
+    Rows per mobile base (3 each), with ``c, s = cos, sin(yaw)``: the world-frame planar rate as
+    a function of the base's own velocity coordinates (:mod:`dualarm_qp.robot`):
+
+    - omni ``(vx, vy, w)`` (base frame): ``[[c, -s, 0], [s, c, 0], [0, 0, 1]]``;
+    - diff-drive ``(v_forward, w)``: ``[[c, 0], [s, 0], [0, 1]]`` (least squares: it turns and
+      drives toward the goal, the no-slip constraint stays).
+
+    ``e = [x*, y*, yaw*] - [x, y, yaw]`` with the yaw error wrapped to (-pi, pi]. The desired rate
+    is capped at the base's speed limits so the task never asks for the impossible. A base that
+    is not commanded has weight zero: its rows drop out of the QP.
+    """
+
+    name = "base_pose"
+    level = 2
+
+    def __init__(self, gain: float = 2.0, weight: float = 10.0):
+        super().__init__(weight)
+        self.gain = float(gain)
+        self.goals = [None, None]
+        self._entries = []  # (robot index, q slice, v slice, base, row start)
+        self._mask = np.zeros(0)
+
+    def bind(self, system) -> int:
+        self._entries = []
+        row = 0
+        for i, (r, qs, vs) in enumerate(
+            (
+                (system.robot_a, system.q_base_a, system.v_base_a),
+                (system.robot_b, system.q_base_b, system.v_base_b),
+            )
+        ):
+            if r.base.nq:
+                self._entries.append((i, qs, vs, r.base, row))
+                row += 3
+        self.nrows = row
+        self._mask = np.zeros(row)
+        return row
+
+    @property
+    def mobile(self) -> list[int]:
+        """Indices (0 = A, 1 = B) of the robots with a mobile base."""
+        return [e[0] for e in self._entries]
+
+    def row_weights(self, weight):
+        return weight * self._mask
+
+    def set_goal(self, robot: int, goal: np.ndarray | None) -> None:
+        """Planar goal ``(x, y, yaw)`` for robot 0 (A) or 1 (B); None leaves it to the QP."""
+        self.goals[robot] = None if goal is None else np.array(goal, dtype=float)
+        for i, _, _, _, row in self._entries:
+            self._mask[row : row + 3] = 0.0 if self.goals[i] is None else 1.0
+        self.set_weight(self._weight_arg)
+
+    def compute(self, kin, dt: float) -> None:
+        self.A[:] = 0.0
+        self.b[:] = 0.0
+        for i, qs, vs, base, row in self._entries:
+            goal = self.goals[i]
+            if goal is None:
+                continue
+            x, y, yaw = kin.q[qs]
+            c, s = math.cos(yaw), math.sin(yaw)
+            A = self.A[row : row + 3, vs]
+            if base.nv == 3:
+                A[0, 0], A[0, 1], A[1, 0], A[1, 1], A[2, 2] = c, -s, s, c, 1.0
+            else:
+                A[0, 0], A[1, 0], A[2, 1] = c, s, 1.0
+            e = np.array([goal[0] - x, goal[1] - y, wrap_angle(goal[2] - yaw)])
+            rate = self.gain * e
+            lin = math.hypot(rate[0], rate[1])
+            if lin > base.max_linear:
+                rate[:2] *= base.max_linear / lin
+            rate[2] = max(-base.max_angular, min(base.max_angular, rate[2]))
+            self.b[row : row + 3] = rate
+
+    def error_norms(self) -> tuple[float, float]:
+        return 0.0, 0.0
