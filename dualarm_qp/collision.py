@@ -1,0 +1,583 @@
+"""Collision geometry of the two robots, pair selection, distances and witness-point Jacobians.
+
+Geometry comes from the URDFs' ``<collision>`` elements, loaded with Pinocchio into coal (hpp-fcl)
+objects: every link of both arms, and each mobile base's box (from the preset's ``base_urdf``).
+Distances and witness points are coal's; nothing here computes a distance by hand.
+
+Scene. One *scene* model places every geometry in the world in one Pinocchio call: robot A's
+base (a planar joint, or a fixed frame), its arm appended at the mount, then robot B likewise.
+It is used only to place geometry. The Jacobians of the witness points come from each robot's
+own arm model, mapped through its base into the world, as the rest of the package does.
+
+Pairs (fixed when the model is built, see :func:`select_pairs`):
+
+- arm A x arm B, link by link;
+- each arm x the other robot's base, and base x base;
+- each arm x itself and x its own base, for links that are not adjacent in the kinematic tree
+  and do not touch (distance below ``d_s``) at the zero or the preset's neutral configuration:
+  a joint housing overlapping its neighbour would otherwise be "in collision" for ever;
+- minus the pairs whose bodies never move relative to each other (both on fixed bases);
+- minus the preset's ``allowed_pairs`` (fnmatch patterns on link names such as ``"A.link6"``,
+  ``"B.base"``, ``"A.*"``).
+
+Each tick (:meth:`CollisionModel.compute`): a broad phase with one bounding sphere per geometry
+keeps the pairs whose spheres are closer than the influence distance ``d_i``; coal computes the
+exact distance and witness points of those only; the ``max_pairs`` closest pairs under ``d_i``
+become rows.
+
+Rows. With ``p1``, ``p2`` the witness points on geometry 1 and 2 (world) and ``n`` the unit normal
+from 1 to 2, ``d_dot = n^T (J_p2 - J_p1) v``. A point ``p`` on a body of robot r moves with
+``J_p v = R_w1 (Jv_j - S(p_1) Jw_j) v_arm + (Jb_v - S(p - p_w1) Jb_w) v_base``: ``Jv_j, Jw_j`` are
+the columns of the arm's own Jacobian (Pinocchio ``WORLD`` frame of the arm model, i.e. the arm
+root {1}) up to the body's joint, ``p_1`` the point in {1}, and ``Jb`` the base Jacobian of
+:mod:`dualarm_qp.robot` (twist of {1} in the world). Base geometry moves with its base only.
+
+Frames: world {0}; everything returned is in world coordinates unless a name says otherwise.
+"""
+
+from __future__ import annotations
+
+import fnmatch
+import math
+import weakref
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import numpy as np
+import pinocchio as pin
+
+from .errors import ConfigError, DualArmError
+
+PREFIXES = ("A", "B")
+_EYE3 = np.eye(3)
+CONFIG_KEYS = {"d_s", "d_i", "xi", "max_pairs", "self_collision", "allowed_pairs"}
+
+
+# -- configuration -------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class CollisionConfig:
+    """Margins and pair filters: the preset's optional ``[collision]`` table.
+
+    ``d_s``: security distance (m), the closest any pair may come. ``d_i``: influence distance (m),
+    pairs farther apart get no row. ``xi``: damper speed (m/s), the fastest approach allowed at
+    ``d_i``. ``max_pairs``: rows in the QP (fixed size). ``allowed_pairs``: pairs of fnmatch
+    patterns on link names that are never checked.
+    """
+
+    d_s: float = 0.02
+    d_i: float = 0.10
+    xi: float = 0.5
+    max_pairs: int = 20
+    self_collision: bool = True
+    allowed_pairs: tuple[tuple[str, str], ...] = ()
+
+    def validated(self, file: object = "<argument>", prefix: str = "collision.") -> CollisionConfig:
+        def bad(key: str, msg: str):
+            raise ConfigError(file, f"{prefix}{key}", msg)
+
+        for key in ("d_s", "d_i", "xi"):
+            v = getattr(self, key)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+                bad(key, f"expected a number, got {v!r}")
+        if self.d_s < 0:
+            bad("d_s", f"expected >= 0, got {self.d_s}")
+        if not self.d_i > self.d_s:
+            bad("d_i", f"must be greater than d_s = {self.d_s}, got {self.d_i}")
+        if not self.xi > 0:
+            bad("xi", f"expected > 0, got {self.xi}")
+        if isinstance(self.max_pairs, bool) or not isinstance(self.max_pairs, int):
+            bad("max_pairs", f"expected an integer, got {self.max_pairs!r}")
+        if self.max_pairs < 1:
+            bad("max_pairs", f"expected >= 1, got {self.max_pairs}")
+        if not isinstance(self.self_collision, bool):
+            bad("self_collision", f"expected true or false, got {self.self_collision!r}")
+        pairs = self.allowed_pairs
+        ok = isinstance(pairs, (list, tuple)) and all(
+            isinstance(p, (list, tuple)) and len(p) == 2 and all(isinstance(s, str) for s in p)
+            for p in pairs
+        )
+        if not ok:
+            bad("allowed_pairs", f"expected a list of [name, name] pairs, got {pairs!r}")
+        return replace(
+            self,
+            d_s=float(self.d_s),
+            d_i=float(self.d_i),
+            xi=float(self.xi),
+            allowed_pairs=tuple((str(a), str(b)) for a, b in pairs),
+        )
+
+
+def read_config(system) -> CollisionConfig:
+    """The preset's ``[collision]`` table, validated (errors name the file and the key)."""
+    cfg = getattr(system, "config", None) or {}
+    file = getattr(system, "source", None) or "<preset>"
+    table = cfg.get("collision", {})
+    if not isinstance(table, dict):
+        raise ConfigError(file, "collision", "expected a table")
+    unknown = set(table) - CONFIG_KEYS
+    if unknown:
+        key, known = sorted(unknown)[0], sorted(CONFIG_KEYS)
+        raise ConfigError(file, f"collision.{key}", f"unknown key; expected one of {known}")
+    return CollisionConfig(**table).validated(file)
+
+
+# -- geometry ------------------------------------------------------------------------------------
+@dataclass
+class Shape:
+    """One collision geometry placed in the world, for viewers and reports.
+
+    ``kind``: ``cylinder`` (size = radius, length; axis z), ``box`` (size = x, y, z lengths),
+    ``sphere`` (radius,), ``capsule`` (radius, length of the segment), ``mesh`` or ``other``
+    (size empty). ``placement``: 4x4 pose of the geometry in the world.
+    """
+
+    index: int
+    name: str  # link-level name, e.g. "A.link3" or "B.base"
+    kind: str
+    size: tuple[float, ...]
+    placement: np.ndarray
+
+
+def _shape_of(geom) -> tuple[str, tuple[float, ...], float, np.ndarray]:
+    """(kind, size, bounding radius, bounding centre in the geometry frame)."""
+    import coal
+
+    zero = np.zeros(3)
+    if isinstance(geom, coal.Cylinder):
+        r, h = geom.radius, geom.halfLength
+        return "cylinder", (r, 2 * h), math.hypot(r, h), zero
+    if isinstance(geom, coal.Capsule):
+        r, h = geom.radius, geom.halfLength
+        return "capsule", (r, 2 * h), r + h, zero
+    if isinstance(geom, coal.Box):
+        half = np.asarray(geom.halfSide, float)
+        return "box", tuple(2 * half), float(np.linalg.norm(half)), zero
+    if isinstance(geom, coal.Sphere):
+        return "sphere", (geom.radius,), geom.radius, zero
+    geom.computeLocalAABB()
+    kind = "mesh" if "BVH" in type(geom).__name__ or "Convex" in type(geom).__name__ else "other"
+    return kind, (), float(geom.aabb_radius), np.array(geom.aabb_center, float)
+
+
+def _load_geometry(model: pin.Model, urdf: Path) -> pin.GeometryModel:
+    try:
+        return pin.buildGeomFromUrdf(
+            model, str(urdf), pin.COLLISION, package_dirs=[str(urdf.parent)]
+        )
+    except Exception as exc:  # Pinocchio raises plain RuntimeError/ValueError
+        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise ConfigError(urdf, "collision", f"cannot load collision geometry: {first}") from None
+
+
+@dataclass
+class _Geom:
+    name: str  # link-level name
+    robot: int  # 0 = A, 1 = B
+    joint: int  # joint of the robot's own arm model; 0 = rigid with the base
+    on_base: bool  # a base geometry (from base_urdf)
+
+
+def _planar_pose(x: float, y: float, yaw: float) -> pin.SE3:
+    return pin.SE3(pin.utils.rotate("z", yaw), np.array([x, y, 0.0]))
+
+
+def _robot_scene(robot, prefix: str, info: dict[str, _Geom], index: int):
+    """(model, geometry) of one robot: planar base joint (or fixed frame), arm at the mount."""
+    base = pin.Model()
+    if robot.base.nq:
+        jb = base.addJoint(0, pin.JointModelPlanar(), pin.SE3.Identity(), f"{prefix}.base")
+        place = pin.SE3.Identity()
+    else:
+        jb, place = 0, _planar_pose(*robot.base.placement)
+    fid = base.addFrame(pin.Frame(f"{prefix}.base_frame", jb, 0, place, pin.FrameType.OP_FRAME))
+    base_geom = pin.GeometryModel()
+    if robot.base_urdf is not None:
+        bmodel = pin.buildModelFromUrdf(str(robot.base_urdf))
+        for g in _load_geometry(bmodel, robot.base_urdf).geometryObjects:
+            name = f"{prefix}.base/{g.name}"
+            info[name] = _Geom(f"{prefix}.base", index, 0, True)
+            base_geom.addGeometryObject(
+                pin.GeometryObject(name, jb, fid, place * g.placement, g.geometry)
+            )
+    arm = pin.Model(robot.model)
+    for i in range(1, arm.njoints):
+        arm.names[i] = f"{prefix}.{arm.names[i]}"
+    for f in arm.frames:
+        if f.name != "universe":
+            f.name = f"{prefix}.{f.name}"
+    arm_geom = pin.GeometryModel()
+    for g in _load_geometry(robot.model, robot.urdf).geometryObjects:
+        name = f"{prefix}.{g.name}"
+        link = robot.model.frames[g.parentFrame].name
+        info[name] = _Geom(f"{prefix}.{link}", index, int(g.parentJoint), False)
+        arm_geom.addGeometryObject(
+            pin.GeometryObject(name, g.parentJoint, g.parentFrame, g.placement, g.geometry)
+        )
+    return pin.appendModel(base, arm, base_geom, arm_geom, fid, robot.mount)
+
+
+def _ancestors(model: pin.Model, j: int) -> set[int]:
+    out = set()
+    while j > 0:
+        out.add(j)
+        j = model.parents[j]
+    return out
+
+
+# -- the model -----------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class Pair:
+    """A geometry pair: indices into the scene's geometry and the two link-level names."""
+
+    g1: int
+    g2: int
+    name1: str
+    name2: str
+
+
+class CollisionModel:
+    """Collision geometry of a :class:`~dualarm_qp.system.DualArmSystem`, with its pairs.
+
+    Not thread-safe: one instance per controller (build a second one for another thread).
+    """
+
+    def __init__(self, system, config: CollisionConfig | None = None):
+        self.system = system
+        self.config = read_config(system) if config is None else config
+        robots = (system.robot_a, system.robot_b)
+        info: dict[str, _Geom] = {}
+        sa, ga = _robot_scene(robots[0], "A", info, 0)
+        sb, gb = _robot_scene(robots[1], "B", info, 1)
+        self.scene, self.geom = pin.appendModel(sa, sb, ga, gb, 0, pin.SE3.Identity())
+        self.scene_data = self.scene.createData()
+        objs = self.geom.geometryObjects
+        self.n_geom = n = len(objs)
+        self.geoms = [info[o.name] for o in objs]
+        self.names = [g.name for g in self.geoms]
+        shapes = [_shape_of(o.geometry) for o in objs]
+        self.kinds = [s[0] for s in shapes]
+        self.sizes = [s[1] for s in shapes]
+        self.radius = np.array([s[2] for s in shapes])
+        self.center_local = np.array([s[3] for s in shapes]).reshape(n, 3)
+        self._offset = np.flatnonzero(np.abs(self.center_local).sum(axis=1) > 0).tolist()
+        mobile = [r.base.nv > 0 for r in robots]
+        self.static = np.array([g.joint == 0 and not mobile[g.robot] for g in self.geoms], bool)
+
+        # Scene q: [A planar (x, y, cos, sin) | A arm | B planar | B arm], from the system's q.
+        self.q_scene = pin.neutral(self.scene)
+        src, dst, yaw_src, yaw_dst = [], [], [], []
+        q_arm = (system.q_arm_a, system.q_arm_b)
+        q_base = (system.q_base_a, system.q_base_b)
+        for r, prefix in enumerate(PREFIXES):
+            if robots[r].base.nq:
+                iq = self.scene.idx_qs[self.scene.getJointId(f"{prefix}.base")]
+                b0 = q_base[r].start
+                src += [b0, b0 + 1]
+                dst += [iq, iq + 1]
+                yaw_src.append(b0 + 2)
+                yaw_dst.append(iq + 2)
+            model = robots[r].model
+            for j in range(1, model.njoints):
+                jid = self.scene.getJointId(f"{prefix}.{model.names[j]}")
+                src.append(q_arm[r].start + model.idx_qs[j])
+                dst.append(self.scene.idx_qs[jid])
+        self._src, self._dst = np.array(src, int), np.array(dst, int)
+        self._yaw_src = np.array(yaw_src, int)
+        self._cos_dst = np.array(yaw_dst, int)
+        self._sin_dst = self._cos_dst + 1
+
+        # Velocity masks: the columns of v that move each geometry (its robot's base, and the
+        # arm joints from the root up to the geometry's joint).
+        v_arm = (system.v_arm_a, system.v_arm_b)
+        v_base = (system.v_base_a, system.v_base_b)
+        self.vmask = np.zeros((n, system.nv))
+        for g, gi in enumerate(self.geoms):
+            model = robots[gi.robot].model
+            self.vmask[g, v_base[gi.robot]] = 1.0
+            if gi.joint:
+                for k in _ancestors(model, gi.joint):
+                    a = v_arm[gi.robot].start + model.idx_vs[k]
+                    self.vmask[g, a : a + model.nvs[k]] = 1.0
+        self._own = [r.model.createData() for r in robots]
+        self.J = np.zeros((6, system.nv))  # world twist [v_O; w] of each robot, origin reference
+
+        cand, self_pairs = select_pairs(self)
+        self._register(cand + self_pairs)
+        if self_pairs:
+            # Drop self pairs that touch (closer than d_s) at the zero or neutral configuration.
+            touching = set()
+            for q in _reference_configurations(system):
+                self.place(q)
+                for k in range(len(cand), len(self.pairs)):
+                    if self.exact(k) < self.config.d_s:
+                        touching.add(k)
+            self._register([p for k, p in enumerate(self.pairs) if k not in touching])
+        # Results of the last compute().
+        self.active = np.zeros(0, int)  # indices into self.pairs, closest first
+        self.active_distance = np.zeros(0)
+        self.active_p1 = np.zeros((0, 3))  # witness points on geometry 1 (world)
+        self.active_normal = np.zeros((0, 3))  # unit normals from geometry 1 to 2
+        self.min_distance = math.inf
+        self.min_pair: tuple[str, str] | None = None
+        self.n_exact = 0
+
+    def _register(self, pairs: list[Pair]) -> None:
+        self.pairs = pairs
+        self.i1 = np.array([p.g1 for p in pairs], int)
+        self.i2 = np.array([p.g2 for p in pairs], int)
+        self.rsum = self.radius[self.i1] + self.radius[self.i2]
+        # diff = D @ centres gives every pair's centre difference in one product.
+        self._D = np.zeros((len(pairs), self.n_geom))
+        self._D[np.arange(len(pairs)), self.i1] = 1.0
+        self._D[np.arange(len(pairs)), self.i2] = -1.0
+        self._reach2 = (self.config.d_i + self.rsum) ** 2
+        self.mask_diff = self.vmask[self.i2] - self.vmask[self.i1]
+        self.geom.removeAllCollisionPairs()
+        for p in pairs:
+            self.geom.addCollisionPair(pin.CollisionPair(p.g1, p.g2))
+        gd = self.geom_data = pin.GeometryData(self.geom)
+        # Views into the C++ results: they track every update without a Python call.
+        self._t_views = [gd.oMg[g].translation for g in range(self.n_geom)]
+        self._R_views = {g: gd.oMg[g].rotation for g in self._offset}
+        self._results = [gd.distanceResults[k] for k in range(len(pairs))]
+        self._normals = [r.normal for r in self._results]
+
+    # -- placement -------------------------------------------------------------------------------
+    def place(self, q: np.ndarray) -> np.ndarray:
+        """Place every geometry in the world at the system configuration ``q``; returns the
+        bounding-sphere centres (n_geom, 3)."""
+        qs = self.q_scene
+        qs[self._dst] = q[self._src]
+        if self._yaw_src.size:
+            yaw = q[self._yaw_src]
+            qs[self._cos_dst] = np.cos(yaw)
+            qs[self._sin_dst] = np.sin(yaw)
+        pin.updateGeometryPlacements(self.scene, self.scene_data, self.geom, self.geom_data, qs)
+        centers = self._centers = np.array(self._t_views)
+        for g, R in self._R_views.items():
+            centers[g] += R @ self.center_local[g]
+        return centers
+
+    def lower_bounds(self) -> np.ndarray:
+        """Bounding-sphere lower bound of every pair's distance (after :meth:`place`)."""
+        diff = self._D @ self._centers
+        return np.sqrt(np.einsum("ij,ij->i", diff, diff)) - self.rsum
+
+    def broad_phase(self) -> np.ndarray:
+        """Pairs whose bounding spheres are closer than ``d_i`` (after :meth:`place`)."""
+        diff = self._D @ self._centers
+        return np.flatnonzero(np.einsum("ij,ij->i", diff, diff) < self._reach2)
+
+    def exact(self, k: int) -> float:
+        """coal's distance of pair k (after :meth:`place`); witness points in the result."""
+        k = int(k)
+        pin.computeDistance(self.geom, self.geom_data, k)
+        return self._results[k].min_distance
+
+    def witness_points(self, k: int) -> tuple[np.ndarray, np.ndarray]:
+        """(p1, p2) of pair k's last :meth:`exact`, world coordinates."""
+        res = self._results[k]
+        return res.getNearestPoint1(), res.getNearestPoint2()
+
+    # -- a tick ----------------------------------------------------------------------------------
+    def compute(self, q: np.ndarray) -> np.ndarray:
+        """Broad phase, then exact distances of the pairs it keeps; returns ``self.active``,
+        the pairs closer than ``d_i`` (at most ``max_pairs``, closest first)."""
+        cfg = self.config
+        self.place(q)
+        cand = self.broad_phase()
+        limit = 3 * cfg.max_pairs
+        if cand.size > limit:  # many candidates: bound the exact work, closest bounds first
+            cand = cand[np.argsort(self.lower_bounds()[cand])[:limit]]
+        self.n_exact = int(cand.size)
+        if cand.size == 0:
+            self.active = cand
+            self.active_distance = np.zeros(0)
+            self.min_distance, self.min_pair = math.inf, None
+            return self.active
+        geom, gd, results = self.geom, self.geom_data, self._results
+        compute_distance = pin.computeDistance
+        ks = cand.tolist()
+        for k in ks:
+            compute_distance(geom, gd, k)
+        d = np.array([results[k].min_distance for k in ks])
+        order = np.argsort(d)
+        best = int(cand[order[0]])
+        self.min_distance = float(d[order[0]])
+        self.min_pair = (self.pairs[best].name1, self.pairs[best].name2)
+        order = order[d[order] < cfg.d_i][: cfg.max_pairs]
+        act = self.active = cand[order]
+        self.active_distance = d[order]
+        ks = act.tolist()
+        self.active_p1 = np.array([results[k].getNearestPoint1() for k in ks]).reshape(-1, 3)
+        self.active_normal = np.array([self._normals[k] for k in ks]).reshape(-1, 3)
+        return act
+
+    def closest(self, q: np.ndarray) -> tuple[float, tuple[str, str] | None]:
+        """Exact minimum distance over every pair, and its link names.
+
+        Pairs are visited in order of their bounding-sphere lower bound and the search stops
+        when the next bound exceeds the best distance found: exact, and cheap.
+        """
+        self.place(q)
+        lb = self.lower_bounds()
+        best, best_k = math.inf, -1
+        for k in np.argsort(lb).tolist():
+            if lb[k] >= best:
+                break
+            d = self.exact(k)
+            if d < best:
+                best, best_k = d, k
+        if best_k < 0:
+            return math.inf, None
+        return best, (self.pairs[best_k].name1, self.pairs[best_k].name2)
+
+    # -- Jacobians -------------------------------------------------------------------------------
+    def spatial_jacobian(self, kin) -> np.ndarray:
+        """(6, nv): each robot's world twist ``[v_O; w]`` in its own columns, with the world
+        origin as reference point, so a point p carried by all of a robot's joints moves with
+        ``(Jv - S(p) Jw) v``; masking columns (``vmask``) restricts it to a geometry's joints.
+
+        Arm columns: ``Ad(T_w1) Ja``, the arm's own joint Jacobian (Pinocchio ``WORLD`` frame of
+        the arm model: a twist in {1} with {1}'s origin as reference) moved into the world.
+        Base columns: ``Ad((I, p_w1)) Jb``, the base Jacobian (twist of {1} with {1}'s origin as
+        reference, world axes) moved to the world origin.
+        """
+        system = self.system
+        J = self.J
+        for st, robot, qs, va, vb, data in (
+            (kin.a, system.robot_a, system.q_arm_a, system.v_arm_a, system.v_base_a, self._own[0]),
+            (kin.b, system.robot_b, system.q_arm_b, system.v_arm_b, system.v_base_b, self._own[1]),
+        ):
+            Ja = pin.computeJointJacobians(robot.model, data, kin.q[qs])
+            np.matmul(pin.SE3(st.R_w1, st.p_w1).toActionMatrix(), Ja, out=J[:, va])
+            if robot.base.nv:
+                X = pin.SE3(_EYE3, st.p_w1).toActionMatrix()
+                np.matmul(X, st.J_base, out=J[:, vb])
+        return J
+
+    def rows(self, kin, out: np.ndarray) -> np.ndarray:
+        """``d_dot = n^T (J_p2 - J_p1) v`` of the active pairs into ``out[:len(active)]``;
+        returns their distances.
+
+        With the world-origin reference, ``n^T J_p v = [n; p x n]^T [Jv; Jw] v`` on the point's
+        columns; ``p2 x n = p1 x n`` because ``p2 - p1`` is parallel to ``n``, so one weight row
+        serves both points and the difference is in the column masks alone.
+        """
+        k = self.active.size
+        if k == 0:
+            return self.active_distance
+        n = self.active_normal
+        p = self.active_p1
+        W = np.empty((k, 6))
+        W[:, :3] = n
+        W[:, 3] = p[:, 1] * n[:, 2] - p[:, 2] * n[:, 1]
+        W[:, 4] = p[:, 2] * n[:, 0] - p[:, 0] * n[:, 2]
+        W[:, 5] = p[:, 0] * n[:, 1] - p[:, 1] * n[:, 0]
+        J = self.spatial_jacobian(kin)
+        np.matmul(W, J, out=out[:k])
+        out[:k] *= self.mask_diff[self.active]
+        return self.active_distance
+
+    # -- for viewers -----------------------------------------------------------------------------
+    def shapes(self, q: np.ndarray | None = None) -> list[Shape]:
+        """Every collision geometry with its world placement (at ``q``, or the last placed)."""
+        if q is not None:
+            self.place(q)
+        oMg = self.geom_data.oMg
+        return [
+            Shape(g, self.names[g], self.kinds[g], self.sizes[g], oMg[g].homogeneous.copy())
+            for g in range(self.n_geom)
+        ]
+
+    def pair_names(self, ks) -> list[tuple[str, str]]:
+        return [(self.pairs[k].name1, self.pairs[k].name2) for k in np.asarray(ks).tolist()]
+
+
+def _pair_allowed(n1: str, n2: str, allowed) -> bool:
+    for a, b in allowed:
+        if (fnmatch.fnmatchcase(n1, a) and fnmatch.fnmatchcase(n2, b)) or (
+            fnmatch.fnmatchcase(n1, b) and fnmatch.fnmatchcase(n2, a)
+        ):
+            return True
+    return False
+
+
+def select_pairs(cm: CollisionModel) -> tuple[list[Pair], list[Pair]]:
+    """(inter-robot pairs, self pairs) to check, before the touching-at-rest filter (rules in
+    the module docstring)."""
+    cfg = cm.config
+    system = cm.system
+    robots = (system.robot_a, system.robot_b)
+    geoms = cm.geoms
+    cand: list[tuple[int, int]] = []
+    self_pairs: list[tuple[int, int]] = []
+    for i in range(cm.n_geom):
+        for j in range(i + 1, cm.n_geom):
+            gi, gj = geoms[i], geoms[j]
+            if cm.static[i] and cm.static[j]:
+                continue  # never move relative to each other
+            if _pair_allowed(gi.name, gj.name, cfg.allowed_pairs):
+                continue
+            if gi.robot != gj.robot:
+                if gi.on_base and gj.on_base and not (robots[0].base.nv or robots[1].base.nv):
+                    continue
+                cand.append((i, j))
+                continue
+            if not cfg.self_collision or gi.joint == gj.joint:
+                continue
+            model = robots[gi.robot].model
+            if model.parents[gi.joint] == gj.joint or model.parents[gj.joint] == gi.joint:
+                continue  # adjacent links share a joint housing
+            self_pairs.append((i, j))
+
+    def mk(ij):
+        return [Pair(i, j, geoms[i].name, geoms[j].name) for i, j in ij]
+
+    return mk(cand), mk(self_pairs)
+
+
+def _reference_configurations(system) -> list[np.ndarray]:
+    """The zero arm configuration (clipped into the limits) and the preset's neutral one."""
+    q_neutral = system.neutral()
+    q_zero = q_neutral.copy()
+    for r, qs in ((system.robot_a, system.q_arm_a), (system.robot_b, system.q_arm_b)):
+        q_zero[qs] = np.clip(0.0, r.arm_lower, r.arm_upper)
+    return [q_zero, q_neutral]
+
+
+# -- the public helpers ----------------------------------------------------------------------------
+_MODELS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+
+
+def collision_model(system) -> CollisionModel:
+    """The system's collision model with the preset's configuration (built once, then cached)."""
+    cm = _MODELS.get(system)
+    if cm is None:
+        cm = _MODELS[system] = CollisionModel(system)
+    return cm
+
+
+def min_distance(system, q) -> tuple[float, tuple[str, str] | None]:
+    """Smallest distance between any checked pair at ``q`` (m, negative when penetrating) and
+    the link names of that pair; ``(inf, None)`` when there is no pair. Backs
+    ``DualArmSystem.min_distance``."""
+    q = system.check_q(q)
+    return collision_model(system).closest(q)
+
+
+def collision_shapes(system, q) -> list[Shape]:
+    """Every collision geometry of the system with its world placement at ``q``, for viewers."""
+    return collision_model(system).shapes(system.check_q(q))
+
+
+def check_config_override(name: str, value, kind=float):
+    if value is None:
+        return None
+    if kind is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise DualArmError(f"argument '{name}' must be an integer, got {value!r}")
+        return value
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+        raise DualArmError(f"argument '{name}' must be a finite number, got {value!r}")
+    return float(value)
