@@ -14,6 +14,8 @@ their own APIs; any other name goes through qpsolvers (slower: it converts on ev
 
 from __future__ import annotations
 
+import contextlib
+import io
 from typing import ClassVar
 
 import numpy as np
@@ -21,6 +23,16 @@ import numpy as np
 SOLVERS = ("proxsuite", "osqp", "daqp")
 
 OK = "ok"
+
+
+class _Discard(io.TextIOBase):
+    """A stdout that keeps nothing (no growth over a long run)."""
+
+    def write(self, text: str) -> int:
+        return len(text)
+
+
+_NULL = _Discard()
 FAILED = "failed"
 
 
@@ -58,6 +70,10 @@ class ProxsuiteSolver(QPSolver):
         # A small proximal step: our Hessians are damped already, and the default (1e-6)
         # costs ~3x the iterations at 1e-9 accuracy on the 18-DoF tick.
         qp.settings.default_rho = 1e-8
+        # Without the duality-gap test ProxQP may stop ~1e-5 inside an active bound.
+        qp.settings.check_duality_gap = True
+        qp.settings.eps_duality_gap_abs = self.tol
+        qp.settings.eps_duality_gap_rel = 0.0
         return qp
 
     def solve(self, H, g, lo, hi, E=None, e=None, C=None, cl=None, cu=None):
@@ -173,12 +189,15 @@ class OsqpSolver(QPSolver):
             A = sp.csc_matrix((Ax, (self._A_rows, self._A_cols)), shape=self._A.shape)
             self._prob = osqp.OSQP()
             self._prob.setup(
-                P, g, A, self._l, self._u, verbose=False, warm_starting=True, polishing=False,
+                P, g, A, self._l, self._u, verbose=False, warm_starting=True, polishing=True,
                 eps_abs=max(self.tol, 1e-7), eps_rel=0.0, max_iter=20000,
             )  # fmt: skip
         else:
             self._prob.update(q=g, l=self._l, u=self._u, Px=Px, Ax=Ax)
-        res = self._prob.solve(raise_error=False)
+        # Polishing makes active bounds exact (ADMM alone stops ~1e-5 short); OSQP 1.x then
+        # prints "Polishing not needed" through sys.stdout whatever `verbose` says.
+        with contextlib.redirect_stdout(_NULL):
+            res = self._prob.solve(raise_error=False)
         status = str(res.info.status)
         if "solved" not in status.lower() or "inaccurate" in status.lower():
             self.reset()

@@ -1,0 +1,114 @@
+"""Task rows against finite differences of the task errors they claim to drive."""
+
+import numpy as np
+import pinocchio as pin
+import pytest
+
+import dualarm_qp as dq
+from dualarm_qp.robot import BASE_TYPES
+from dualarm_qp.tasks import (
+    BaseRegularizationTask,
+    DampingTask,
+    FramePoseTask,
+    PostureTask,
+    RelativePoseTask,
+)
+
+
+def bound_task(system, task):
+    n = task.bind(system)
+    task.attach(np.zeros((n, system.nv)), np.zeros(n))
+    return task
+
+
+@pytest.mark.parametrize("base", BASE_TYPES)
+@pytest.mark.parametrize("cls", [RelativePoseTask, FramePoseTask])
+def test_pose_task_rows_are_the_error_rate(systems, rng, base, cls):
+    """With a static target, ``A v`` is d/dt log6(T*^-1 T), even for large errors (Jlog6)."""
+    system = systems["dual_ur5_omni", base]
+    kin = system.new_kinematics()
+    for _ in range(5):
+        q = system.random_configuration(rng)
+        task = bound_task(system, cls(max_target_speed=None))
+        pose = system.relative_pose if cls is RelativePoseTask else system.reference_pose
+        target = pose(system.random_configuration(rng))  # far away: a large error
+        task.set_target(target)
+        task.compute(system.update(q, kin), 1e-3)
+        v = rng.normal(size=system.nv)
+        h = 1e-6
+
+        def err(qq, target=target, pose=pose):
+            return pin.log6(target.actInv(pose(qq))).vector
+
+        rate = (err(system.integrate(q, v, h)) - err(system.integrate(q, v, -h))) / (2 * h)
+        assert np.allclose(task.A @ v, rate, atol=1e-5)
+        assert np.allclose(task.b, -task.gain * err(q))  # no feed-forward: b = -K e
+
+
+def test_feed_forward_cancels_a_moving_target(systems):
+    """For a target moving with twist xi, ``b - A v = 0`` exactly when the robot follows it."""
+    system = systems["dual_ur5_omni", "fixed"]
+    kin = system.new_kinematics()
+    q = system.neutral()
+    task = bound_task(system, RelativePoseTask(max_target_speed=None))
+    T = system.relative_pose(q)
+    twist = np.array([0.03, -0.02, 0.01, 0.2, 0.0, -0.1])  # [d/dt 2p3*; 2w3*] in {2}
+    task.set_target(T, twist)
+    task.compute(system.update(q, kin), 1e-3)
+    # The joint velocity that produces exactly that relative twist:
+    v = np.linalg.lstsq(system.relative_jacobian(q), twist, rcond=None)[0]
+    assert np.allclose(task.A @ v, task.b, atol=1e-9)
+
+
+def test_axis_weights_and_hard_penalty(systems):
+    system = systems["dual_ur5_omni", "fixed"]
+    soft = bound_task(
+        system, RelativePoseTask(hard=False, weight=2.0, axis_weights=[1, 1, 1, 0, 0, 0])
+    )
+    assert np.allclose(soft.sqrt_weight**2, [2, 2, 2, 0, 0, 0])
+    hard = bound_task(system, RelativePoseTask(hard=True, weight=2.0, slack_penalty=1e4))
+    assert np.allclose(hard.sqrt_weight**2, 2e4)
+    hard.set_hard(False)
+    assert np.allclose(hard.sqrt_weight**2, 2.0)
+    with pytest.raises(ValueError, match="weight"):
+        soft.set_weight(-1.0)
+    with pytest.raises(ValueError, match="gain"):
+        RelativePoseTask(gain=0.0)
+
+
+def test_posture_base_and_damping_rows(systems):
+    system = systems["dual_ur5_omni", "omni"]
+    kin = system.new_kinematics()
+    q = system.neutral()
+    q[system.q_arm_a.start] += 0.1
+    posture = bound_task(system, PostureTask(gain=2.0))
+    posture.compute(system.update(q, kin), 1e-3)
+    v = np.zeros(system.nv)
+    v[system.v_arm_a.start] = 1.0
+    # Posture rows select the arm joints only and ask them back toward q_ref.
+    assert posture.nrows == 12 and (posture.A @ v)[0] == 1.0
+    assert posture.b[0] == pytest.approx(-0.2)
+    base = bound_task(system, BaseRegularizationTask(linear=3.0, angular=0.5))
+    assert base.nrows == 6
+    assert np.allclose(base.sqrt_weight**2, [3, 3, 0.5, 3, 3, 0.5])
+    assert np.allclose(base.A[:, system.v_arm_a], 0.0)
+    damping = bound_task(system, DampingTask(1e-3))
+    assert np.allclose(damping.A, np.eye(system.nv))
+
+
+def test_target_rate_limit_follows_the_geodesic():
+    from dualarm_qp.tasks import PoseTarget
+
+    t = PoseTarget(max_speed=(0.5, 1.0))
+    start = pin.SE3.Identity()
+    goal = pin.SE3(pin.exp3(np.array([0, 0, 1.0])), np.array([1.0, 0, 0]))
+    t.set(start, None)
+    t.set(goal, None)
+    steps = 0
+    while t.advance(0.01):
+        steps += 1
+        d = pin.log6(t.current.actInv(goal)).vector
+        assert np.linalg.norm(d[:3]) >= 0  # still on the way
+    # 1 m of screw motion at <= 0.5 m/s (and 1 rad at <= 1 rad/s) takes at least 2 s.
+    assert steps >= 199
+    assert np.allclose(t.current.homogeneous, goal.homogeneous)
