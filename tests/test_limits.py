@@ -1,6 +1,7 @@
 """Limits as boxes on v, and how the QP intersects them."""
 
 import numpy as np
+import pinocchio as pin
 
 import dualarm_qp as dq
 from dualarm_qp.limits import (
@@ -18,9 +19,9 @@ def test_velocity_limits_cover_arms_and_bases(systems):
     joint, base = JointVelocityLimit(), BaseVelocityLimit()
     joint.bind(system)
     base.bind(system)
-    lo, hi = joint.bounds(None, 1e-3, None)
+    _, hi = joint.bounds(None, 1e-3, None)
     assert np.allclose(hi[system.v_arm_a], 3.15) and np.isinf(hi[system.v_base_a]).all()
-    lo, hi = base.bounds(None, 1e-3, None)
+    _, hi = base.bounds(None, 1e-3, None)
     assert np.allclose(hi[system.v_base_a], [0.5, 1.0])  # v_forward, w_yaw
     assert np.isinf(hi[system.v_arm_b]).all()
 
@@ -31,7 +32,7 @@ def test_position_limit_gain_inside_and_full_correction_outside(systems):
     lim.bind(system)
     kin = system.new_kinematics()
     q = system.neutral()
-    lo_q, hi_q = system.position_limits()
+    _, hi_q = system.position_limits()
     q[0] = hi_q[0] - 0.01  # 1 cm-rad inside the upper limit
     q[1] = hi_q[1] + 0.2  # 0.2 rad outside it
     system.update(q, kin)
@@ -49,7 +50,7 @@ def test_boxes_intersect_in_priority_order_and_never_empty(systems):
         [JointPositionLimit(), AccelerationLimit(arm=1.0), JointVelocityLimit()],
     )
     q = system.neutral()
-    lo_q, hi_q = system.position_limits()
+    _, hi_q = system.position_limits()
     q[0] = hi_q[0] + 1.0  # far outside: the position bound asks for -100 rad/s
     kin = system.update(q, system.new_kinematics())
     v_prev = np.full(system.nv, 3.0)  # the acceleration limit wants ~3 rad/s
@@ -69,9 +70,7 @@ def test_controller_reports_active_limits_by_name(systems):
     ctrl = dq.Controller(system, dt=1e-2)
     q = system.neutral()
     T = system.relative_pose(q)
-    import pinocchio as pin
-
-    ctrl.set_relative_target(pin.SE3(T.rotation, T.translation + [0.0, 0.0, 2.0]))
+    ctrl.set_relative_target(pin.SE3(T.rotation, T.translation + np.array([0.0, 0.0, 2.0])))
     ctrl.step(q)
     assert ctrl.last.active_limits  # a 2 m jump saturates something
     assert all(n in system.velocity_names for n in ctrl.last.active_limits)

@@ -4,7 +4,6 @@ import numpy as np
 import pinocchio as pin
 import pytest
 
-import dualarm_qp as dq
 from dualarm_qp.robot import BASE_TYPES
 from dualarm_qp.tasks import (
     BaseRegularizationTask,
