@@ -62,6 +62,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default=None, help="output folder (default: runs/paper-<time>)")
     p.add_argument("--mobile", action="store_true", help="also run the mobile-base variant")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument("--dt", type=float, default=None, help="override the control period (s)")
+    p.add_argument("--duration", type=float, default=None, help="override the duration (s)")
     p.set_defaults(module="dualarm_qp.paper")
 
     p = sub.add_parser("bench", help="benchmark the tick against pink")

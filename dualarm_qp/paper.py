@@ -1,0 +1,196 @@
+"""``dualarm-qp paper [--out DIR] [--mobile]``: the paper's Section 3.2 and Fig. 3, reproduced.
+
+Runs the shipped scenarios ``paper_spin0``, ``paper_spin1`` and ``paper_spin3`` (joint six of
+robot A at 0, 1 and 3 rev/s), each with the eq. (18) controller twice: with ``JR`` (Psi,
+eq. 2, ``form="exact"``) and with ``JR0`` (no Psi, ``form="no_wrench"``). With ``--mobile``
+it also runs ``paper_mobile``: both omni bases drive and turn while the relative circle runs,
+with the exact ``JRT`` and with eq. (13) as printed.
+
+Writes ``metrics.json`` (``{"rows": [{"speed_rev_s", "rms_mm_with_psi",
+"rms_mm_without_psi", ...}], "mobile": [...]}``), ``fig3.png`` (the paper's three panels),
+``mobile.png`` and the per-run logs; prints the table beside the paper's numbers.
+
+The paper reports the *maximum over time* of its "RMS error" signal; we give both the RMS
+over 1-10 s of the relative position error norm (``rms_mm_*``) and its maximum (``max_mm_*``),
+which is the number to set beside the paper's.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+from typing import Any
+
+from rich.console import Console
+from rich.table import Table
+
+from . import plots
+from .errors import DualArmError
+from .playback import default_out, progress_bar, write_json_atomic
+from .scenario import Scenario, ScenarioResult
+
+SPEEDS = (0, 1, 3)
+# The paper's numbers (Section 3.2), mm: (with Psi, without Psi), "maximum RMS error".
+PAPER_MM = {0: (0.1, 0.1), 1: (0.2, 3.3), 3: (0.45, 100.0)}
+
+
+def _load(name: str, dt: float | None, duration: float | None) -> Scenario:
+    sc = Scenario.load(name)
+    changes: dict[str, Any] = {}
+    if dt is not None:
+        if not dt > 0:
+            raise DualArmError(f"argument '--dt' must be > 0, got {dt}")
+        changes["dt"] = dt
+    if duration is not None:
+        if not duration > 1.0:
+            raise DualArmError(f"argument '--duration' must be > 1 s, got {duration}")
+        changes["duration"] = duration
+        lo, hi = sc.metrics_window or (0.0, sc.duration)
+        changes["metrics_window"] = (min(lo, duration / 2), min(hi, duration))
+    return dataclasses.replace(sc, **changes) if changes else sc
+
+
+def run_paper(
+    dt: float | None = None,
+    duration: float | None = None,
+    mobile: bool = False,
+    quiet: bool = True,
+) -> tuple[dict[str, ScenarioResult], dict[str, Any]]:
+    """Run the paper's scenarios; return the results and the metrics.json dict."""
+    results: dict[str, ScenarioResult] = {}
+    names = [f"paper_spin{s}" for s in SPEEDS] + (["paper_mobile"] if mobile else [])
+    scenarios = {n: _load(n, dt, duration) for n in names}  # every file checked first
+    with progress_bar(quiet) as update:
+        for n, sc in scenarios.items():
+            results[n] = sc.run(progress=lambda v, k, m, n=n: update(f"{n} {v}", k, m))
+    rows = []
+    for s in SPEEDS:
+        res = results[f"paper_spin{s}"]
+        w, wo = res["with_psi"].metrics, res["without_psi"].metrics
+        rows.append(
+            {
+                "speed_rev_s": s,
+                "rms_mm_with_psi": w["relative_position_rms_mm"],
+                "rms_mm_without_psi": wo["relative_position_rms_mm"],
+                "max_mm_with_psi": w["relative_position_max_mm"],
+                "max_mm_without_psi": wo["relative_position_max_mm"],
+                "paper_mm_with_psi": PAPER_MM[s][0],
+                "paper_mm_without_psi": PAPER_MM[s][1],
+                "rotation_max_deg_with_psi": w["relative_rotation_max_deg"],
+                "rotation_max_deg_without_psi": wo["relative_rotation_max_deg"],
+                "reference_rms_mm_with_psi": w["reference_position_rms_mm"],
+                "reference_rms_mm_without_psi": wo["reference_position_rms_mm"],
+            }
+        )
+    sc0 = scenarios["paper_spin0"]
+    opts = sc0.variants[0].controller
+    out: dict[str, Any] = {
+        "rows": rows,
+        "settings": {
+            "controller": "eq. (18), pseudo-inverse, no limits",
+            "dt_s": sc0.dt,
+            "duration_s": sc0.duration,
+            "metrics_window_s": list(sc0.metrics_window or (0.0, sc0.duration)),
+            "relative_gain_per_s": opts.relative.gain,
+            "reference_gain_per_s": opts.reference.gain,
+            "reference_axis_weights": list(opts.reference.axis_weights),
+            "spin": "imposed on A.joint6 with Controller.set_joint_velocity, ramped in over 0-1 s",
+        },
+    }
+    if mobile:
+        res = results["paper_mobile"]
+        out["mobile"] = [
+            {
+                "form": v,
+                "label": {"exact": "exact JRT", "paper": "eq. (13) as printed"}[v],
+                "rms_mm": res[v].metrics["relative_position_rms_mm"],
+                "max_mm": res[v].metrics["relative_position_max_mm"],
+                "limit_violations": res[v].metrics["limit_violations"],
+                "base_a_yaw_change_deg": res[v].metrics["base_a_yaw_change_deg"],
+            }
+            for v in ("exact", "paper")
+        ]
+    return results, out
+
+
+def fig3(results: dict[str, ScenarioResult], path: Path) -> Path:
+    panels = []
+    for s in SPEEDS:
+        res = results[f"paper_spin{s}"]
+        panels.append(
+            {
+                "speed": s,
+                "t": res["with_psi"].log.t,
+                "with_psi": res["with_psi"].log.relative_position_error,
+                "without_psi": res["without_psi"].log.relative_position_error,
+            }
+        )
+    return plots.fig3_plot(panels, path, paper=PAPER_MM)
+
+
+def table(metrics: dict[str, Any]) -> Table:
+    t = Table(title="Relative position error, 1-10 s (mm): ours (RMS / max) beside the paper's")
+    for col in (
+        "run",
+        "with Psi RMS",
+        "with Psi max",
+        "paper",
+        "no Psi RMS",
+        "no Psi max",
+        "paper",
+    ):
+        t.add_column(col, justify="right")
+    for r in metrics["rows"]:
+        t.add_row(
+            f"{r['speed_rev_s']} rev/s",
+            f"{r['rms_mm_with_psi']:.3g}",
+            f"{r['max_mm_with_psi']:.3g}",
+            f"~{r['paper_mm_with_psi']:g}",
+            f"{r['rms_mm_without_psi']:.3g}",
+            f"{r['max_mm_without_psi']:.3g}",
+            f"~{r['paper_mm_without_psi']:g}",
+        )
+    if "mobile" in metrics:
+        ex, pr = metrics["mobile"]
+        t.add_section()
+        t.add_row(
+            "mobile",
+            f"{ex['rms_mm']:.3g}",
+            f"{ex['max_mm']:.3g}",
+            "-",
+            f"{pr['rms_mm']:.3g}",
+            f"{pr['max_mm']:.3g}",
+            "-",
+        )
+    return t
+
+
+def main(args) -> int:
+    out = Path(args.out) if args.out else default_out("paper")
+    results, metrics = run_paper(
+        dt=getattr(args, "dt", None),
+        duration=getattr(args, "duration", None),
+        mobile=args.mobile,
+        quiet=args.quiet,
+    )
+    out.mkdir(parents=True, exist_ok=True)
+    write_json_atomic(out / "metrics.json", metrics)
+    fig3(results, out / "fig3.png")
+    if args.mobile:
+        res = results["paper_mobile"]
+        plots.errors_plot(res.runs, out / "mobile.png", title="paper_mobile: exact JRT vs eq. (13)")
+        plots.topview_plot(res.runs, out / "mobile-topview.png", title="paper_mobile: top view")
+    logs = out / "logs"
+    logs.mkdir(exist_ok=True)
+    for name, res in results.items():
+        for v, run in res.runs.items():
+            run.log.save(logs / f"{name}-{v}.npz")
+    console = Console()
+    console.print(table(metrics))
+    console.print(
+        "mobile row: left = exact JRT, right = eq. (13) as printed"
+        if args.mobile
+        else "(add --mobile for the moving-base variant)"
+    )
+    console.print(f"wrote {out}/metrics.json, fig3.png" + (", mobile.png" if args.mobile else ""))
+    return 0
