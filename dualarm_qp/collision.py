@@ -397,10 +397,11 @@ class CollisionModel:
             return self.active
         geom, gd, results = self.geom, self.geom_data, self._results
         compute_distance = pin.computeDistance
-        ks = cand.tolist()
-        for k in ks:
+        ds = []
+        for k in cand.tolist():
             compute_distance(geom, gd, k)
-        d = np.array([results[k].min_distance for k in ks])
+            ds.append(results[k].min_distance)
+        d = np.array(ds)
         order = np.argsort(d)
         best = int(cand[order[0]])
         self.min_distance = float(d[order[0]])

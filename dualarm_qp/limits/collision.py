@@ -58,10 +58,23 @@ class CollisionLimit(Limit):
         }
         self.model: CollisionModel | None = None
         self.config: CollisionConfig | None = None
-        self.active_pairs: list[tuple[str, str]] = []
         self.distances = np.zeros(0)
         self.min_distance = math.inf
         self.min_pair: tuple[str, str] | None = None
+        self._active = np.zeros(0, int)
+
+    @property
+    def active_pairs(self) -> list[tuple[str, str]]:
+        """Link-name pairs that got a row in the last tick, closest first."""
+        return self.model.pair_names(self._active) if self.model is not None else []
+
+    @property
+    def active_geometry(self) -> list[tuple[int, int]]:
+        """The same pairs as indices into :meth:`CollisionModel.shapes` (for highlighting)."""
+        cm = self.model
+        if cm is None:
+            return []
+        return [(cm.pairs[k].g1, cm.pairs[k].g2) for k in self._active.tolist()]
 
     def bind(self, system) -> None:
         super().bind(system)
@@ -86,7 +99,7 @@ class CollisionLimit(Limit):
         self.min_distance, self.min_pair = cm.min_distance, cm.min_pair
         d = cm.rows(kin, C)
         self.distances = d
-        self.active_pairs = cm.pair_names(act)
+        self._active = act
         if k == 0:
             return
         np.multiply(d - self.config.d_s, -self._scale, out=cl[:k])

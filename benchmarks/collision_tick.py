@@ -1,0 +1,83 @@
+"""Weighted-mode tick time with collision rows: 0, 5 and 20 active pairs, against no collision.
+
+    python benchmarks/collision_tick.py [--ticks N] [--preset NAME] [--base omni]
+
+The robot holds the preset's neutral pose under a relative target 5 cm away (so the relative
+task has work to do), and the influence distance ``d_i`` is set between the N-th and (N+1)-th
+smallest pair distance there, so exactly N pairs get a row. The QP always carries
+``max_pairs = 20`` collision rows (unused ones trivial). Every configuration runs in the same
+process, interleaved round by round; medians of ``ctrl.last.tick_time``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+
+import numpy as np
+import pinocchio as pin
+
+import dualarm_qp as dq
+from dualarm_qp.collision import CollisionConfig, CollisionModel
+from dualarm_qp.limits import BaseVelocityLimit, JointPositionLimit, JointVelocityLimit
+from dualarm_qp.limits.collision import CollisionLimit
+
+COUNTS = (0, 5, 20)
+
+
+def d_i_for(system, q: np.ndarray, n: int, d_s: float) -> float:
+    """An influence distance that puts exactly n pairs within reach at q."""
+    cm = CollisionModel(system, CollisionConfig(d_s=d_s, d_i=10.0))
+    cm.place(q)
+    d = np.sort([cm.exact(k) for k in range(len(cm.pairs))])
+    if n == 0:
+        return max(d_s + 1e-3, 0.5 * (d_s + d[0]))
+    return 0.5 * (d[n - 1] + d[n])
+
+
+def controllers(system, q):
+    base = [JointVelocityLimit(), BaseVelocityLimit(), JointPositionLimit()]
+    out = {"no collision": dq.Controller(system, dt=1e-3, limits=list(base))}
+    d_s = CollisionConfig().d_s
+    for n in COUNTS:
+        lim = CollisionLimit(d_s=d_s, d_i=d_i_for(system, q, n, d_s), max_pairs=20)
+        out[f"{n} pairs"] = dq.Controller(system, dt=1e-3, limits=[*base, lim])
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--ticks", type=int, default=3000)
+    ap.add_argument("--preset", default="dual_ur5_omni")
+    ap.add_argument("--base", default="omni")
+    args = ap.parse_args(argv)
+    system = dq.load_system(args.preset, base=args.base)
+    q = system.neutral()
+    T = system.relative_pose(q)
+    target = pin.SE3(T.rotation, T.translation + np.array([0.05, 0.0, 0.0]))
+    ctrls = controllers(system, q)
+    times: dict[str, list[float]] = {k: [] for k in ctrls}
+    active: dict[str, int] = {}
+    for c in ctrls.values():
+        c.set_relative_target(target)
+        for _ in range(50):  # warm-up: solver workspaces, caches
+            c.step(q)
+    for _ in range(args.ticks):
+        for name, c in ctrls.items():
+            c.step(q)
+            times[name].append(c.last.tick_time)
+    for name, c in ctrls.items():
+        lims = [lim for lim in c.limits if isinstance(lim, CollisionLimit)]
+        active[name] = len(lims[0].active_pairs) if lims else 0
+    base_med = statistics.median(times["no collision"])
+    print(f"{system.name} ({args.base}), weighted, proxsuite, {args.ticks} ticks, median tick:")
+    for name, t in times.items():
+        med = statistics.median(t)
+        print(
+            f"  {name:>13}: {med * 1e6:7.1f} us  (x{med / base_med:.2f})  active rows: {active[name]}"
+        )
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
