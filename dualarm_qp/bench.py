@@ -68,6 +68,7 @@ ROUNDS = 3
 # Agreement of our weighted solution and pink's (see :func:`agreement`).
 AGREE_TICKS = 500
 AGREE_TOL_V = 1e-6  # max |v_ours - v_pink| on any tick, rad/s or m/s
+MEMORY_TOL_BYTES = 8192  # traced growth over the --memory run that still counts as none
 AGREE_TOL_ERR = 1e-7  # |task error ours - task error pink| after AGREE_TICKS, m or rad
 
 
@@ -709,8 +710,11 @@ def agreement(ticks: int = AGREE_TICKS, solver: str = "daqp") -> dict:
 def memory_growth(ticks: int = 100_000, warmup: int = 1000, top: int = 5) -> dict:
     """Traced Python memory of the default controller over ``ticks`` ticks (tracemalloc).
 
-    The baseline is taken after ``warmup`` ticks (solver workspaces exist by then); growth is
-    the traced size at the end minus that baseline, with the largest growing lines.
+    Untraced warm-up first (solver workspaces, caches), then tracing starts and one tenth of
+    ``ticks`` (at least 100) runs before the baseline, so the objects alive at any tick boundary
+    (the current targets, numpy's cached helpers) are counted in the baseline and at the end
+    alike. Growth is the traced size after ``ticks`` more ticks minus that baseline, with the
+    lines that grew most.
     """
     system = load_system()
     wl = Workload.for_system(system)
@@ -719,6 +723,7 @@ def memory_growth(ticks: int = 100_000, warmup: int = 1000, top: int = 5) -> dic
     gc.collect()
     tracemalloc.start(1)
     try:
+        _run(r, wl, max(100, ticks // 10), [], timed=False)
         gc.collect()
         start_snap = tracemalloc.take_snapshot()
         start, _ = tracemalloc.get_traced_memory()
@@ -815,10 +820,12 @@ def goals(table: dict, memory: dict | None) -> dict:
         },
     }
     if memory is not None:
-        # "No growth": under 1 kB over the whole run (allocator noise, tracemalloc's own frames).
+        # "No growth": under 8 kB over the whole run, i.e. a handful of objects that happen to be
+        # alive at one snapshot and not the other. One leaked 3-vector per tick would be
+        # ~11 MB over 100k ticks; one per 100 ticks, ~100 kB.
         out["no_memory_growth"] = {
             "value": memory["growth_bytes"],
-            "ok": memory["growth_bytes"] < 1024,
+            "ok": memory["growth_bytes"] < MEMORY_TOL_BYTES,
         }
     return out
 
