@@ -177,11 +177,13 @@ class Controller:
         self._imposed: dict[int, float] = {}
         self._hold = False
         self._vlo, self._vhi = system.velocity_limits()
+        # ``last`` reads the command and the box in place: they describe the last tick until
+        # the next one overwrites them, and copying them would cost every tick.
         self.last = StepInfo(
             velocity_names=system.velocity_names,
-            v=np.zeros(nv),
-            lo=np.zeros(nv),
-            hi=np.zeros(nv),
+            v=self.v,
+            lo=self.problem.lo,
+            hi=self.problem.hi,
             free=np.ones(nv, dtype=bool),
         )
         self._l1 = self.problem.levels.get(1)
@@ -409,11 +411,7 @@ class Controller:
                 )
         elif not solved:
             info.relative_task_met = False
-        info.v[:] = self.v
         info.box_valid = solved and self.hierarchy != "eq18"
-        if info.box_valid:
-            info.lo[:] = self.problem.lo
-            info.hi[:] = self.problem.hi
         info.status = status
         info.message = message
         self.v_prev[:] = self.v

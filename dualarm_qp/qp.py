@@ -26,6 +26,7 @@ class Problem:
         self.s = np.zeros(m)
         self.sM = np.zeros((m, nv))
         self.sr = np.zeros(m)
+        self.s_version: dict[int, int] = {}
         self.task_rows: list[slice] = []
         row = 0
         for t, n in zip(self.tasks, sizes, strict=True):
@@ -52,9 +53,16 @@ class Problem:
         self.g = np.zeros(nv)
 
     def compute_rows(self, kin, dt: float) -> None:
-        for t, sl in zip(self.tasks, self.task_rows, strict=True):
+        for t in self.tasks:
             t.compute(kin, dt)
-            self.s[sl] = t.sqrt_weight
+        self.refresh_weights()
+
+    def refresh_weights(self) -> None:
+        """Copy each task's row weights into ``s`` when a task's weights have changed."""
+        for t, sl in zip(self.tasks, self.task_rows, strict=True):
+            if self.s_version.get(id(t)) != t.weight_version:
+                self.s[sl] = t.sqrt_weight
+                self.s_version[id(t)] = t.weight_version
         np.multiply(self.M, self.s[:, None], out=self.sM)
         np.multiply(self.r, self.s, out=self.sr)
 
@@ -104,12 +112,20 @@ class Problem:
 
     def compute_bounds(self, kin, dt: float, v_prev: np.ndarray) -> None:
         lo, hi, tmp = self.lo, self.hi, self._tmp
-        lo[:] = -np.inf
-        hi[:] = np.inf
+        first = True
         for stage in self._stages:
             box = stage if isinstance(stage, tuple) else stage.bounds(kin, dt, v_prev)
-            if box is not None:
+            if box is None:
+                continue
+            if first:  # nothing to intersect with yet
+                lo[:] = box[0]
+                hi[:] = box[1]
+                first = False
+            else:
                 self._intersect(lo, hi, box[0], box[1], tmp)
+        if first:
+            lo[:] = -np.inf
+            hi[:] = np.inf
         row = 0
         for lim in self.limits:
             if lim.n_in:

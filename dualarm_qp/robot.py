@@ -101,8 +101,8 @@ class OmniBase(Base):
         return _planar_step(qb, *self.body_displacement(vb, dt))
 
     def jacobian_into(self, out, yaw, mount_world):
+        # Only these entries are ever non-zero; the rest stay as allocated (zeros).
         c, s = math.cos(yaw), math.sin(yaw)
-        out[:] = 0.0
         out[0, 0], out[1, 0] = c, s
         out[0, 1], out[1, 1] = -s, c
         # Turning the base moves the arm root on its lever arm: z x m.
@@ -126,7 +126,6 @@ class DiffDriveBase(Base):
 
     def jacobian_into(self, out, yaw, mount_world):
         c, s = math.cos(yaw), math.sin(yaw)
-        out[:] = 0.0
         out[0, 0], out[1, 0] = c, s
         out[0, 1], out[1, 1], out[5, 1] = -mount_world[1], mount_world[0], 1.0
 
@@ -185,6 +184,9 @@ class Robot:
         self.mount_R = mount.rotation.copy()
         self.mount_p = mount.translation.copy()
         self._R_wb = np.eye(3)
+        self._mount_xyz = tuple(float(v) for v in self.mount_p)
+        self._mount_turns = not np.allclose(self.mount_R, np.eye(3), atol=0.0)
+        self._placement = tuple(float(v) for v in base.placement)
         self.nq_arm = self.model.nq
         self.nv_arm = self.model.nv
         self.nq = base.nq + self.nq_arm
@@ -223,15 +225,22 @@ class Robot:
         st.R_1e[:] = oMf.rotation
         st.p_1e[:] = oMf.translation
         st.J_arm[:] = pin.getFrameJacobian(model, data, self.ee_id, pin.LOCAL_WORLD_ALIGNED)
-        x, y, yaw = self.base.xy_yaw(q_robot[:nb])
+        if nb:
+            x, y, yaw = q_robot[0], q_robot[1], q_robot[2]
+        else:
+            x, y, yaw = self._placement
         c, s = math.cos(yaw), math.sin(yaw)
         R_wb = self._R_wb
         R_wb[0, 0], R_wb[0, 1], R_wb[1, 0], R_wb[1, 1] = c, -s, s, c
-        mount_world = R_wb @ self.mount_p
-        np.matmul(R_wb, self.mount_R, out=st.R_w1)
+        mx, my, mz = self._mount_xyz  # the mount offset, turned with the base (scalars: cheap)
+        mount_world = (c * mx - s * my, s * mx + c * my, mz)
+        if self._mount_turns:
+            np.matmul(R_wb, self.mount_R, out=st.R_w1)
+        else:
+            st.R_w1[:] = R_wb
         st.p_w1[0] = x + mount_world[0]
         st.p_w1[1] = y + mount_world[1]
-        st.p_w1[2] = mount_world[2]
+        st.p_w1[2] = mz
         np.matmul(st.R_w1, st.R_1e, out=st.R_we)
         np.matmul(st.R_w1, st.p_1e, out=st.p_we)
         st.p_we += st.p_w1

@@ -278,7 +278,7 @@ def relative_jacobian_into(
     R20 = a.R_we.T
     R21 = a.R_1e.T
     p23 = kin.p23
-    p21 = R20 @ (a.p_w1 - a.p_we)  # origin of {1} in {2}
+    p21 = -(R21 @ a.p_1e)  # origin of {1} in {2}: 2p1 = -2R1 1p2
     p24 = R20 @ (b.p_w1 - a.p_we)  # origin of {4} in {2}
     if form == "exact":
         lever_a, lever_arm_a, lever_b = p23 - p21, p23, p23 - p24

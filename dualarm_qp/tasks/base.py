@@ -49,6 +49,7 @@ class Task:
             )
         self._weight_arg = weight
         self.sqrt_weight = np.sqrt(w)
+        self.weight_version = getattr(self, "weight_version", 0) + 1
 
     def row_weights(self, weight: np.ndarray) -> np.ndarray:
         """The weight of each row, from the user's weight (subclasses add per-axis factors)."""

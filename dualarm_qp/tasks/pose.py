@@ -46,12 +46,17 @@ class PoseTarget:
         self.goal: pin.SE3 | None = None
         self.current: pin.SE3 | None = None
         self.twist = np.zeros(6)
+        self.body_twist: pin.Motion | None = None  # the goal's twist in its own axes
         self.max_speed = max_speed
         self.settled = True
 
     def set(self, T: pin.SE3, twist) -> None:
         self.goal = T
         self.twist[:] = 0.0 if twist is None else twist
+        self.body_twist = None
+        if twist is not None and self.twist.any():
+            Rt = T.rotation.T
+            self.body_twist = pin.Motion(Rt @ self.twist[:3], Rt @ self.twist[3:])
         if self.current is None or self.max_speed is None:
             self.current = pin.SE3(T)
             self.settled = True
@@ -149,13 +154,10 @@ class _PoseTask(Task):
         np.matmul(Rt, J[:3], out=body[:3])
         np.matmul(Rt, J[3:], out=body[3:])
         np.matmul(Jl, body, out=self.A)
-        b = -self.gain * e
-        if not lagging and self.target.twist.any():
-            tw = self.target.twist
-            Rs = Tt.rotation.T
-            nu_star = pin.Motion(Rs @ tw[:3], Rs @ tw[3:])  # target body twist
-            b += Jl @ E.actInv(nu_star).vector
-        self.b[:] = b
+        np.multiply(e, -self.gain, out=self.b)
+        nu_star = self.target.body_twist
+        if nu_star is not None and not lagging:
+            self.b += Jl @ E.actInv(nu_star).vector
 
     def error_norms(self) -> tuple[float, float]:
         return self.position_error, self.rotation_error
