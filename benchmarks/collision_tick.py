@@ -73,9 +73,8 @@ def main(argv: list[str] | None = None) -> int:
     print(f"{system.name} ({args.base}), weighted, proxsuite, {args.ticks} ticks, median tick:")
     for name, t in times.items():
         med = statistics.median(t)
-        print(
-            f"  {name:>13}: {med * 1e6:7.1f} us  (x{med / base_med:.2f})  active rows: {active[name]}"
-        )
+        ratio = med / base_med
+        print(f"  {name:>13}: {med * 1e6:7.1f} us  (x{ratio:.2f})  active rows: {active[name]}")
     return 0
 
 

@@ -50,6 +50,7 @@ from .errors import ConfigError, DualArmError
 
 PREFIXES = ("A", "B")
 _EYE3 = np.eye(3)
+_YZX, _ZXY = np.array([1, 2, 0]), np.array([2, 0, 1])
 CONFIG_KEYS = {"d_s", "d_i", "xi", "max_pairs", "self_collision", "allowed_pairs"}
 
 
@@ -282,9 +283,7 @@ class CollisionModel:
                 src.append(q_arm[r].start + model.idx_qs[j])
                 dst.append(self.scene.idx_qs[jid])
         self._src, self._dst = np.array(src, int), np.array(dst, int)
-        self._yaw_src = np.array(yaw_src, int)
-        self._cos_dst = np.array(yaw_dst, int)
-        self._sin_dst = self._cos_dst + 1
+        self._yaw = list(zip(yaw_src, yaw_dst, strict=True))
 
         # Velocity masks: the columns of v that move each geometry (its robot's base, and the
         # arm joints from the root up to the geometry's joint).
@@ -348,10 +347,10 @@ class CollisionModel:
         bounding-sphere centres (n_geom, 3)."""
         qs = self.q_scene
         qs[self._dst] = q[self._src]
-        if self._yaw_src.size:
-            yaw = q[self._yaw_src]
-            qs[self._cos_dst] = np.cos(yaw)
-            qs[self._sin_dst] = np.sin(yaw)
+        for i, j in self._yaw:  # a planar joint takes (cos, sin) of the yaw
+            yaw = float(q[i])
+            qs[j] = math.cos(yaw)
+            qs[j + 1] = math.sin(yaw)
         pin.updateGeometryPlacements(self.scene, self.scene_data, self.geom, self.geom_data, qs)
         centers = self._centers = np.array(self._t_views)
         for g, R in self._R_views.items():
@@ -397,22 +396,28 @@ class CollisionModel:
             return self.active
         geom, gd, results = self.geom, self.geom_data, self._results
         compute_distance = pin.computeDistance
+        ks = cand.tolist()
         ds = []
-        for k in cand.tolist():
+        for k in ks:
             compute_distance(geom, gd, k)
             ds.append(results[k].min_distance)
-        d = np.array(ds)
-        order = np.argsort(d)
-        best = int(cand[order[0]])
-        self.min_distance = float(d[order[0]])
-        self.min_pair = (self.pairs[best].name1, self.pairs[best].name2)
-        order = order[d[order] < cfg.d_i][: cfg.max_pairs]
-        act = self.active = cand[order]
-        self.active_distance = d[order]
-        ks = act.tolist()
-        self.active_p1 = np.array([results[k].getNearestPoint1() for k in ks]).reshape(-1, 3)
-        self.active_normal = np.array([self._normals[k] for k in ks]).reshape(-1, 3)
-        return act
+        # Small lists: plain Python beats numpy's per-call overhead here.
+        best = min(ds)
+        self.min_distance = best
+        p = self.pairs[ks[ds.index(best)]]
+        self.min_pair = (p.name1, p.name2)
+        d_i = cfg.d_i
+        hits = sorted([(d, k) for d, k in zip(ds, ks, strict=True) if d < d_i])[: cfg.max_pairs]
+        if not hits:
+            self.active = np.zeros(0, int)
+            self.active_distance = np.zeros(0)
+            return self.active
+        act = [k for _, k in hits]
+        self.active = np.array(act)
+        self.active_distance = np.array([d for d, _ in hits])
+        self.active_p1 = np.array([results[k].getNearestPoint1() for k in act])
+        self.active_normal = np.array([self._normals[k] for k in act])
+        return self.active
 
     def closest(self, q: np.ndarray) -> tuple[float, tuple[str, str] | None]:
         """Exact minimum distance over every pair, and its link names.
@@ -472,9 +477,7 @@ class CollisionModel:
         p = self.active_p1
         W = np.empty((k, 6))
         W[:, :3] = n
-        W[:, 3] = p[:, 1] * n[:, 2] - p[:, 2] * n[:, 1]
-        W[:, 4] = p[:, 2] * n[:, 0] - p[:, 0] * n[:, 2]
-        W[:, 5] = p[:, 0] * n[:, 1] - p[:, 1] * n[:, 0]
+        W[:, 3:] = p[:, _YZX] * n[:, _ZXY] - p[:, _ZXY] * n[:, _YZX]  # p x n, row by row
         J = self.spatial_jacobian(kin)
         np.matmul(W, J, out=out[:k])
         out[:k] *= self.mask_diff[self.active]

@@ -4,6 +4,7 @@ coal's distance, and scripted runs that drag the relative target through the oth
 from __future__ import annotations
 
 import math
+import re
 from pathlib import Path
 
 import numpy as np
@@ -36,6 +37,7 @@ TOL = 1.5e-3
 def _preset_with(tmp_path: Path, collision: str) -> Path:
     """The default preset with absolute URDF paths and a [collision] table appended."""
     text = (robots_dir() / "dual_ur5_omni.toml").read_text()
+    text = re.sub(r"(?ms)^\[collision\].*?(?=^\[|\Z)", "", text)  # drop the shipped table
     for name in ("ur5.urdf", "mobile_base.urdf"):
         text = text.replace(f'"{name}"', f'"{(robots_dir() / name).as_posix()}"')
     path = tmp_path / "preset.toml"
