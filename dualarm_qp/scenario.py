@@ -698,7 +698,7 @@ class _Reader:
     def sub(self, k, required=False) -> _Reader | None:
         if k not in self.table:
             if required:
-                raise self.error(k, "missing table")
+                raise self.error(k, "missing; expected a table")
             self.used.add(k)
             return None
         x = self.raw(k)
@@ -814,7 +814,9 @@ def load_scenario(path: str | Path) -> Scenario:
             kind = br.string("type", required=True, choices=("drive", "hold"))
             if robot.base.nv == 0:
                 raise br.error(
-                    "type", f"robot {tag[-1].upper()}'s base is fixed; nothing to {kind}"
+                    "type",
+                    f"robot {tag[-1].upper()}'s base is fixed; expected a mobile base "
+                    f"(omni or diff_drive) to {kind}",
                 )
             start, end = _window(br, duration)
             nb = robot.base.nv
@@ -856,7 +858,9 @@ def load_scenario(path: str | Path) -> Scenario:
         ramp_out = sr.number("ramp_out", 0.0, nonneg=True)
         sr.done()
         if ramp_in + ramp_out > end - start + 1e-12:
-            raise sr.error("ramp_in", f"ramp_in + ramp_out exceeds the window ({end - start} s)")
+            raise sr.error(
+                "ramp_in", f"expected ramp_in + ramp_out <= the window ({end - start} s)"
+            )
         spins.append(Spin(joint, rev_s, start, end, ramp_in, ramp_out))
     top.done()
     return Scenario(

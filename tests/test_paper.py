@@ -1,0 +1,75 @@
+"""The paper's Fig. 3 reproduction, shortened to 2.5 s (the drawing runs from 1 s) to stay fast.
+
+The full 10 s numbers are in the README; here we check the trend on the first 1.5 s of the
+drawing task, and that the with-Psi error is discretisation (it halves with dt).
+"""
+
+import argparse
+import dataclasses
+import json
+
+import pytest
+
+from dualarm_qp import cli, paper
+from dualarm_qp.scenario import Scenario
+
+DURATION = 2.5
+
+
+@pytest.fixture(scope="module")
+def outputs(tmp_path_factory):
+    out = tmp_path_factory.mktemp("paper")
+    args = argparse.Namespace(out=str(out), mobile=True, quiet=True, dt=None, duration=DURATION)
+    assert paper.main(args) == 0
+    return out, json.loads((out / "metrics.json").read_text())
+
+
+def test_outputs_written(outputs):
+    out, m = outputs
+    assert [r["speed_rev_s"] for r in m["rows"]] == [0, 1, 3]
+    for r in m["rows"]:
+        for key in (
+            "rms_mm_with_psi",
+            "rms_mm_without_psi",
+            "max_mm_with_psi",
+            "max_mm_without_psi",
+        ):
+            assert isinstance(r[key], float) and r[key] >= 0
+    assert [x["form"] for x in m["mobile"]] == ["exact", "paper"]
+    for name in ("fig3.png", "mobile.png", "mobile-topview.png"):
+        assert (out / name).read_bytes()[:4] == b"\x89PNG"
+    assert (out / "logs" / "paper_spin3-without_psi.npz").is_file()
+    assert m["settings"]["dt_s"] == 0.001 and m["settings"]["relative_gain_per_s"] == 20.0
+
+
+def test_trend_with_and_without_psi(outputs):
+    rows = {r["speed_rev_s"]: r for r in outputs[1]["rows"]}
+    # With Psi: sub-millimetre, and at rest essentially exact.
+    assert rows[0]["max_mm_with_psi"] < 0.01
+    assert rows[1]["max_mm_with_psi"] < 1.0
+    assert rows[3]["rms_mm_with_psi"] < 1.0
+    # Without Psi: the error grows with the spin, by orders of magnitude ...
+    wo = [rows[s]["rms_mm_without_psi"] for s in (0, 1, 3)]
+    assert wo[0] < wo[1] < wo[2]
+    assert wo[2] > 30 * wo[0]
+    # ... and is far above the with-Psi error whenever A's end-effector spins.
+    for s in (1, 3):
+        assert rows[s]["rms_mm_without_psi"] > 50 * rows[s]["rms_mm_with_psi"]
+
+
+def test_with_psi_error_is_discretisation():
+    sc = Scenario.load("paper_spin3")
+    sc = dataclasses.replace(sc, duration=DURATION, metrics_window=(1.0, DURATION))
+    coarse = sc.run(variants=["with_psi"])["with_psi"].metrics["relative_position_rms_mm"]
+    fine = (
+        dataclasses.replace(sc, dt=sc.dt / 2)
+        .run(variants=["with_psi"])["with_psi"]
+        .metrics["relative_position_rms_mm"]
+    )
+    assert 1.6 < coarse / fine < 2.5  # first order in dt: the Jacobian itself is exact
+
+
+def test_cli_rejects_bad_dt(capsys):
+    assert cli.main(["paper", "--dt", "-1", "--quiet", "--out", "/nonexistent/x"]) == 2
+    err = capsys.readouterr().err
+    assert "--dt" in err and err.count("\n") == 1
