@@ -137,11 +137,14 @@ class OursRunner:
         system: DualArmSystem,
         workload: Workload,
         hierarchy: str = "weighted",
-        solver: str = "proxsuite",
+        solver: str | None = "proxsuite",
         tasks=None,
         name: str | None = None,
         record: int = 0,
     ):
+        if solver is None:  # the controller's default
+            solver = inspect.signature(Controller).parameters["solver"].default
+        self.solver = solver
         self.name = name or f"ours {hierarchy} {solver}"
         self.kind = "ours"
         self.system = system
@@ -164,6 +167,7 @@ class OursRunner:
             c.set_relative_target(T23, tw23)
         if self.has_ref:
             c.set_reference_target(T02, tw02)
+        self.mark = time.perf_counter_ns()  # targets set: the rest is the step
         self.v = c.step(self.q)
 
     def advance(self) -> None:
@@ -354,6 +358,7 @@ class PinkRunner:
         T23, _, T02, _ = tg
         self.rel.set_target(T23)
         self.ref.set_target(T02)
+        self.mark = time.perf_counter_ns()
         self.config.update(self.q)
         self.v = self._pink.solve_ik(
             self.config,
@@ -450,18 +455,23 @@ class QPFloor:
 
 
 # -- timing --------------------------------------------------------------------------------
-def _run(runner, workload: Workload, ticks: int, out: list[int], timed: bool = True) -> None:
-    """Run ``ticks`` ticks of ``runner``; append each tick's ns to ``out`` when timed."""
+def _run(
+    runner, workload: Workload, ticks: int, out: list[int], timed: bool = True, step=None
+) -> None:
+    """Run ``ticks`` ticks of ``runner``; append each tick's ns to ``out`` when timed, and the
+    part after the targets were set (``runner.mark``, if the runner sets one) to ``step``."""
     clock = time.perf_counter_ns
     targets = workload.targets
     tick, advance = runner.tick, runner.advance
     for _ in range(ticks):
         tg = targets(runner.k)
-        t0 = clock()
+        t0 = runner.mark = clock()
         tick(tg)
         t1 = clock()
         if timed:
             out.append(t1 - t0)
+            if step is not None:
+                step.append(t1 - runner.mark)
         advance()
 
 
@@ -469,20 +479,28 @@ def measure(
     runners: list, workload: Workload, ticks: int, warmup: int = WARMUP, rounds: int = ROUNDS
 ):
     """Per-tick nanoseconds of each runner: ``warmup`` untimed ticks, then ``ticks`` timed ticks
-    in ``rounds`` interleaved rounds (every runner keeps its own closed loop across rounds)."""
+    in ``rounds`` interleaved rounds (every runner keeps its own closed loop across rounds).
+    ``workload``: one for all runners, or a list with one per runner."""
+    wls = workload if isinstance(workload, list) else [workload] * len(runners)
     times: dict[int, list[int]] = {id(r): [] for r in runners}
-    for r in runners:
-        _run(r, workload, warmup, [], timed=False)
+    steps: dict[int, list[int]] = {id(r): [] for r in runners}
+    for r, wl in zip(runners, wls, strict=True):
+        _run(r, wl, warmup, [], timed=False)
     rounds = max(1, min(rounds, ticks))
     per = [ticks // rounds + (1 if i < ticks % rounds else 0) for i in range(rounds)]
     for n in per:
-        for r in runners:
+        for r, wl in zip(runners, wls, strict=True):
             gc.collect()
-            _run(r, workload, n, times[id(r)])
-    return [np.asarray(times[id(r)], dtype=np.int64) for r in runners]
+            _run(r, wl, n, times[id(r)], step=steps[id(r)])
+    return [
+        (np.asarray(times[id(r)], dtype=np.int64), np.asarray(steps[id(r)], dtype=np.int64))
+        for r in runners
+    ]
 
 
-def stats(name: str, ns: np.ndarray, **extra) -> dict:
+def stats(name: str, ns, **extra) -> dict:
+    """Row statistics from ``(tick ns, step ns)`` (step: the tick without setting targets)."""
+    ns, step = ns
     us = ns / 1e3
     row = {
         "name": name,
@@ -490,6 +508,7 @@ def stats(name: str, ns: np.ndarray, **extra) -> dict:
         "p99_us": float(np.percentile(us, 99)),
         "max_us": float(us.max()),
         "mean_us": float(us.mean()),
+        "step_median_us": float(np.median(step) / 1e3),
         "ticks": int(us.size),
     }
     row.update(extra)
@@ -583,7 +602,7 @@ def _one_arm_system(base: str = "omni") -> DualArmSystem:
 
 
 def scaling_table(ticks: int, warmup: int = WARMUP, rounds: int = ROUNDS) -> list[dict]:
-    """How the weighted proxsuite tick grows with size (same workload shape on every system)."""
+    """How the weighted tick (default solver) grows with size, same workload shape on each."""
 
     def a_only():
         return [FramePoseTask(), PostureTask(), BaseRegularizationTask(), DampingTask()]
@@ -603,27 +622,14 @@ def scaling_table(ticks: int, warmup: int = WARMUP, rounds: int = ROUNDS) -> lis
     runners = []
     for label, system, tasks in cases:
         wl = Workload.for_system(system)
-        r = OursRunner(
-            system, wl, "weighted", "proxsuite", tasks=tasks() if tasks else None, name=label
-        )
-        r.wl = wl
-        runners.append(r)
-    # Each case has its own targets: measure each with its own workload, interleaved.
-    times: dict[int, list[int]] = {id(r): [] for r in runners}
-    for r in runners:
-        _run(r, r.wl, warmup, [], timed=False)
-    rounds = max(1, min(rounds, ticks))
-    for i in range(rounds):
-        n = ticks // rounds + (1 if i < ticks % rounds else 0)
-        for r in runners:
-            gc.collect()
-            _run(r, r.wl, n, times[id(r)])
+        tasks = tasks() if tasks else None
+        runners.append(OursRunner(system, wl, "weighted", None, tasks=tasks, name=label))
+    # Each case has its own targets (from its own start pose).
+    times = measure(runners, [r.workload for r in runners], ticks, warmup, rounds)
     rows = []
-    for r in runners:
-        p = r.ctrl.problem
-        rows.append(
-            stats(r.name, np.asarray(times[id(r)]), nv=r.system.nv, task_rows=int(p.M.shape[0]))
-        )
+    for r, ns in zip(runners, times, strict=True):
+        m = int(r.ctrl.problem.M.shape[0])
+        rows.append(stats(r.name, ns, nv=r.system.nv, task_rows=m, solver=r.solver))
     base = rows[0]["median_us"]
     for row in rows:
         row["ratio_vs_default"] = row["median_us"] / base
@@ -872,9 +878,11 @@ def _print(result: dict) -> None:
         title=f"Tick time, nv = {result['nv']}, {result['ticks']} ticks per row after "
         f"{result['warmup']} warm-up, {result['rounds']} interleaved rounds",
         caption=f"{m['processor']}, {m['cpus']} CPUs, load {m['loadavg']}; "
-        "speed-up = best pink median / row median",
+        "speed-up = best pink median / row median; "
+        "step = the tick without setting the two targets",
     )
-    for col in ("row", "median µs", "p99 µs", "max µs", "p99/median", "speed-up vs pink"):
+    cols = ("row", "median µs", "p99 µs", "max µs", "p99/median", "step median µs", "vs pink")
+    for col in cols:
         t.add_column(col, justify="left" if col == "row" else "right")
     for r in result["rows"]:
         sp = r["speedup_vs_pink"]
@@ -884,13 +892,14 @@ def _print(result: dict) -> None:
             f"{r['p99_us']:.1f}",
             f"{r['max_us']:.0f}",
             f"{r['p99_us'] / r['median_us']:.2f}",
+            f"{r['step_median_us']:.1f}",
             "-" if sp is None else f"{sp:.2f}x",
         )
     con.print(t)
     if result["pink_missing"]:
         con.print(f"[yellow]{result['pink_missing']}[/yellow]")
     if result["scaling"]:
-        s = Table(title="Scaling: ours, weighted, proxsuite")
+        s = Table(title=f"Scaling: ours, weighted, {result['scaling'][0]['solver']}")
         for col in ("case", "nv", "task rows", "median µs", "p99 µs", "vs default"):
             s.add_column(col, justify="left" if col == "case" else "right")
         for r in result["scaling"]:

@@ -32,6 +32,7 @@ def test_json_has_every_row_and_the_issue_keys(capsys):
     for r in out["rows"]:
         assert r["ticks"] == 6
         assert 0 < r["median_us"] <= r["p99_us"] <= r["max_us"]
+        assert 0 < r["step_median_us"] <= r["median_us"]  # the step is part of each tick
         assert r["speedup_vs_pink"] > 0
     best_pink = min(r["median_us"] for r in out["rows"] if r["name"].startswith("pink"))
     row = next(r for r in out["rows"] if r["name"] == out["speedup_row"])
