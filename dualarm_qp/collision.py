@@ -39,6 +39,7 @@ from __future__ import annotations
 
 import fnmatch
 import math
+import threading
 import weakref
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -335,6 +336,8 @@ class CollisionModel:
         for p in pairs:
             self.geom.addCollisionPair(pin.CollisionPair(p.g1, p.g2))
         gd = self.geom_data = pin.GeometryData(self.geom)
+        gd.deactivateAllCollisionPairs()
+        self._flagged: set[int] = set()
         # Views into the C++ results: they track every update without a Python call.
         self._t_views = [gd.oMg[g].translation for g in range(self.n_geom)]
         self._R_views = {g: gd.oMg[g].rotation for g in self._offset}
@@ -394,13 +397,18 @@ class CollisionModel:
             self.active_distance = np.zeros(0)
             self.min_distance, self.min_pair = math.inf, None
             return self.active
-        geom, gd, results = self.geom, self.geom_data, self._results
-        compute_distance = pin.computeDistance
+        gd, results = self.geom_data, self._results
         ks = cand.tolist()
-        ds = []
-        for k in ks:
-            compute_distance(geom, gd, k)
-            ds.append(results[k].min_distance)
+        # Flag exactly the candidates in the geometry data, then one C++ call computes them
+        # all; the candidate set changes slowly, so few flags change per tick.
+        now = set(ks)
+        for k in self._flagged - now:
+            gd.deactivateCollisionPair(k)
+        for k in now - self._flagged:
+            gd.activateCollisionPair(k)
+        self._flagged = now
+        pin.computeDistances(self.geom, gd)
+        ds = [results[k].min_distance for k in ks]
         # Small lists: plain Python beats numpy's per-call overhead here.
         best = min(ds)
         self.min_distance = best
@@ -552,14 +560,33 @@ def _reference_configurations(system) -> list[np.ndarray]:
 
 # -- the public helpers ----------------------------------------------------------------------------
 _MODELS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+_LOCK = threading.Lock()
+
+
+@dataclass
+class NearPair:
+    """A pair within the influence distance, for viewers: names, shape indices (into
+    :func:`collision_shapes`), distance (m) and witness points (world)."""
+
+    name1: str
+    name2: str
+    shape1: int
+    shape2: int
+    distance: float
+    p1: np.ndarray
+    p2: np.ndarray
 
 
 def collision_model(system) -> CollisionModel:
-    """The system's collision model with the preset's configuration (built once, then cached)."""
-    cm = _MODELS.get(system)
-    if cm is None:
-        cm = _MODELS[system] = CollisionModel(system)
-    return cm
+    """The system's collision model with the preset's configuration (built once, then cached).
+
+    The helpers below share it under a lock; a controller's :class:`CollisionLimit` has its own.
+    """
+    with _LOCK:
+        cm = _MODELS.get(system)
+        if cm is None:
+            cm = _MODELS[system] = CollisionModel(system)
+        return cm
 
 
 def min_distance(system, q) -> tuple[float, tuple[str, str] | None]:
@@ -567,12 +594,32 @@ def min_distance(system, q) -> tuple[float, tuple[str, str] | None]:
     the link names of that pair; ``(inf, None)`` when there is no pair. Backs
     ``DualArmSystem.min_distance``."""
     q = system.check_q(q)
-    return collision_model(system).closest(q)
+    cm = collision_model(system)
+    with _LOCK:
+        return cm.closest(q)
 
 
 def collision_shapes(system, q) -> list[Shape]:
     """Every collision geometry of the system with its world placement at ``q``, for viewers."""
-    return collision_model(system).shapes(system.check_q(q))
+    q = system.check_q(q)
+    cm = collision_model(system)
+    with _LOCK:
+        return cm.shapes(q)
+
+
+def near_pairs(system, q) -> list[NearPair]:
+    """The pairs closer than the influence distance ``d_i`` at ``q``, closest first (at most
+    ``max_pairs``): what a controller's collision rows see, for highlighting in a viewer."""
+    q = system.check_q(q)
+    cm = collision_model(system)
+    with _LOCK:
+        act = cm.compute(q).tolist()
+        out = []
+        for k, d in zip(act, cm.active_distance.tolist(), strict=True):
+            p = cm.pairs[k]
+            p1, p2 = cm.witness_points(k)
+            out.append(NearPair(p.name1, p.name2, p.g1, p.g2, d, p1, p2))
+        return out
 
 
 def check_config_override(name: str, value, kind=float):

@@ -3,6 +3,7 @@ coal's distance, and scripted runs that drag the relative target through the oth
 
 from __future__ import annotations
 
+import itertools
 import math
 import re
 from pathlib import Path
@@ -18,6 +19,7 @@ from dualarm_qp.collision import (
     collision_model,
     collision_shapes,
     min_distance,
+    near_pairs,
     read_config,
 )
 from dualarm_qp.errors import ConfigError, DualArmError
@@ -222,6 +224,17 @@ def test_shapes_for_the_viewer(systems):
     # B's base sits at its placement (1.2, 0, yaw pi), box centre above the ground.
     assert np.allclose(base_b.placement[:2, 3], [1.2, 0.0], atol=1e-9)
     assert base_b.placement[2, 3] > 0
+    # Pairs within d_i, for highlighting: closest first, consistent with min_distance.
+    near = near_pairs(system, q)
+    assert near and all(a.distance <= b.distance for a, b in itertools.pairwise(near))
+    d, names = min_distance(system, q)
+    assert near[0].distance == pytest.approx(d, abs=1e-6)  # GJK tolerance
+    ties = [{p.name1, p.name2} for p in near if p.distance < d + 1e-6]  # A and B are mirrored
+    assert set(names) in ties
+    for p in near:
+        assert p.distance < cm.config.d_i
+        assert (shapes[p.shape1].name, shapes[p.shape2].name) == (p.name1, p.name2)
+        assert np.linalg.norm(p.p2 - p.p1) == pytest.approx(abs(p.distance), abs=1e-6)
 
 
 # -- the limit in a controller --------------------------------------------------------------------
