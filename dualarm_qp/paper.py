@@ -26,7 +26,7 @@ from rich.table import Table
 
 from . import plots
 from .errors import DualArmError
-from .playback import default_out, progress_bar, write_json_atomic
+from .playback import default_out, make_out_dir, progress_bar, write_json_atomic
 from .scenario import Scenario, ScenarioResult
 
 SPEEDS = (0, 1, 3)
@@ -166,14 +166,17 @@ def table(metrics: dict[str, Any]) -> Table:
 
 
 def main(args) -> int:
-    out = Path(args.out) if args.out else default_out("paper")
+    for name in ("dt", "duration"):
+        value = getattr(args, name, None)
+        if value is not None and not value > 0:
+            raise DualArmError(f"argument '--{name}' must be > 0, got {value}")
+    out = make_out_dir(Path(args.out) if args.out else default_out("paper"))
     results, metrics = run_paper(
         dt=getattr(args, "dt", None),
         duration=getattr(args, "duration", None),
         mobile=args.mobile,
         quiet=args.quiet,
     )
-    out.mkdir(parents=True, exist_ok=True)
     write_json_atomic(out / "metrics.json", metrics)
     fig3(results, out / "fig3.png")
     if args.mobile:

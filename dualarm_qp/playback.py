@@ -29,6 +29,7 @@ from rich.progress import (
 from rich.table import Table
 
 from . import plots
+from .errors import DualArmError
 from .scenario import Scenario, ScenarioResult
 
 
@@ -50,6 +51,15 @@ def write_json_atomic(path: str | Path, data: object) -> Path:
         Path(tmp).unlink(missing_ok=True)
         raise
     return path
+
+
+def make_out_dir(out: Path) -> Path:
+    """Create the output folder now, so a bad ``--out`` fails before a long run."""
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise DualArmError(f"argument '--out': cannot create {out}: {exc.strerror}") from None
+    return out
 
 
 def _jsonable(x):
@@ -138,7 +148,7 @@ def summary_table(result: ScenarioResult) -> Table:
 
 def main(args) -> int:
     scenario = Scenario.load(args.scenario)  # every ConfigError is raised here, before running
-    out = Path(args.out) if args.out else default_out(scenario.name)
+    out = make_out_dir(Path(args.out) if args.out else default_out(scenario.name))
     console = Console()
     with progress_bar(args.quiet) as update:
         result = scenario.run(progress=update)

@@ -570,7 +570,7 @@ def settle(
         options,
         hierarchy="weighted",
         form="exact",
-        solver="proxsuite",
+        solver="daqp",  # deterministic to the last bit: the start is reproducible
         acceleration_limit=False,
         solve_timeout=None,
         limits=LIMIT_NAMES,

@@ -69,7 +69,9 @@ def test_with_psi_error_is_discretisation():
     assert 1.6 < coarse / fine < 2.5  # first order in dt: the Jacobian itself is exact
 
 
-def test_cli_rejects_bad_dt(capsys):
-    assert cli.main(["paper", "--dt", "-1", "--quiet", "--out", "/nonexistent/x"]) == 2
+def test_cli_rejects_bad_dt(capsys, tmp_path):
+    out = tmp_path / "out"
+    assert cli.main(["paper", "--dt", "-1", "--quiet", "--out", str(out)]) == 2
     err = capsys.readouterr().err
     assert "--dt" in err and err.count("\n") == 1
+    assert not out.exists()
