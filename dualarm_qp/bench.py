@@ -508,7 +508,7 @@ def stats(name: str, ns, **extra) -> dict:
         "p99_us": float(np.percentile(us, 99)),
         "max_us": float(us.max()),
         "mean_us": float(us.mean()),
-        "step_median_us": float(np.median(step) / 1e3),
+        "step_median_us": float(np.median(step / 1e3)),  # same rounding as median_us
         "ticks": int(us.size),
     }
     row.update(extra)
