@@ -1,7 +1,7 @@
 """``dualarm-qp bench``: the controller's tick against pink on the same work, and the floor.
 
 One fixed teleoperation workload (:class:`Workload`): the default 18-DoF system, a relative
-target drawing a circle in A's end-effector frame {2} while rocking about {2}'s z axis, and a
+target drawing a circle in A's end-effector frame {2} while rocking about the tool axis, and a
 reference target (A's end-effector in the world) drawing a slower circle, both with
 feed-forward; posture, base regularisation and damping; joint position, joint velocity and
 base velocity limits. Every row runs that workload in closed loop (``q <- integrate(q, v, dt)``)
@@ -18,7 +18,8 @@ Rows:
   (the weighted controller's own QPs replayed into a warm-started dense proxsuite QP, and
   into daqp).
 
-Timing is ``time.perf_counter_ns`` around each tick, after a warm-up; the rows are run in
+Timing is ``time.perf_counter_ns`` around each tick (and, for ours and pink, around the part
+after the targets are set: the "step"), after a warm-up; the rows are run in
 interleaved rounds so that a load change on a shared machine hits every row alike. The
 garbage collector stays on (a real control loop has it too); p99 and max show its cost.
 
@@ -68,8 +69,8 @@ ROUNDS = 3
 # Agreement of our weighted solution and pink's (see :func:`agreement`).
 AGREE_TICKS = 500
 AGREE_TOL_V = 1e-6  # max |v_ours - v_pink| on any tick, rad/s or m/s
-MEMORY_TOL_BYTES = 8192  # traced growth over the --memory run that still counts as none
 AGREE_TOL_ERR = 1e-7  # |task error ours - task error pink| after AGREE_TICKS, m or rad
+MEMORY_TOL_BYTES = 8192  # traced growth over the --memory run that still counts as none
 
 
 # -- the workload --------------------------------------------------------------------------
@@ -77,11 +78,11 @@ AGREE_TOL_ERR = 1e-7  # |task error ours - task error pink| after AGREE_TICKS, m
 class Workload:
     """The teleop targets, a function of the tick index ``k`` (so 100k ticks need no table).
 
-    Relative target (B's tool in A's end-effector frame {2}): the start pose moved on a circle of
-    ``rel_radius`` in {2}'s x-y plane (perpendicular to A's tool axis) at ``rel_hz``, rotating
-    about {2}'s z axis by ``rel_rock`` rad at the same frequency. Reference target (A's
-    end-effector in the world): the start pose moved on a circle of ``ref_radius`` in the world
-    x-z plane at ``ref_hz``. Feed-forward twists are the exact derivatives.
+    Relative target (B's tool in A's end-effector frame {2}): the start pose moved on a circle
+    of ``rel_radius`` in {2}'s x-y plane (perpendicular to A's tool axis) at ``rel_hz``, rocking
+    about its own z axis (B's tool axis) by ``rel_rock`` rad at the same frequency. Reference
+    target (A's end-effector in the world): the start pose moved on a circle of ``ref_radius``
+    in the world x-z plane at ``ref_hz``. Feed-forward twists are the exact derivatives.
     """
 
     T23_0: pin.SE3
@@ -123,7 +124,7 @@ class Workload:
             return T23, None, T02, None
         tw23, tw02 = self._tw23, self._tw02
         tw23[:3] = (-r * w1 * s, r * w1 * c, 0.0)
-        tw23[3:] = R0[:, 2] * dang  # rotation about {2}'s z: R0 Rz(ang) has axis R0 e_z in {2}
+        tw23[3:] = R0[:, 2] * dang  # d/dt R0 Rz(ang): angular velocity R0 e_z dang, in {2}
         tw02[:3] = (-rr * w2 * s2, 0.0, rr * w2 * c2)
         return T23, tw23, T02, tw02
 
