@@ -129,7 +129,7 @@ class ViserClient:
         """The current content of every markdown element."""
         with self._lock:
             return [
-                str(el["props"].get("content", ""))
+                str(el["props"].get("_markdown", ""))
                 for el in self.gui.values()
                 if el["type"] == "GuiMarkdownMessage"
             ]
@@ -138,7 +138,7 @@ class ViserClient:
         def check(c):
             for el in c.gui.values():
                 if el["type"] == "GuiMarkdownMessage":
-                    text = str(el["props"].get("content", ""))
+                    text = str(el["props"].get("_markdown", ""))
                     if fragment in text:
                         return text
             return None

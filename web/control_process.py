@@ -32,6 +32,7 @@ import logging
 import math
 import multiprocessing as mp
 import os
+import signal
 import sys
 import threading
 import time
@@ -77,7 +78,8 @@ RANGES: dict[str, tuple[float, float, float]] = {
 SPIN_RANGE = (-5.0, 5.0)  # rev/s on A's joint six
 STATUS_INDEX = {name: i for i, name in enumerate(STATUS_CODES)}
 UNREACHABLE_WINDOW = 0.25  # s: unmet and no progress over this long -> "out of reach"
-UNREACHABLE_PROGRESS = 5e-4  # m: less progress than this per window counts as stuck
+UNREACHABLE_ERROR = 5e-3  # m: smaller errors are not worth calling out of reach
+UNREACHABLE_PROGRESS = 5e-4  # m: less progress per window (or < 2 % of the error) is stuck
 
 
 @dataclass
@@ -196,7 +198,6 @@ class ControlLoop:
         self.scenario_specs = list(scenarios or [])  # "path::variant", see .scenarios
         self.cm = Mirror(COMMAND_LAYOUT)  # the last consistent copy of the commands
         self.applied = Mirror(COMMAND_LAYOUT)  # the commands as last applied, for diffs
-        self.applied.f.reset[()] = -1  # so that the first read applies everything once
         self.settings = Settings()
         self.rel = GoalInterpolator()
         self.ref = GoalInterpolator()
@@ -229,11 +230,20 @@ class ControlLoop:
         self.overruns = 0
         self.kin_rel_p = np.zeros(3)
         self.full_every = max(1, int(self.rate // 250))
+        self._dirty = True
         if self.cmd.read_into(self.cm, retries=1000, pause=1e-4):
             self.settings, problems = settings_from_commands(self.cm.f, self.settings)
             for p in problems:
                 self._warn(p)
         self.build(carry=False)
+        # Apply the other commands already there (a restarted process picks up the spin, the
+        # hold, the base commands...), except the ones the build just took into account.
+        old = self.applied.f
+        old.reset[()] = self.cm.f.reset[()]
+        old.settings_version[()] = self.cm.f.settings_version[()]
+        old.scenario_index[()] = -1
+        self.apply_commands(self.cm.f, old)
+        np.copyto(self.applied.raw, self.cm.raw)
 
     # -- building ------------------------------------------------------------------------
     def build(self, carry: bool = True) -> None:
@@ -382,6 +392,7 @@ class ControlLoop:
             return
         if not self.cmd.read_into(self.cm, retries=3):
             return  # the viewer is mid-write: try again next tick
+        self._dirty = True  # publish the effect of these commands at once
         try:
             self.apply_commands(self.cm.f, self.applied.f)
         finally:
@@ -572,7 +583,13 @@ class ControlLoop:
             return
         if t - self.unmet_since < UNREACHABLE_WINDOW:
             return
-        stuck = self.unmet_err0 - err < UNREACHABLE_PROGRESS
+        # Stuck: the rate-limited target has arrived at the goal, and at the robot's rate of
+        # progress the error would take more than ~12 s to close.
+        stuck = (
+            err > UNREACHABLE_ERROR
+            and self.ctrl.relative_task.target.settled
+            and self.unmet_err0 - err < max(UNREACHABLE_PROGRESS, 0.02 * err)
+        )
         self.unmet_since, self.unmet_err0 = t, err
         self.unreachable = stuck
         dragging = bool(self.cm.f.rel_drag[()])
@@ -580,6 +597,7 @@ class ControlLoop:
             T = self.system.relative_pose(self.q)
             self.rel.reset(T)
             self.ctrl.set_relative_target(T)
+            self.ctrl.relative_task.target.current = pin.SE3(T)  # no slow walk back
             self.rel_goal_version += 1
             self.clamped += 1
             self._notify(
@@ -632,7 +650,7 @@ class ControlLoop:
     def write_state(self, q, v, info, kin) -> None:
         """Every tick: the timing rings, tick count and heartbeat. Every ``full_every`` ticks
         (and on events): everything else, at >= 200 Hz, far above the viewer's 30 Hz."""
-        if self.ticks % self.full_every and not self.hold:
+        if self.ticks % self.full_every and not self.hold and not self._dirty:
             with self.state.write() as s:
                 self._write_rings(s, info)
             return
@@ -649,6 +667,7 @@ class ControlLoop:
         s.heartbeat[()] = time.monotonic()
 
     def _write_full(self, q, v, info, kin) -> None:
+        self._dirty = False
         nq, nv = self.system.nq, self.system.nv
         ctrl = self.ctrl
         ratio = np.abs(v) / self.v_limit
@@ -767,6 +786,9 @@ def run(preset: str, rate: float, state_name: str, cmd_name: str, scenarios: lis
     logging.basicConfig(
         level=logging.INFO, format="dualarm-qp web [control] %(levelname)s: %(message)s"
     )
+    # Ctrl-C in a terminal reaches the whole process group: the viewer stops this process
+    # through the quit command (then terminate), so the loop ignores SIGINT itself.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     state = SharedBlock.attach(STATE_LAYOUT, state_name)
     cmd = SharedBlock.attach(COMMAND_LAYOUT, cmd_name)
     try:
@@ -828,6 +850,9 @@ class ControlProcess:
             f.quit[()] = 0
         with self.state.write() as s:
             s.ready[()] = 0
+            s.tick[()] = 0
+            s.pid[()] = 0
+            s.heartbeat[()] = time.monotonic()
             set_text(s.error, "")
         self.process = ctx.Process(
             target=run,

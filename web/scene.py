@@ -182,7 +182,7 @@ class Scene:
             Trail(server, f"/trail_{tag}", TRAIL_COLORS[i], r.base.placement[:2])
             for i, (tag, r) in enumerate((("a", system.robot_a), ("b", system.robot_b)))
         ]
-        server.initial_camera.position = (-0.9, -2.4, 1.7)
+        server.initial_camera.position = (-0.35, -1.75, 1.25)
         server.initial_camera.look_at = (0.6, 0.0, 0.45)
 
     def arm_slices(self, m: Mirror) -> tuple[slice, slice, list[int]]:

@@ -1,0 +1,566 @@
+"""The browser teleoperation viewer (dualarm_qp.web).
+
+Two groups:
+
+- in-process tests of the pieces (seqlock, interpolation, base task, the control loop's
+  command handling) with no server and no second process: fast;
+- end-to-end tests against one running app (viser on 127.0.0.1, a free port, the control loop
+  in its own process), driven by a programmatic client that speaks viser's websocket protocol
+  (:class:`dualarm_qp.web.client.ViserClient`), exactly the messages a browser sends.
+
+Timings are never asserted here (the machine is shared); the real-browser test is in
+tests/test_web_browser.py.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import math
+import multiprocessing as mp
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+import urllib.request
+
+import numpy as np
+import pinocchio as pin
+import pytest
+from dualarm_qp.web.control_process import ControlLoop, ControlProcess, Settings
+from dualarm_qp.web.shared_state import (
+    STATUS_CODES,
+    Layout,
+    Mirror,
+    SharedBlock,
+    pose_from7,
+    pose_to7,
+)
+from dualarm_qp.web.teleop import BasePoseTask, GoalInterpolator
+
+REL = "/ee_a/relative_target"
+
+
+# -- shared memory -----------------------------------------------------------------------------
+def _writer(name: str, n: int) -> None:
+    layout = Layout([("a", "f8", (2000,)), ("b", "i8", ())])
+    block = SharedBlock.attach(layout, name)
+    for k in range(1, n + 1):
+        with block.write() as f:
+            f.a[:] = k  # ~16 kB: a reader copying mid-write would see two values
+            f.b[()] = k
+    block.close()
+
+
+def test_seqlock_reader_never_sees_a_torn_write():
+    layout = Layout([("a", "f8", (2000,)), ("b", "i8", ())])
+    block = SharedBlock.create(layout)
+    try:
+        proc = mp.get_context("fork").Process(target=_writer, args=(block.name, 200_000))
+        proc.start()
+        mirror = Mirror(layout)
+        reads = 0
+        seen = set()
+        while proc.is_alive() or reads == 0:
+            if block.read_into(mirror, retries=100):
+                a = mirror.f.a
+                assert a.min() == a.max() == mirror.f.b[()], "torn read"
+                seen.add(int(mirror.f.b[()]))
+                reads += 1
+        proc.join()
+        assert reads > 100 and len(seen) > 10  # the reads really overlapped the writes
+    finally:
+        block.close()
+
+
+def test_pose7_round_trip(rng):
+    for _ in range(20):
+        T = pin.SE3.Random()
+        back = pose_from7(pose_to7(T))
+        assert np.allclose(back.homogeneous, T.homogeneous, atol=1e-12)
+
+
+# -- interpolation and the base task -------------------------------------------------------------
+def _sample_path(k: int) -> pin.SE3:
+    """A pose moving 2 cm and 0.05 rad per sample."""
+    return pin.SE3(pin.exp3(np.array([0.0, 0.0, 0.05 * k])), np.array([0.02 * k, 0.0, 0.3]))
+
+
+def test_interpolator_is_smooth_lags_one_sample_and_never_extrapolates():
+    ip = GoalInterpolator()
+    dt, t = 1e-3, 0.0
+    out, twists = [], []
+    for k in range(6):  # samples every 50 ms
+        ip.push(_sample_path(k), t)
+        for _ in range(50):
+            T, tw = ip.sample(t)
+            out.append(T.translation.copy())
+            twists.append(np.zeros(6) if tw is None else tw)
+            t += dt
+    out = np.array(out)
+    steps = np.linalg.norm(np.diff(out, axis=0), axis=1)
+    # Smooth: 2 cm per 50 ms is 0.4 mm per tick, never a jump of a whole sample.
+    assert steps.max() < 0.5e-3
+    # One interval behind: at the arrival of sample k, the output is at sample k-1.
+    assert np.allclose(out[50 * 3], _sample_path(2).translation, atol=1e-9)
+    # The feed-forward is the ramp's velocity: 0.4 m/s and 1 rad/s about z.
+    assert np.allclose(twists[50 * 3 + 10], [0.4, 0, 0, 0, 0, 1.0], atol=1e-9)
+    # No new sample: the output stops at the last one and stays.
+    T_end, tw_end = ip.sample(t + 1.0)
+    assert np.allclose(T_end.translation, _sample_path(5).translation)
+    assert tw_end is None
+
+
+def test_base_pose_task_drives_omni_and_diff_drive_bases(systems):
+    import dualarm_qp as dq
+
+    for base in ("omni", "diff_drive"):
+        system = systems[("dual_ur5_omni", base)]
+        task = BasePoseTask()
+        from dualarm_qp.tasks import (
+            BaseRegularizationTask,
+            DampingTask,
+            FramePoseTask,
+            PostureTask,
+            RelativePoseTask,
+        )
+
+        tasks = [RelativePoseTask(), FramePoseTask(), PostureTask(), BaseRegularizationTask()]
+        ctrl = dq.Controller(system, dt=0.01, tasks=[*tasks, DampingTask(), task])
+        ctrl.set_reference_target(None)  # let A's end-effector travel with its base
+        q = system.neutral()
+        goal = np.array([0.4, 0.0, 0.3]) if base == "diff_drive" else np.array([0.3, -0.2, 0.4])
+        task.set_goal(0, goal)
+        for _ in range(600):
+            q = system.integrate(q, ctrl.step(q), 0.01)
+        pose = q[system.q_base_a]
+        assert np.linalg.norm(pose[:2] - goal[:2]) < 0.03, (base, pose)
+        assert abs(pose[2] - goal[2]) < 0.05, (base, pose)
+        # B was left to the QP and followed A (the relative task held).
+        assert ctrl.last.relative_position_error < 2e-3
+        task.set_goal(0, None)  # released: the rows drop out of the QP
+        assert not np.any(task.sqrt_weight)
+
+
+# -- the control loop, in this process ---------------------------------------------------------
+@pytest.fixture
+def loop():
+    """A ControlLoop driven tick by tick from the test, with the viewer's ControlProcess handle
+    for commands and state (no second process)."""
+    proc = ControlProcess("dual_ur5_omni", rate=1000.0)
+    lp = ControlLoop("dual_ur5_omni", 1000.0, proc.state, proc.cmd, [])
+    yield lp, proc
+    proc.close()
+
+
+def _ticks(lp, n):
+    for _ in range(n):
+        lp.safe_tick()
+
+
+def test_loop_tracks_a_relative_goal_and_reports_it(loop):
+    lp, proc = loop
+    _ticks(lp, 5)
+    m = proc.read()
+    start = pose_from7(m.f.rel_goal.copy())
+    goal = start * pin.SE3(pin.exp3(np.array([0.0, 0.0, 0.3])), np.array([0.05, -0.03, 0.02]))
+    proc.set_relative_goal(pose_to7(goal))
+    _ticks(lp, 1500)
+    m = proc.read()
+    assert np.allclose(m.f.rel_goal, pose_to7(goal), atol=1e-9)
+    measured = pose_from7(m.f.rel_pose.copy())
+    assert np.linalg.norm(measured.translation - goal.translation) < 1e-3
+    assert np.linalg.norm(pin.log3(measured.rotation.T @ goal.rotation)) < 1e-2
+
+
+def test_loop_watchdog_holds_the_last_target_when_a_drag_goes_stale(loop):
+    lp, proc = loop
+    _ticks(lp, 5)
+    start = pose_from7(proc.read().f.rel_goal.copy())
+    proc.set_drag("rel", True)
+    last = None
+    for k in range(1, 5):  # four drag updates at 20 Hz, 1 cm each
+        last = start * pin.SE3(np.eye(3), np.array([0.01 * k, 0.0, 0.0]))
+        proc.set_relative_goal(pose_to7(last))
+        _ticks(lp, 50)
+    assert not proc.read().f.stale[()]
+    _ticks(lp, 400)  # 0.4 s with the drag still "under way" and no update
+    m = proc.read()
+    assert m.f.stale[()] == 1
+    assert "stale" in m.text("notice")
+    held = lp.ctrl.relative_task.target.goal
+    assert np.allclose(held.translation, last.translation, atol=1e-12)
+    _ticks(lp, 100)
+    assert np.allclose(lp.ctrl.relative_task.target.goal.translation, last.translation)
+    proc.set_drag("rel", False)
+    _ticks(lp, 2)
+    assert proc.read().f.stale[()] == 0
+
+
+def test_loop_pulls_an_unreachable_goal_back_and_says_so(loop):
+    lp, proc = loop
+    proc.update_settings(base="fixed", max_lin_speed=2.0)
+    _ticks(lp, 5)
+    assert lp.system.base_types == ("fixed", "fixed")
+    start = pose_from7(proc.read().f.rel_goal.copy())
+    far = start * pin.SE3(np.eye(3), np.array([0.0, 0.0, 4.0]))  # 4 m: beyond both arms
+    proc.set_drag("rel", True)
+    proc.set_relative_goal(pose_to7(far))
+    flagged = False
+    for _ in range(60):
+        _ticks(lp, 100)
+        if proc.read().f.unreachable[()]:
+            flagged = True
+            break
+    assert flagged, "an unreachable target was not flagged"
+    assert proc.read().f.clamped[()] == 0  # not while the user still drags
+    proc.set_drag("rel", False)
+    _ticks(lp, 1000)
+    m = proc.read()
+    assert m.f.clamped[()] >= 1
+    assert "out of reach" in m.text("notice")
+    goal = pose_from7(m.f.rel_goal.copy())
+    # The goal moved back toward the robot: reachable, and where the robot got to.
+    assert np.linalg.norm(goal.translation - far.translation) > 0.3
+    assert np.linalg.norm(goal.translation - pose_from7(m.f.rel_pose.copy()).translation) < 0.01
+
+
+def test_loop_ignores_and_logs_malformed_commands(loop, caplog):
+    lp, proc = loop
+    _ticks(lp, 5)
+    before = proc.read().f.rel_goal.copy()
+    caplog.set_level(logging.WARNING, logger="dualarm_qp.web.control")
+    with proc.commands() as f:  # what a hostile viewer could write
+        f.rel_goal[:] = [np.nan, 0, 0, 1, 0, 0, 0]
+        f.rel_version[()] += 1
+    _ticks(lp, 3)
+    with proc.commands() as f:
+        f.rel_goal[:] = [0.1, 0, 0, 0, 0, 0, 0]  # zero quaternion
+        f.rel_version[()] += 1
+        f.rel_gain[()] = 1e9
+        f.max_lin_speed[()] = np.nan
+        f.hierarchy[()] = 99
+        f.spin[()] = np.inf
+        f.scenario_index[()] = 42
+        f.scenario_play[()] = 1
+        f.settings_version[()] += 1
+    _ticks(lp, 3)
+    with proc.commands() as f:
+        f.base_goal[0] = [np.inf, 0, 0]
+        f.base_version[()] += 1
+    _ticks(lp, 50)
+    m = proc.read()
+    assert STATUS_CODES[m.value("status")] == "ok"
+    assert np.allclose(m.f.rel_goal, before)
+    assert lp.settings.rel_gain == 200.0  # clamped to its range
+    assert lp.settings.max_lin_speed == Settings().max_lin_speed  # NaN: kept the last good
+    assert lp.settings.hierarchy == "weighted"
+    assert lp.spin == 0.0
+    assert np.all(np.isfinite(lp.q))
+    text = caplog.text
+    for fragment in ("malformed relative target", "rel_gain", "max_lin_speed", "hierarchy",
+                     "spin", "scenario index", "base A"):  # fmt: skip
+        assert fragment in text, fragment
+
+
+def test_loop_rebuilds_for_another_base_type_where_the_robot_is(loop):
+    lp, proc = loop
+    _ticks(lp, 5)
+    arm_before = lp.q[lp.system.q_arm_a].copy()
+    proc.update_settings(base="diff_drive", hierarchy="strict", form="paper")
+    _ticks(lp, 5)
+    assert lp.system.base_types == ("diff_drive", "diff_drive")
+    assert lp.system.nv == 16
+    assert lp.ctrl.hierarchy == "strict" and lp.ctrl.relative_task.form == "paper"
+    assert np.allclose(lp.q[lp.system.q_arm_a], arm_before, atol=1e-3)
+    m = proc.read()
+    assert m.f.nv[()] == 16 and STATUS_CODES[m.value("status")] in ("ok", "task_unmet")
+
+
+def test_loop_exception_in_a_tick_stops_the_robot_and_carries_on(loop, monkeypatch):
+    lp, proc = loop
+    _ticks(lp, 5)
+
+    def boom(q):
+        raise RuntimeError("injected")
+
+    monkeypatch.setattr(lp.ctrl, "step", boom)
+    _ticks(lp, 3)
+    m = proc.read()
+    assert STATUS_CODES[m.value("status")] == "error"
+    assert "injected" in m.text("error")
+    assert not np.any(m.f.v)
+    monkeypatch.undo()
+    _ticks(lp, 10)
+    assert STATUS_CODES[proc.read().value("status")] == "ok"
+
+
+def test_loop_plays_a_shipped_scenario(loop):
+    from dualarm_qp.web.scenarios import list_scenarios
+
+    lp, proc = loop
+    entries, _ = list_scenarios(lp.system)
+    names = [e.label for e in entries]
+    assert "handover_omni" in names
+    lp.scenario_specs = [e.spec() for e in entries]
+    proc.scenario(names.index("handover_omni"), play=True)
+    _ticks(lp, 2)
+    goal0 = proc.read().f.rel_goal.copy()
+    _ticks(lp, 2000)
+    m = proc.read()
+    assert m.f.scenario_playing[()] == 1 and m.f.scenario_time[()] > 1.9
+    # The scenario moves B's tool toward A's along A's tool axis from 0.5 s on.
+    assert m.f.rel_goal[2] < goal0[2] - 0.02
+    assert m.f.rel_pos_err[()] < 5e-3
+
+
+# -- end to end ----------------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def app():
+    from dualarm_qp.web.app import WebApp
+
+    a = WebApp(system="dual_ur5_omni", host="127.0.0.1", port=0, rate=1000.0, verbose=False)
+    a.start()
+    assert a.wait_ready(60), a.proc.read().text("error")
+    yield a
+    a.stop()
+
+
+@pytest.fixture
+def client(app):
+    from dualarm_qp.web.client import ViserClient
+
+    c = ViserClient(app.url)
+    c.uuid("Reset")
+    yield c
+    c.close()
+
+
+def _state(app):
+    return app.proc.read()
+
+
+def _wait(pred, timeout=10.0, what="condition"):
+    t_end = time.monotonic() + timeout
+    while time.monotonic() < t_end:
+        out = pred()
+        if out:
+            return out
+        time.sleep(0.05)
+    raise AssertionError(f"timed out waiting for {what}")
+
+
+def _fresh(app, client):
+    """Back to the start pose with default settings, and wait until the robot is there."""
+    client.click("Reset")
+    _wait(lambda: _state(app).f.sim_time[()] < 0.5 and _state(app).f.tick[()] > 0, what="reset")
+    _wait(lambda: _state(app).f.rel_goal_version[()] > 0, what="targets latched")
+    time.sleep(0.2)
+
+
+def test_app_serves_the_viewer_on_the_port_it_reports(app):
+    assert app.url == f"http://127.0.0.1:{app.port}"
+    with urllib.request.urlopen(app.url, timeout=10) as r:
+        assert r.status == 200 and b"<html" in r.read().lower()
+
+
+def test_drag_relative_gizmo_moves_the_target_and_the_robot_converges(app, client):
+    _fresh(app, client)
+    m = _state(app)
+    g0 = m.f.rel_goal.copy()
+    start = pose_from7(g0)
+    final = start * pin.SE3(pin.exp3(np.array([0.0, 0.0, 0.35])), np.array([0.08, 0.0, -0.04]))
+    poses = []
+    for k in range(1, 21):  # a 1 s drag at 20 Hz, as the browser sends it
+        s = k / 20
+        T = pin.SE3.Interpolate(start, final, s)
+        x = pose_to7(T)
+        poses.append((x[:3], x[3:]))
+    client.drag(REL, poses, rate_hz=20.0)
+    want = pose_to7(final)
+
+    def target_is_final():
+        g = _state(app).f.rel_goal
+        return (
+            np.allclose(g[:3], want[:3], atol=1e-6) and abs(abs(np.dot(g[3:], want[3:])) - 1) < 1e-9
+        )
+
+    _wait(target_is_final, 5.0, "the controller's target to be the dragged pose")
+
+    def converged():
+        m = _state(app)
+        T = pose_from7(m.f.rel_pose.copy())
+        dp = np.linalg.norm(T.translation - final.translation)
+        dr = np.linalg.norm(pin.log3(T.rotation.T @ final.rotation))
+        return dp < 1e-3 and dr < math.radians(0.5)
+
+    _wait(converged, 15.0, "the measured relative pose to converge to the target")
+
+
+def test_hold_button_commands_zero_velocity(app, client):
+    _fresh(app, client)
+    client.set_value("Spin A's joint six (rev/s)", 0.5)  # keep the robot moving
+    _wait(lambda: np.abs(_state(app).f.v).max() > 1.0, 5.0, "motion from the spin")
+    client.click("Hold (E-stop)")
+    _wait(lambda: _state(app).f.hold[()] == 1, 5.0, "hold")
+    for _ in range(10):  # it stays at zero while held
+        m = _state(app)
+        assert STATUS_CODES[m.value("status")] == "hold"
+        assert not np.any(m.f.v[: int(m.f.nv[()])])
+        time.sleep(0.05)
+    client.wait_text("HOLD: zero velocity")
+    client.click("Release hold")
+    _wait(lambda: np.abs(_state(app).f.v).max() > 1.0, 5.0, "motion after release")
+    client.set_value("Spin A's joint six (rev/s)", 0.0)
+
+
+def test_play_a_scenario_from_the_gui(app, client):
+    _fresh(app, client)
+    client.set_value("Scenario", "handover_omni")
+    time.sleep(0.2)
+    client.click("Play")
+    _wait(lambda: _state(app).f.scenario_playing[()] == 1, 20.0, "the scenario to start")
+    z0 = _state(app).f.rel_goal[2]
+    _wait(lambda: _state(app).f.scenario_time[()] > 1.5, 20.0, "scenario time to advance")
+    assert _state(app).f.rel_goal[2] < z0 - 0.02  # B's tool target moves along A's tool axis
+    client.wait_text("handover_omni** playing")
+    client.click("Pause")
+    _wait(lambda: _state(app).f.scenario_playing[()] == 0, 5.0, "pause")
+    t_paused = _state(app).f.scenario_time[()]
+    time.sleep(0.5)
+    assert _state(app).f.scenario_time[()] == pytest.approx(t_paused)
+    client.click("Stop")
+    _wait(lambda: _state(app).f.scenario_index[()] == -1, 10.0, "stop")
+
+
+def test_stale_drag_is_held_and_shown(app, client):
+    _fresh(app, client)
+    g = _state(app).f.rel_goal.copy()
+    client.drag_start(REL)
+    for k in range(1, 4):
+        client.drag_update(REL, g[:3] + np.array([0.01 * k, 0, 0]), g[3:])
+        time.sleep(0.05)
+    # The browser stops sending (tab frozen, network gone) without ending the drag.
+    client.wait_text("Teleop input stale", timeout=10.0)
+    assert _state(app).f.stale[()] == 1
+    client.drag_end(REL)
+    _wait(lambda: _state(app).f.stale[()] == 0, 5.0, "stale flag cleared")
+
+
+def test_bad_gui_values_are_ignored_with_a_log_line(app, client, caplog):
+    _fresh(app, client)
+    caplog.set_level(logging.WARNING, logger="dualarm_qp.web")
+    tick0 = _state(app).f.tick[()]
+    gain0 = app.proc.settings.rel_gain
+    client.set_value("Relative gain (1/s)", 1e9)  # out of range
+    client.set_value("Relative gain (1/s)", float("nan"))
+    client.set_value("Relative gain (1/s)", "abc")  # viser itself rejects this one
+    client.set_value("Hierarchy", "chaos")  # not an option
+    client.set_value("Spin A's joint six (rev/s)", float("inf"))
+    g = _state(app).f.rel_goal.copy()
+    client.drag(REL, [([np.nan, 0.0, 0.0], [1.0, 0, 0, 0]), (g[:3], [0.0, 0, 0, 0])])
+    _wait(lambda: caplog.text.count("ignored bad GUI value") >= 5, 5.0, "five log lines")
+    time.sleep(0.3)
+    assert app.proc.alive
+    assert _state(app).f.tick[()] > tick0 + 100  # still ticking
+    assert app.proc.settings.rel_gain == gain0
+    assert app.proc.settings.hierarchy == "weighted"
+    assert _state(app).f.spin[()] == 0.0
+    assert STATUS_CODES[_state(app).value("status")] in ("ok", "task_unmet")
+    assert np.all(np.isfinite(_state(app).f.rel_goal))
+
+
+def test_unreachable_drag_is_reported_and_the_target_pulled_back(app, client):
+    _fresh(app, client)
+    client.set_value("Base type", "fixed")  # rebuilds the controller with fixed bases
+    _wait(lambda: list(_state(app).f.base_kind) == [0, 0], 10.0, "fixed bases")
+    time.sleep(0.3)
+    g = _state(app).f.rel_goal.copy()
+    far = g[:3] + np.array([0.0, 0.0, 4.0])  # 4 m along A's tool axis: out of reach
+    client.drag_start(REL)
+    for _ in range(30):  # hold the gizmo out there for 1.5 s at 20 Hz
+        client.drag_update(REL, far, g[3:])
+        time.sleep(0.05)
+    client.wait_text("Target out of reach", timeout=10.0)
+    client.drag_end(REL)
+    client.wait_text("moved it to the closest reachable pose", timeout=15.0)
+    m = _state(app)
+    assert np.linalg.norm(m.f.rel_goal[:3] - far) > 0.3
+    client.set_value("Base type", "preset")
+    _wait(lambda: list(_state(app).f.base_kind) == [1, 1], 10.0, "omni bases again")
+
+
+def test_second_browser_sees_the_same_robot_and_disconnects_harmlessly(app, client):
+    from dualarm_qp.web.client import ViserClient
+
+    _fresh(app, client)
+    other = ViserClient(app.url)
+    try:
+        other.uuid("Hold (E-stop)")
+        assert set(el["label"] for el in other.gui.values()) == set(
+            el["label"] for el in client.gui.values()
+        )
+        other.click("Hold (E-stop)")  # a command from one browser...
+        client.wait_text("HOLD: zero velocity")  # ...shows in the other
+    finally:
+        other.close()
+    tick = _state(app).f.tick[()]
+    time.sleep(0.5)
+    assert _state(app).f.tick[()] > tick + 100  # the controller did not notice the goodbye
+    client.click("Release hold")
+    _wait(lambda: _state(app).f.hold[()] == 0, 5.0, "release")
+
+
+def test_killed_control_process_is_reported_and_restartable(app, client):
+    _fresh(app, client)
+    os.kill(app.proc.process.pid, signal.SIGKILL)
+    t0 = time.monotonic()
+    client.wait_text("Control process stopped", timeout=10.0)
+    assert time.monotonic() - t0 < 10.0
+    with urllib.request.urlopen(app.url, timeout=5) as r:  # the viewer still serves
+        assert r.status == 200
+    dead_pid = app.proc.process.pid
+    client.click("Restart controller")
+    _wait(lambda: app.proc.process is not None and app.proc.process.pid != dead_pid, 10.0,
+          "a new control process")  # fmt: skip
+    assert app.wait_ready(60)
+    tick = _state(app).f.tick[()]
+    _wait(lambda: _state(app).f.tick[()] > tick + 100, 10.0, "ticks after the restart")
+    client.wait_text("**Tick**", timeout=10.0)
+
+
+def test_cli_moves_off_a_busy_port_prints_the_real_url_and_stops_on_ctrl_c():
+    busy = socket.socket()
+    busy.bind(("127.0.0.1", 0))
+    busy.listen(1)
+    port = busy.getsockname()[1]
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "dualarm_qp.cli", "web", "--port", str(port), "--rate", "500"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
+    try:
+        url = None
+        t_end = time.monotonic() + 60
+        lines = []
+        while time.monotonic() < t_end and url is None:
+            line = proc.stdout.readline()
+            if not line:
+                break
+            lines.append(line)
+            if line.startswith("dualarm-qp web: open "):
+                url = line.split()[3]
+        assert url is not None, "".join(lines)
+        real = int(url.rsplit(":", 1)[1])
+        assert real != port
+        with urllib.request.urlopen(url, timeout=10) as r:
+            assert r.status == 200
+        proc.send_signal(signal.SIGINT)
+        assert proc.wait(20) == 0
+    finally:
+        with contextlib.suppress(Exception):
+            proc.kill()
+        busy.close()

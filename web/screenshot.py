@@ -1,0 +1,130 @@
+"""Screenshots of the viewer in headless Chromium, and the pixel check that finds both robots.
+
+``python -m dualarm_qp.web.screenshot docs/screenshot.png`` starts the app on a free port,
+opens it in Debian's Chromium (``/usr/bin/chromium``, driven by Playwright), waits until the
+scene is drawn and saves the picture. The browser test uses the same functions.
+
+Chromium flags: ``--use-gl=swiftshader`` breaks WebGL, so rendering goes through
+``--enable-unsafe-swiftshader`` with the GPU disabled.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+CHROMIUM = "/usr/bin/chromium"
+CHROMIUM_FLAGS = [
+    "--headless",
+    "--no-sandbox",
+    "--disable-gpu",
+    "--enable-unsafe-swiftshader",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+    "--no-first-run",
+]
+
+
+def robot_pixels(rgb: np.ndarray) -> tuple[int, int]:
+    """How many pixels show robot A (teal) and robot B (orange), by hue and saturation.
+
+    Teal (hue ~185°) and orange (hue ~25°) are the robots' own colours (see :mod:`.scene`);
+    the gizmos and frames are red, green and blue, the grid grey and the trails indigo and
+    pink, so none of them falls in either band.
+    """
+    x = rgb[..., :3].astype(float) / 255.0
+    mx, mn = x.max(axis=-1), x.min(axis=-1)
+    delta = mx - mn
+    sat = np.where(mx > 0, delta / np.maximum(mx, 1e-9), 0.0)
+    r, g, b = x[..., 0], x[..., 1], x[..., 2]
+    d = np.maximum(delta, 1e-9)
+    hue = np.where(
+        mx == r,
+        (60 * ((g - b) / d)) % 360,
+        np.where(mx == g, 60 * ((b - r) / d) + 120, 60 * ((r - g) / d) + 240),
+    )
+    colourful = (sat > 0.45) & (mx > 0.2)
+    a = colourful & (hue > 170) & (hue < 200)
+    bb = colourful & (hue > 15) & (hue < 40)
+    return int(a.sum()), int(bb.sum())
+
+
+def capture(
+    url: str,
+    path: str | Path,
+    width: int = 1400,
+    height: int = 860,
+    timeout: float = 60.0,
+    settle: float = 2.0,
+) -> np.ndarray:
+    """Open ``url`` in headless Chromium, wait for both robots to be drawn, save a PNG at
+    ``path`` and return it as an (H, W, 3) array."""
+    import imageio.v3 as iio
+    from playwright.sync_api import sync_playwright
+
+    with tempfile.TemporaryDirectory(prefix="dualarm-chromium-") as profile:
+        with sync_playwright() as pw:
+            ctx = pw.chromium.launch_persistent_context(
+                profile,
+                executable_path=CHROMIUM,
+                headless=True,
+                args=CHROMIUM_FLAGS,
+                viewport={"width": width, "height": height},
+            )
+            try:
+                page = ctx.pages[0] if ctx.pages else ctx.new_page()
+                page.goto(url, wait_until="domcontentloaded", timeout=timeout * 1000)
+                page.wait_for_selector("canvas", timeout=timeout * 1000)
+                t_end = time.monotonic() + timeout
+                img = None
+                while time.monotonic() < t_end:
+                    time.sleep(1.0)
+                    img = iio.imread(page.screenshot(type="png"))
+                    a, b = robot_pixels(img)
+                    if a > 500 and b > 500:
+                        break
+                # The "software WebGL rendering" toast covers the scene: hide it.
+                page.add_style_tag(content="#webgl-software-rendering {display: none !important}")
+                time.sleep(settle)  # let the status text and plots fill in
+                page.screenshot(path=str(path), type="png")
+                img = iio.imread(str(path))
+            finally:
+                ctx.close()
+    return img
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("out", nargs="?", default="docs/screenshot.png")
+    parser.add_argument("--system", default="dual_ur5_omni")
+    parser.add_argument("--base", default=None)
+    parser.add_argument("--width", type=int, default=1400)
+    parser.add_argument("--height", type=int, default=860)
+    parser.add_argument("--spin", type=float, default=0.0, help="rev/s on A's joint six")
+    args = parser.parse_args(argv)
+    from .app import WebApp
+
+    app = WebApp(system=args.system, base=args.base, port=0)
+    app.start()
+    try:
+        if not app.wait_ready(60):
+            print("the control process did not start", file=sys.stderr)
+            return 1
+        if args.spin:
+            app.proc.set_spin(args.spin)
+        img = capture(app.url, args.out, args.width, args.height)
+        a, b = robot_pixels(img)
+        print(f"saved {args.out} ({img.shape[1]}x{img.shape[0]}): robot A {a} px, robot B {b} px")
+    finally:
+        app.stop()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
