@@ -9,6 +9,10 @@ Plain runner (the same tables as ``dualarm-qp bench``)::
 
     python benchmarks/bench_tick.py [--ticks N] [--json] [--memory]
 
+A loop to profile (one row's closed loop, untimed), e.g. with py-spy::
+
+    py-spy record -r 1000 -o tick.svg -- python benchmarks/bench_tick.py profile weighted daqp 20000
+
 Every benchmark is one row of :mod:`dualarm_qp.bench`: the same workload and closed loop.
 pytest-benchmark times ``tick`` only; the simulation step (``advance``) and the next targets run
 in its untimed ``setup``.
@@ -81,7 +85,27 @@ def test_floor_qp(benchmark, system, recorded, solver):
     _pedantic(benchmark, bench.QPFloor(recorded, solver), bench.Workload.for_system(system))
 
 
+def profile_loop(
+    hierarchy: str = "weighted", solver: str = "proxsuite", ticks: int = 20000
+) -> None:
+    """Run one row's closed loop for ``ticks`` ticks, untimed: the thing to point a profiler at."""
+    system = bench.load_system()
+    wl = bench.Workload.for_system(system)
+    if solver.startswith("pink"):
+        ours = bench.OursRunner(system, wl)
+        wl = bench.Workload.for_system(system, feedforward=False)
+        runner = bench.PinkRunner(system, wl, solver.split(":", 1)[-1] or "daqp", ours.ctrl)
+    else:
+        runner = bench.OursRunner(system, wl, hierarchy, solver)
+    bench._run(runner, wl, ticks, [], timed=False)
+
+
 if __name__ == "__main__":
+    if sys.argv[1:2] == ["profile"]:
+        a = sys.argv[2:]
+        # profile [weighted|strict] [proxsuite|daqp|osqp|pink:daqp|pink:proxqp] [ticks]
+        profile_loop(*a[:2], *(int(x) for x in a[2:3]))
+        sys.exit(0)
     from dualarm_qp.cli import main
 
     sys.exit(main(["bench", *sys.argv[1:]]))
