@@ -31,8 +31,8 @@ CHROMIUM_FLAGS = [
 ]
 
 
-def robot_pixels(rgb: np.ndarray) -> tuple[int, int]:
-    """How many pixels show robot A (teal) and robot B (orange), by hue and saturation.
+def robot_masks(rgb: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per-pixel masks of robot A (teal) and robot B (orange), by hue and saturation.
 
     Teal (hue ~185°) and orange (hue ~25°) are the robots' own colours (see :mod:`.scene`);
     the gizmos and frames are red, green and blue, the grid grey and the trails indigo and
@@ -40,19 +40,21 @@ def robot_pixels(rgb: np.ndarray) -> tuple[int, int]:
     """
     x = rgb[..., :3].astype(float) / 255.0
     mx, mn = x.max(axis=-1), x.min(axis=-1)
-    delta = mx - mn
-    sat = np.where(mx > 0, delta / np.maximum(mx, 1e-9), 0.0)
+    d = np.maximum(mx - mn, 1e-9)
     r, g, b = x[..., 0], x[..., 1], x[..., 2]
-    d = np.maximum(delta, 1e-9)
     hue = np.where(
         mx == r,
         (60 * ((g - b) / d)) % 360,
         np.where(mx == g, 60 * ((b - r) / d) + 120, 60 * ((r - g) / d) + 240),
     )
-    colourful = (sat > 0.45) & (mx > 0.2)
-    a = colourful & (hue > 170) & (hue < 200)
-    bb = colourful & (hue > 15) & (hue < 40)
-    return int(a.sum()), int(bb.sum())
+    colourful = ((mx - mn) / np.maximum(mx, 1e-9) > 0.45) & (mx > 0.2)
+    return colourful & (hue > 170) & (hue < 200), colourful & (hue > 15) & (hue < 40)
+
+
+def robot_pixels(rgb: np.ndarray) -> tuple[int, int]:
+    """How many pixels show robot A and robot B (see :func:`robot_masks`)."""
+    a, b = robot_masks(rgb)
+    return int(a.sum()), int(b.sum())
 
 
 def capture(
