@@ -129,39 +129,30 @@ def fig3(results: dict[str, ScenarioResult], path: Path) -> Path:
 
 
 def table(metrics: dict[str, Any]) -> Table:
-    t = Table(title="Relative position error, 1-10 s (mm): ours (RMS / max) beside the paper's")
-    for col in (
-        "run",
-        "with Psi RMS",
-        "with Psi max",
-        "paper",
-        "no Psi RMS",
-        "no Psi max",
-        "paper",
-    ):
+    """One row per run: the paper's three speeds with and without Psi, then the mobile runs."""
+    t = Table(title="Relative position error over 1-10 s (mm), beside the paper's")
+    for col in ("run", "relative Jacobian", "RMS", "max", "paper (max)"):
         t.add_column(col, justify="right")
     for r in metrics["rows"]:
+        s = f"{r['speed_rev_s']} rev/s"
         t.add_row(
-            f"{r['speed_rev_s']} rev/s",
+            s,
+            "JR, with Psi",
             f"{r['rms_mm_with_psi']:.3g}",
             f"{r['max_mm_with_psi']:.3g}",
             f"~{r['paper_mm_with_psi']:g}",
+        )
+        t.add_row(
+            s,
+            "JR0, without Psi",
             f"{r['rms_mm_without_psi']:.3g}",
             f"{r['max_mm_without_psi']:.3g}",
             f"~{r['paper_mm_without_psi']:g}",
         )
     if "mobile" in metrics:
-        ex, pr = metrics["mobile"]
         t.add_section()
-        t.add_row(
-            "mobile",
-            f"{ex['rms_mm']:.3g}",
-            f"{ex['max_mm']:.3g}",
-            "-",
-            f"{pr['rms_mm']:.3g}",
-            f"{pr['max_mm']:.3g}",
-            "-",
-        )
+        for r in metrics["mobile"]:
+            t.add_row("mobile", r["label"], f"{r['rms_mm']:.3g}", f"{r['max_mm']:.3g}", "-")
     return t
 
 
@@ -190,10 +181,5 @@ def main(args) -> int:
             run.log.save(logs / f"{name}-{v}.npz")
     console = Console()
     console.print(table(metrics))
-    console.print(
-        "mobile row: left = exact JRT, right = eq. (13) as printed"
-        if args.mobile
-        else "(add --mobile for the moving-base variant)"
-    )
     console.print(f"wrote {out}/metrics.json, fig3.png" + (", mobile.png" if args.mobile else ""))
     return 0
