@@ -952,6 +952,49 @@ def _print(result: dict) -> None:
         con.print(f"  {k}: {val} {('(' + g['row'] + ')') if 'row' in g else ''} {mark}")
 
 
+def markdown(result: dict) -> str:
+    """Both tables and the agreement line as Markdown, for a README."""
+    m = result["machine"]
+    load = ", ".join(f"{x:.1f}" for x in m["loadavg"] or [])
+    out = [
+        f"nv = {result['nv']}, {result['ticks']} ticks per row after {result['warmup']} warm-up; "
+        f"{m['processor']}, {m['cpus']} CPUs, load average {load}",
+        "",
+        "| row | median µs | p99 µs | max µs | step median µs | speed-up vs best pink |",
+        "|---|---:|---:|---:|---:|---:|",
+    ]
+    for r in result["rows"]:
+        sp = "-" if r["speedup_vs_pink"] is None else f"{r['speedup_vs_pink']:.2f}x"
+        out.append(
+            f"| {r['name']} | {r['median_us']:.1f} | {r['p99_us']:.1f} | {r['max_us']:.0f} | "
+            f"{r['step_median_us']:.1f} | {sp} |"
+        )
+    if result["scaling"]:
+        out += [
+            "",
+            f"| scaling (weighted, {result['scaling'][0]['solver']}) | nv | task rows | "
+            "median µs | p99 µs | vs default |",
+            "|---|---:|---:|---:|---:|---:|",
+        ]
+        for r in result["scaling"]:
+            out.append(
+                f"| {r['name']} | {r['nv']} | {r['task_rows']} | {r['median_us']:.1f} | "
+                f"{r['p99_us']:.1f} | {r['ratio_vs_default']:.2f} |"
+            )
+    a = result["agreement"]
+    if a:
+        verdict = "agree" if a["agree"] else "DISAGREE"
+        out += [
+            "",
+            f"Same work (ours weighted vs {a['pink_solver']}, {a['ticks']} ticks): "
+            f"max |Δv| {a['max_velocity_difference']:.1e} "
+            f"(tolerance {a['tolerance_velocity']:.0e}), "
+            f"max |Δ task error| {a['max_error_difference']:.1e} "
+            f"(tolerance {a['tolerance_error']:.0e}): {verdict}.",
+        ]
+    return "\n".join(out) + "\n"
+
+
 def main(args) -> int:
     ticks = int(getattr(args, "ticks", DEFAULT_TICKS))
     warmup = int(getattr(args, "warmup", WARMUP))
@@ -979,6 +1022,8 @@ def main(args) -> int:
     )
     if as_json:
         print(json.dumps(result))
+    elif getattr(args, "markdown", False):
+        print(markdown(result), end="")
     else:
         _print(result)
     return 0

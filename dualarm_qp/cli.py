@@ -68,6 +68,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("bench", help="benchmark the tick against pink")
     p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.add_argument("--markdown", action="store_true", help="print Markdown tables")
     p.add_argument("--ticks", type=int, default=3000, help="timed ticks per row")
     p.add_argument("--warmup", type=int, default=300, help="untimed ticks per row first")
     p.add_argument("--rounds", type=int, default=3, help="interleaved rounds over the rows")

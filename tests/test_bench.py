@@ -72,6 +72,11 @@ def test_printed_tables(quick_result, capsys):
     bench._print(quick_result)
     out = capsys.readouterr().out
     assert "pink daqp" in out and "Scaling" in out and "AGREE" in out and "Goals" in out
+    md = bench.markdown(quick_result)
+    rows = [line for line in md.splitlines() if line.startswith("| ")]
+    # header + 11 rows, header + 6 scaling rows
+    assert len(rows) == 2 + len(quick_result["rows"]) + len(quick_result["scaling"])
+    assert "agree." in md
 
 
 def test_combined_model_maps_q_and_v_both_ways():
