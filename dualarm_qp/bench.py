@@ -416,17 +416,22 @@ class QPFloor:
         if solver == "proxsuite":
             import proxsuite
 
+            from .solvers import ProxsuiteSolver
+
             px = proxsuite.proxqp
-            qp = px.dense.QP(n, 0, 0, box_constraints=True)
-            qp.settings.eps_abs = 1e-9
-            qp.settings.eps_rel = 0.0
-            qp.settings.verbose = False
+            try:  # the controller's own settings (tolerance, rho, duality-gap test)
+                qp = ProxsuiteSolver(n)._new()
+            except AttributeError:
+                qp = px.dense.QP(n, 0, 0, box_constraints=True)
+                qp.settings.eps_abs = 1e-9
+                qp.settings.eps_rel = 0.0
+                qp.settings.verbose = False
             H, g, lo, hi, _ = qps[0]
             qp.init(H, g, None, None, None, None, None, lo, hi)
             qp.solve()
             qp.settings.initial_guess = px.InitialGuess.WARM_START_WITH_PREVIOUS_RESULT
             self._qp = qp
-            self.name = "floor QP only (proxsuite dense, warm)"
+            self.name = "floor QP only (proxsuite, warm)"
         elif solver == "daqp":
             import ctypes
 
@@ -444,7 +449,7 @@ class QPFloor:
     def tick(self, tg) -> None:
         H, g, lo, hi, _ = self.qps[self.k % len(self.qps)]
         if self.solver == "proxsuite":
-            self._qp.update(H, g, None, None, None, None, None, lo, hi)
+            self._qp.update(H, g, None, None, None, None, None, lo, hi, update_preconditioner=False)
             self._qp.solve()
         else:
             np.clip(hi, -1e30, 1e30, out=self._bu)
