@@ -287,7 +287,9 @@ class ScenarioResult:
 
 @dataclass
 class Scenario:
-    """A parsed scenario. Build with :meth:`load`; change with :func:`dataclasses.replace`."""
+    """A parsed scenario. Build with :meth:`load`; change ``dt``, ``duration``,
+    ``metrics_window`` or ``variants`` with :func:`dataclasses.replace` (the system, preset and
+    base are loaded once by :meth:`load`: edit the file to change them)."""
 
     name: str
     file: Path
