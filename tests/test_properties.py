@@ -14,8 +14,11 @@ and the optional acceleration limit, then runs a few ticks. For every draw:
 - only non-finite input raises, always a ValueError naming the argument, and after a rejected
   target the controller keeps tracking the last valid one.
 
-Examples are derandomized, so a failure reproduces run after run.
+Examples are derandomized, so a failure reproduces run after run. The default run draws 50
+examples per test; set ``DUALARM_PROPERTY_EXAMPLES=1000`` for a long search.
 """
+
+import os
 
 import numpy as np
 import pinocchio as pin
@@ -34,7 +37,7 @@ MAX_ARM = 7  # the largest arm shipped (SRS7)
 POSITION_TOL = 1e-12
 
 SETTINGS = settings(
-    max_examples=40,
+    max_examples=int(os.environ.get("DUALARM_PROPERTY_EXAMPLES", "50")),
     deadline=None,
     derandomize=True,
     database=None,
