@@ -190,6 +190,7 @@ class Controller:
         self._l2 = self.problem.levels.get(2)
         self._l3 = self.problem.levels.get(3)
         self._eye = np.eye(nv)
+        self._strict_note = ""
         if self.relative_task is not None:
             self._rel_rows = self.problem.task_rows[self.tasks.index(self.relative_task)]
         if isinstance(solver, str):
@@ -265,6 +266,7 @@ class Controller:
         prob = self.problem
         prob.compute_rows(kin, self.dt)
         ts = time.perf_counter()
+        self._strict_note = ""
         if self.hierarchy == "eq18":
             v, status = self._solve_eq18()
         else:
@@ -295,7 +297,7 @@ class Controller:
             np.minimum(np.maximum(v, prob.lo, out=self.v), prob.hi, out=self.v)
         else:
             self.v[:] = v
-        self._finish(info, "ok", "", t0, solve_time, solved=True)
+        self._finish(info, "ok", self._strict_note, t0, solve_time, solved=True)
         return self.v.copy()
 
     # -- solvers -----------------------------------------------------------------------------
@@ -331,6 +333,7 @@ class Controller:
         eps = self.strict_epsilon
         eq_A, eq_b = np.zeros((0, nv)), np.zeros(0)
         v = None
+        best = None  # the solution of the last level that solved: feasible for every limit
         for level in (self._l1, self._l2, self._l3):
             if level is None:
                 continue
@@ -348,14 +351,23 @@ class Controller:
             e = eq_b if eq_A.shape[0] else None
             v, status = self._solver(eq_A.shape[0], p.n_in).solve(H, g, p.lo, p.hi, E, e, C, cl, cu)
             if v is None:
-                return None, status
+                if best is None:
+                    return None, status
+                # A lower level that cannot keep the levels above it numerically: keep the
+                # level above's solution, which already meets every limit.
+                self._strict_note = f"strict: a lower level failed ({status}); kept the level above"
+                return best, OK
+            # Freeze this level's optimum as the solver left it, clipped into the box: a bound
+            # overshot by the solver tolerance would make the next level's equality infeasible.
+            v = np.minimum(np.maximum(v, p.lo), p.hi)
+            best = v
             if level is self._l2 and self.secondary == "projected":
                 return v, OK  # unique: nothing is left for level 3
             eq_A = np.vstack([eq_A, A])
             eq_b = np.concatenate([eq_b, A @ v])
-        if v is None:  # no task has rows: stand still within the box
-            v = np.clip(np.zeros(nv), p.lo, p.hi)
-        return v, OK
+        if best is None:  # no task has rows: stand still within the box
+            best = np.minimum(np.maximum(np.zeros(nv), p.lo), p.hi)
+        return best, OK
 
     def _solve_eq18(self):
         """``v = A1^+ b1 + (I - A1^+ A1) A2^+ b2`` over the components not imposed (eq. 18)."""
@@ -402,7 +414,9 @@ class Controller:
             res *= p.s[sl] > 0  # rows weighted zero are not part of the task
             info.relative_residual = float(np.abs(res).max())
             bmax = float(np.abs(p.r[sl]).max())
-            info.relative_task_met = info.relative_residual <= 1e-4 + 1e-2 * bmax
+            # Met when the residual would leave less than 0.1 mm of steady-state error
+            # (residual / K), or is within 1% of what the task asks.
+            info.relative_task_met = info.relative_residual <= max(rel.gain * 1e-4, 1e-2 * bmax)
             if not info.relative_task_met and status == "ok":
                 status = "task_unmet"
                 message = (
