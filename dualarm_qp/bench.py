@@ -65,7 +65,7 @@ HIERARCHIES = ("weighted", "strict")
 PINK_SOLVERS = ("daqp", "proxqp")
 DEFAULT_TICKS = 3000
 WARMUP = 300
-ROUNDS = 3
+ROUNDS = 10
 # Agreement of our weighted solution and pink's (see :func:`agreement`).
 AGREE_TICKS = 500
 AGREE_TOL_V = 1e-6  # max |v_ours - v_pink| on any tick, rad/s or m/s

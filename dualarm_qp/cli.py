@@ -71,7 +71,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--markdown", action="store_true", help="print Markdown tables")
     p.add_argument("--ticks", type=int, default=3000, help="timed ticks per row")
     p.add_argument("--warmup", type=int, default=300, help="untimed ticks per row first")
-    p.add_argument("--rounds", type=int, default=3, help="interleaved rounds over the rows")
+    p.add_argument("--rounds", type=int, default=10, help="interleaved rounds over the rows")
     p.add_argument("--no-scaling", action="store_true", help="skip the scaling table")
     p.add_argument("--memory", action="store_true", help="also measure memory growth (tracemalloc)")
     p.add_argument("--memory-ticks", type=int, default=100_000, help="ticks for --memory")
