@@ -1,5 +1,7 @@
 """Smoke tests of ``dualarm-qp bench``: its structure and the like-for-like check, never timings."""
 
+import contextlib
+import io
 import json
 
 import numpy as np
@@ -15,13 +17,17 @@ pytest.importorskip("pink")
 
 @pytest.fixture(scope="module")
 def quick_result():
-    return bench.run(ticks=12, warmup=3, rounds=2, agree_ticks=60, memory_ticks=50)
-
-
-def test_json_has_every_row_and_the_issue_keys(capsys):
-    code = cli_main(["bench", "--json", "--ticks", "6", "--warmup", "2", "--no-scaling"])
+    """One short run through the CLI, every part on (``--json`` parsed back)."""
+    argv = ["bench", "--json", "--ticks", "8", "--warmup", "2", "--rounds", "2", "--memory"]
+    out = io.StringIO()
+    with contextlib.redirect_stdout(out):
+        code = cli_main([*argv, "--memory-ticks", "50"])
     assert code == 0
-    out = json.loads(capsys.readouterr().out)
+    return json.loads(out.getvalue())
+
+
+def test_json_has_every_row_and_the_issue_keys(quick_result):
+    out = quick_result
     assert out["nv"] == 18
     names = [r["name"] for r in out["rows"]]
     for h in bench.HIERARCHIES:
@@ -30,15 +36,19 @@ def test_json_has_every_row_and_the_issue_keys(capsys):
     assert {n for n in names if n.startswith("pink")} == {"pink daqp", "pink proxqp"}
     assert sum(n.startswith("floor") for n in names) == 3
     for r in out["rows"]:
-        assert r["ticks"] == 6
+        assert r["ticks"] == 8
         assert 0 < r["median_us"] <= r["p99_us"] <= r["max_us"]
         assert 0 < r["step_median_us"] <= r["median_us"]  # the step is part of each tick
         assert r["speedup_vs_pink"] > 0
     best_pink = min(r["median_us"] for r in out["rows"] if r["name"].startswith("pink"))
     row = next(r for r in out["rows"] if r["name"] == out["speedup_row"])
     assert out["speedup_vs_pink"] == pytest.approx(best_pink / row["median_us"])
-    assert out["scaling"] == []
-    assert out["agreement"]["agree"] is True
+
+
+def test_no_scaling_flag(capsys):
+    assert cli_main(["bench", "--json", "--ticks", "2", "--warmup", "1", "--no-scaling"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["scaling"] == [] and out["memory"] is None and len(out["rows"]) == 11
 
 
 def test_tables_agreement_memory_and_goals(quick_result):
@@ -50,13 +60,14 @@ def test_tables_agreement_memory_and_goals(quick_result):
     assert nv["6-DOF + 7-DOF arms (ur5_srs7_omni)"] == 19
     assert min(nv.values()) < 18  # the one-arm case is smaller
     a = r["agreement"]
-    assert a["ticks"] == 60 and a["agree"]
+    assert a["ticks"] == bench.AGREE_TICKS and a["agree"]
     assert a["max_velocity_difference"] <= bench.AGREE_TOL_V
     assert a["max_error_difference"] <= bench.AGREE_TOL_ERR
     # The errors compared are real (mm), far above the tolerance.
     assert a["ours"]["relative_position_m"] > 1e3 * bench.AGREE_TOL_ERR
     m = r["memory"]
     assert m["ticks"] == 50 and isinstance(m["growth_bytes"], int) and m["failures"] == 0
+    assert m["peak_bytes"] >= m["end_bytes"] >= 0
     assert set(r["goals"]) >= {
         "weighted_median_le_80us",
         "strict_median_le_150us",
