@@ -323,6 +323,7 @@ class CollisionModel:
 
     def _register(self, pairs: list[Pair]) -> None:
         self.pairs = pairs
+        self._names = [(p.name1, p.name2) for p in pairs]
         self.i1 = np.array([p.g1 for p in pairs], int)
         self.i2 = np.array([p.g2 for p in pairs], int)
         self.rsum = self.radius[self.i1] + self.radius[self.i2]
@@ -355,7 +356,7 @@ class CollisionModel:
             qs[j] = math.cos(yaw)
             qs[j + 1] = math.sin(yaw)
         pin.updateGeometryPlacements(self.scene, self.scene_data, self.geom, self.geom_data, qs)
-        centers = self._centers = np.array(self._t_views)
+        centers = self._centers = np.array(self._t_views).reshape(self.n_geom, 3)
         for g, R in self._R_views.items():
             centers[g] += R @ self.center_local[g]
         return centers
@@ -503,7 +504,8 @@ class CollisionModel:
         ]
 
     def pair_names(self, ks) -> list[tuple[str, str]]:
-        return [(self.pairs[k].name1, self.pairs[k].name2) for k in np.asarray(ks).tolist()]
+        names = self._names
+        return [names[k] for k in np.asarray(ks).tolist()]
 
 
 def _pair_allowed(n1: str, n2: str, allowed) -> bool:

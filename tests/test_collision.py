@@ -3,6 +3,7 @@ coal's distance, and scripted runs that drag the relative target through the oth
 
 from __future__ import annotations
 
+import inspect
 import itertools
 import math
 import re
@@ -33,6 +34,9 @@ D_S = CollisionConfig().d_s
 # The damper keeps d >= d_s in continuous time; one tick's linearisation (flat cylinder caps
 # turning about a witness point) can dip below by a fraction of a millimetre.
 TOL = 1.5e-3
+# Controller(collision=...) and system.min_distance are wired in by the lead (controller.py,
+# system.py); the tests that need them run once they are there.
+_WIRED = "collision" in inspect.signature(dq.Controller).parameters
 
 
 # -- configuration ------------------------------------------------------------------------------
@@ -92,6 +96,40 @@ def test_bad_limit_arguments(systems):
     lim = CollisionLimit(d_s=0.2, d_i=0.1)
     with pytest.raises(ConfigError, match="d_i"):
         lim.bind(systems[("dual_ur5_omni", "fixed")])
+
+
+def _preset_with_urdf(tmp_path: Path, urdf_text: str) -> Path:
+    """The default preset over a modified UR5 URDF (both arms), without base URDFs."""
+    (tmp_path / "arm.urdf").write_text(urdf_text)
+    text = (robots_dir() / "dual_ur5_omni.toml").read_text()
+    text = text.replace('"ur5.urdf"', '"arm.urdf"').replace('base_urdf = "mobile_base.urdf"\n', "")
+    path = tmp_path / "preset.toml"
+    path.write_text(text)
+    return path
+
+
+def test_urdf_without_collision_elements_gives_an_inert_limit(tmp_path):
+    text = re.sub(r"<collision>.*?</collision>", "", (robots_dir() / "ur5.urdf").read_text())
+    system = dq.load_system(_preset_with_urdf(tmp_path, text))
+    cm = CollisionModel(system)
+    assert cm.n_geom == 0 and cm.pairs == []
+    assert min_distance(system, system.neutral()) == (math.inf, None)
+    ctrl = dq.Controller(system, dt=1e-2, limits=[CollisionLimit()])
+    ctrl.step(system.neutral())
+    assert ctrl.last.status == "ok" and ctrl.limits[-1].active_pairs == []
+
+
+def test_missing_collision_mesh_names_the_urdf(tmp_path):
+    text = (robots_dir() / "ur5.urdf").read_text()
+    text = re.sub(
+        r"<collision>.*?</collision>",
+        '<collision><geometry><mesh filename="no_such_mesh.stl"/></geometry></collision>',
+        text,
+        count=1,
+    )
+    system = dq.load_system(_preset_with_urdf(tmp_path, text))
+    with pytest.raises(ConfigError, match=r"arm\.urdf.*collision.*no_such_mesh"):
+        CollisionModel(system)
 
 
 # -- geometry and pairs -------------------------------------------------------------------------
@@ -242,7 +280,8 @@ def _controller(system, on: bool, **kw):
     limits = [JointVelocityLimit(), BaseVelocityLimit(), JointPositionLimit()]
     if on:
         limits.append(CollisionLimit(**kw))
-    return dq.Controller(system, dt=1e-2, limits=limits)
+    off = {"collision": False} if _WIRED else {}  # once avoidance is the default
+    return dq.Controller(system, dt=1e-2, limits=limits, **off)
 
 
 def _target(system, scenario: str) -> pin.SE3:
@@ -326,3 +365,30 @@ def test_other_backends_keep_the_distance(systems, solver):
     ctrl = dq.Controller(system, dt=1e-2, limits=limits, solver=solver)
     d, _, _ = _run(system, ctrl, _target(system, "tool_behind_wrist"), ticks=150)
     assert d.min() >= D_S - TOL
+
+
+# -- integration the lead wires in (controller.py, system.py); these run once it is merged ------
+@pytest.mark.skipif(not _WIRED, reason="Controller(collision=...) not wired in controller.py yet")
+@pytest.mark.parametrize("base", BASE_TYPES)
+def test_default_controller_avoids_collisions(systems, base):
+    system = systems[("dual_ur5_omni", base)]
+    target = _target(system, "tool_behind_wrist")
+    ctrl = dq.Controller(system, dt=1e-2)
+    assert sum(isinstance(lim, CollisionLimit) for lim in ctrl.limits) == 1
+    d, _, _ = _run(system, ctrl, target, ticks=150)
+    assert d.min() >= D_S - TOL
+    assert ctrl.last.collision_pairs and ctrl.last.min_distance <= D_S + 2e-3
+    off = dq.Controller(system, dt=1e-2, collision=False)
+    assert not any(isinstance(lim, CollisionLimit) for lim in off.limits)
+    d_off, _, _ = _run(system, off, target, ticks=150)
+    assert d_off.min() <= 0.0
+
+
+@pytest.mark.skipif(
+    not hasattr(dq.DualArmSystem, "min_distance"), reason="system.min_distance not wired yet"
+)
+def test_system_min_distance_delegates(systems):
+    system = systems[("dual_ur5_omni", "omni")]
+    q = system.neutral()
+    d, names = system.min_distance(q)
+    assert d == pytest.approx(min_distance(system, q)[0], abs=1e-6) and len(names) == 2

@@ -10,10 +10,15 @@ row pushes the pair apart. ``d`` decays at most exponentially toward ``d_s``, so
 it in continuous time. Witness points, normals and Jacobians: :mod:`dualarm_qp.collision`.
 
 The QP has a fixed number of rows, ``n_in = max_pairs``; a row without a pair is
-``-inf <= 0 v <= inf``, trivially satisfied. A row whose pair cannot be moved apart
-(a zero Jacobian row, e.g. at a singularity) only forbids approach (``cl <= 0``), so the rows
-alone never make the QP infeasible. The rows are hard: a hard relative task in conflict with
-them is relaxed through its slack and reported unmet (``ctrl.last.relative_task_met``).
+``-inf <= 0 v <= inf``, trivially satisfied.
+
+Feasibility. The rows are hard: a hard relative task in conflict with them is relaxed through
+its slack and reported unmet (``ctrl.last.relative_task_met``). They yield to the velocity box
+of the other limits, as later limits do: when ``box`` holds the QP's box (``(lo, hi)`` arrays the
+controller updates in place before the rows are filled), each row's bound is lowered to the
+largest ``d_dot`` the box allows, so a motion the box imposes (recovering a joint limit, an
+imposed joint speed) slows the approach as much as it can but never makes the QP infeasible
+on its own. Without a box, a row whose Jacobian vanishes only forbids approach (``cl <= 0``).
 """
 
 from __future__ import annotations
@@ -24,6 +29,8 @@ import numpy as np
 
 from ..collision import CollisionConfig, CollisionModel, check_config_override, read_config
 from .base import Limit
+
+_BIG = 1e6  # stands in for an infinite side of the box
 
 
 class CollisionLimit(Limit):
@@ -62,6 +69,8 @@ class CollisionLimit(Limit):
         self.min_distance = math.inf
         self.min_pair: tuple[str, str] | None = None
         self._active = np.zeros(0, int)
+        self.box: tuple[np.ndarray, np.ndarray] | None = None
+        self._cl: np.ndarray | None = None
 
     @property
     def active_pairs(self) -> list[tuple[str, str]]:
@@ -87,7 +96,12 @@ class CollisionLimit(Limit):
         self.config = cfg
         self.model = CollisionModel(system, cfg)
         self.n_in = cfg.max_pairs
+        self._v0 = np.zeros(system.nv)
         self._scale = cfg.xi / (cfg.d_i - cfg.d_s)
+
+    def attach_box(self, lo: np.ndarray, hi: np.ndarray) -> None:
+        """Take the QP's box arrays (updated in place before the rows are filled each tick)."""
+        self.box = (lo, hi)
 
     def inequalities(self, kin, dt, C, cl, cu) -> None:
         cm = self.model
@@ -101,9 +115,34 @@ class CollisionLimit(Limit):
         self.distances = d
         self._active = act
         if k == 0:
+            self._cl = None
             return
         np.multiply(d - self.config.d_s, -self._scale, out=cl[:k])
-        # A row that cannot push its pair apart may still forbid approach: keep it feasible.
-        stuck = np.einsum("ij,ij->i", C[:k], C[:k]) < 1e-12
-        if stuck.any():
-            cl[:k][stuck] = np.minimum(cl[:k][stuck], 0.0)
+        rows = C[:k]
+        # v0: the point of the box nearest to zero (zero unless a limit imposes motion).
+        if self.box is not None:
+            np.clip(0.0, self.box[0], self.box[1], out=self._v0)
+        v0_rate = rows @ self._v0
+        # Rows that v0 satisfies keep the QP feasible whatever the others do: every row except
+        # the push-apart rows of pairs just inside d_s (0 <= d < d_s), which undo the tick's
+        # linearisation error; those are capped at what the box can reach on its own.
+        band = (d >= 0.0) & (d < self.config.d_s)
+        slack = 1e-3 + 0.02 * np.abs(v0_rate)  # a margin the solvers resolve (m/s)
+        np.minimum(cl[:k], np.where(band, np.inf, v0_rate - slack), out=cl[:k])
+        if band.any() and self.box is not None:
+            lo, hi = self.box
+            b = rows[band]
+            reach = np.maximum(b, 0.0) @ np.minimum(hi, _BIG) + np.minimum(b, 0.0) @ np.maximum(
+                lo, -_BIG
+            )
+            cl[:k][band] = np.minimum(cl[:k][band], reach - 1e-3 - 0.05 * np.abs(reach))
+        self._cl, self._v0_cap = cl[:k], v0_rate - slack
+
+    def relax(self) -> bool:
+        """Lower the push-apart rows of the last tick to what v0 satisfies, so the QP is
+        feasible for certain; True if anything changed (the controller then solves again)."""
+        if self._cl is None or self._cl.size == 0:
+            return False
+        changed = bool(np.any(self._cl > self._v0_cap))
+        np.minimum(self._cl, self._v0_cap, out=self._cl)
+        return changed
