@@ -392,3 +392,46 @@ def test_system_min_distance_delegates(systems):
     q = system.neutral()
     d, names = system.min_distance(q)
     assert d == pytest.approx(min_distance(system, q)[0], abs=1e-6) and len(names) == 2
+
+
+def test_rows_yield_to_a_motion_the_box_imposes(systems):
+    """Starting 0.3 rad beyond A's joint-2 limit, the position limit forces joint 2 at full
+    speed toward A's pedestal; the collision rows must not make the QP infeasible."""
+    system = systems[("dual_ur5_omni", "fixed")]
+    robot = system.robot_a
+    old = robot.arm_lower.copy(), robot.arm_upper.copy()
+    q = system.neutral()
+    j = system.q_arm_a.start + 1
+    try:
+        robot.arm_upper[1] = q[j] - 0.3
+        robot.arm_lower[1] = q[j] - 1.0
+        ctrl = _controller(system, on=True)
+        lim = ctrl.limits[-1]
+        lim.attach_box(ctrl.problem.lo, ctrl.problem.hi)  # Problem does this once wired
+        for _ in range(60):
+            v = ctrl.step(q)
+            assert ctrl.last.solver_ok, ctrl.last.message
+            q = system.integrate(q, v, ctrl.dt)
+        assert q[j] <= robot.arm_upper[1] + 1e-9  # recovered
+        assert min_distance(system, q)[0] > 0.0
+    finally:
+        robot.arm_lower[:], robot.arm_upper[:] = old
+
+
+def test_push_apart_rows_and_relax(systems):
+    """Pressed against d_s, a pair just inside it gets a push-apart row (cl > 0); relax()
+    lowers it to what v = 0 satisfies, for the controller's retry after a failed solve."""
+    system = systems[("dual_ur5_omni", "omni")]
+    ctrl = _controller(system, on=True)
+    _, _, _ = _run(system, ctrl, _target(system, "tool_behind_wrist"), ticks=150)
+    lim = ctrl.limits[-1]
+    kin = system.update(ctrl.kin.q.copy(), system.new_kinematics())
+    n = lim.n_in
+    C, cl, cu = np.zeros((n, system.nv)), np.zeros(n), np.zeros(n)
+    lim.inequalities(kin, ctrl.dt, C, cl, cu)
+    k = len(lim.active_pairs)
+    band = (lim.distances >= 0) & (lim.distances < D_S)
+    assert band.any() and np.all(cl[:k][band] > 0)
+    assert np.all(cl[:k][~band] < 0)
+    assert lim.relax()
+    assert np.all(cl[:k] < 0) and not lim.relax()
