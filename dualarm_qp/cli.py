@@ -50,6 +50,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--host", default="127.0.0.1")
     p.add_argument("--port", type=int, default=8080)
     p.add_argument("--rate", type=float, default=1000.0, help="control rate in Hz")
+    p.add_argument(
+        "--priority",
+        choices=("realtime", "high", "normal"),
+        default="realtime",
+        help="control-process scheduling: SCHED_FIFO if permitted (else nice -10), nice -10, "
+        "or unchanged",
+    )
     p.set_defaults(module="dualarm_qp.web.app")
 
     p = sub.add_parser("run", help="play a scenario file")

@@ -38,6 +38,7 @@ class WebApp:
         rate: float = 1000.0,
         scenario_folder: str | Path | None = None,
         verbose: bool = True,
+        priority: str = "realtime",
     ):
         import dualarm_qp as dq
 
@@ -50,6 +51,7 @@ class WebApp:
         self.host = host
         self.requested_port = int(port)
         self.rate = float(rate)
+        self.priority = priority
         self.verbose = verbose
         self.scenario_folder = scenario_folder
         self.server = None
@@ -74,7 +76,7 @@ class WebApp:
             log.info("scenario not listed: %s", note)
         settings = Settings(base=self._base or "preset")
         self.proc = ControlProcess(
-            self.preset, self.rate, settings, scenarios=[e.spec() for e in entries]
+            self.preset, self.rate, settings, [e.spec() for e in entries], priority=self.priority
         )
         self.proc.start()
         self.server = viser.ViserServer(host=self.host, port=self.requested_port, verbose=False)
@@ -151,6 +153,7 @@ def main(args: argparse.Namespace) -> int:
         port=args.port,
         rate=args.rate,
         scenario_folder=getattr(args, "scenarios", None),
+        priority=getattr(args, "priority", "realtime"),
     )
     url = app.start()
     if app.port != app.requested_port:

@@ -168,11 +168,43 @@ def _set_timer_slack() -> None:
             ctypes.CDLL(None, use_errno=True).prctl(29, 1000, 0, 0, 0)  # PR_SET_TIMERSLACK, ns
 
 
-def sleep_until(deadline: float, spin: float = 2e-4) -> None:
-    """Sleep to ``spin`` seconds before ``deadline`` (perf_counter), then busy-wait to it."""
+PRIORITIES = ("realtime", "high", "normal")
+RT_PRIORITY = 10  # SCHED_FIFO priority: above every ordinary process, below kernel threads
+
+
+def raise_priority(priority: str) -> str:
+    """Ask the OS to run the loop ahead of ordinary processes; return what it got.
+
+    ``"realtime"``: SCHED_FIFO at priority 10, so a busy browser (or anything else at normal
+    priority) cannot delay a tick's wake-up; falls back to ``"high"`` without the permission
+    (root, CAP_SYS_NICE or an rtprio limit). ``"high"``: nice -10. ``"normal"``: no change.
+    Under SCHED_FIFO the loop still sleeps every tick (see :func:`sleep_until`) and the
+    kernel's RT throttling caps it at 95 % of a core, so it cannot lock a CPU.
+    """
+    if priority == "realtime" and hasattr(os, "sched_setscheduler"):
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(RT_PRIORITY))
+            return f"SCHED_FIFO {RT_PRIORITY}"
+        except OSError as exc:
+            log.info("no real-time scheduling for the control loop (%s); trying nice -10", exc)
+            priority = "high"
+    if priority == "high" and hasattr(os, "setpriority"):
+        try:
+            os.setpriority(os.PRIO_PROCESS, 0, -10)
+        except OSError as exc:
+            log.info("cannot raise the control loop's priority (%s)", exc)
+    nice = os.getpriority(os.PRIO_PROCESS, 0) if hasattr(os, "getpriority") else 0
+    return f"nice {nice}"
+
+
+def sleep_until(deadline: float, spin: float = 1.5e-4, min_sleep: float = 5e-5) -> None:
+    """Sleep to ``spin`` seconds before ``deadline`` (perf_counter), then busy-wait to it.
+
+    Always sleeps at least ``min_sleep``, even when late, so a loop at real-time priority
+    leaves the CPU to others every tick.
+    """
     remaining = deadline - time.perf_counter()
-    if remaining > spin:
-        time.sleep(remaining - spin)
+    time.sleep(max(remaining - spin, min_sleep))
     while time.perf_counter() < deadline:
         pass
 
@@ -767,8 +799,10 @@ class ControlLoop:
                 self.rate_hz = count / (start - count_t0)
                 count, count_t0 = 0, start
             deadline += period
-            if time.perf_counter() - deadline > 5 * period:
-                deadline = time.perf_counter()  # far behind: restart the schedule, no burst
+            if time.perf_counter() - deadline > 2 * period:
+                # Behind by more than two ticks (a stall): restart the schedule from now
+                # rather than run the missed ticks back to back.
+                deadline = time.perf_counter()
             sleep_until(deadline)
         with self.state.write() as s:
             s.ready[()] = 0
@@ -781,7 +815,14 @@ def _pose7(R: np.ndarray, p: np.ndarray, out: np.ndarray) -> None:
     out[3], out[4], out[5], out[6] = q.w, q.x, q.y, q.z
 
 
-def run(preset: str, rate: float, state_name: str, cmd_name: str, scenarios: list[str]) -> None:
+def run(
+    preset: str,
+    rate: float,
+    state_name: str,
+    cmd_name: str,
+    scenarios: list[str],
+    priority: str = "realtime",
+) -> None:
     """The control process's entry point (spawned by :class:`ControlProcess`)."""
     logging.basicConfig(
         level=logging.INFO, format="dualarm-qp web [control] %(levelname)s: %(message)s"
@@ -792,7 +833,7 @@ def run(preset: str, rate: float, state_name: str, cmd_name: str, scenarios: lis
     state = SharedBlock.attach(STATE_LAYOUT, state_name)
     cmd = SharedBlock.attach(COMMAND_LAYOUT, cmd_name)
     try:
-        _mark(state, pid=os.getpid(), rate_target=rate)
+        _mark(state, pid=os.getpid(), rate_target=rate, sched=raise_priority(priority))
         loop = ControlLoop(preset, rate, state, cmd, scenarios)
         loop.run()
     except Exception as exc:
@@ -823,6 +864,7 @@ class ControlProcess:
         rate: float = 1000.0,
         settings: Settings | None = None,
         scenarios: list[str] | None = None,
+        priority: str = "realtime",
     ):
         if not (math.isfinite(rate) and 1.0 <= rate <= 10000.0):
             from dualarm_qp.errors import DualArmError
@@ -830,6 +872,13 @@ class ControlProcess:
             raise DualArmError(f"argument '--rate' must be in [1, 10000] Hz, got {rate}")
         self.preset = str(preset)
         self.rate = float(rate)
+        if priority not in PRIORITIES:
+            from dualarm_qp.errors import DualArmError
+
+            raise DualArmError(
+                f"argument '--priority' must be one of {PRIORITIES}, got {priority!r}"
+            )
+        self.priority = priority
         self.scenarios = [str(p) for p in (scenarios or [])]
         self.state = SharedBlock.create(STATE_LAYOUT)
         self.cmd = SharedBlock.create(COMMAND_LAYOUT)
@@ -856,7 +905,14 @@ class ControlProcess:
             set_text(s.error, "")
         self.process = ctx.Process(
             target=run,
-            args=(self.preset, self.rate, self.state.name, self.cmd.name, self.scenarios),
+            args=(
+                self.preset,
+                self.rate,
+                self.state.name,
+                self.cmd.name,
+                self.scenarios,
+                self.priority,
+            ),
             name="dualarm-qp-control",
             daemon=True,
         )

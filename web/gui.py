@@ -458,7 +458,7 @@ class Panel:
             )
             lines.append(
                 f"**Tick** {f.rate_hz[()]:.0f} Hz (target {f.rate_target[()]:.0f}) · "
-                f"period p50 {p50 * 1e3:.2f} ms, p99 {p99 * 1e3:.2f} ms"
+                f"period p50 {p50 * 1e3:.2f} ms, p99 {p99 * 1e3:.2f} ms · {m.text('sched')}"
             )
             lines.append(
                 f"**QP** `{status}` · solve {f.solve_time[()] * 1e3:.2f} ms · "

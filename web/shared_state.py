@@ -43,6 +43,7 @@ Field = tuple[str, str, tuple[int, ...]]
 STATE_FIELDS: list[Field] = [
     ("heartbeat", "f8", ()),  # time.monotonic() of the last write
     ("pid", "i8", ()),
+    ("sched", "u1", (64,)),  # the scheduling the control process got, e.g. "SCHED_FIFO 10"
     ("ready", "i8", ()),  # 1 once the first tick ran
     ("generation", "i8", ()),  # +1 on every rebuild of the system/controller
     ("tick", "i8", ()),
