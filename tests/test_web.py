@@ -279,6 +279,46 @@ def test_loop_rebuilds_for_another_base_type_where_the_robot_is(loop):
     assert m.f.nv[()] == 16 and STATUS_CODES[m.value("status")] in ("ok", "task_unmet")
 
 
+def test_loop_spin_with_and_without_psi(loop):
+    """The paper's effect, live: A's joint six spins at 1 rev/s; the exact JR keeps B on its
+    target, JR0 (no Psi) lets it drift off by centimetres."""
+    lp, proc = loop
+    worst = {}
+    for form in ("exact", "no_wrench"):
+        proc.reset()
+        proc.update_settings(form=form)
+        proc.set_spin(1.0)
+        _ticks(lp, 300)
+        errs = []
+        for _ in range(1200):
+            lp.safe_tick()
+            errs.append(lp.ctrl.last.relative_position_error)
+        assert lp.imposed[lp.spin_index] and abs(lp.ctrl.v[lp.spin_index]) > 6.0
+        worst[form] = max(errs)
+        proc.set_spin(0.0)
+    assert worst["exact"] < 0.01, worst
+    assert worst["no_wrench"] > 3 * worst["exact"], worst
+
+
+def test_loop_caps_the_target_speed_of_a_fast_drag(loop):
+    lp, proc = loop
+    proc.update_settings(max_lin_speed=0.3)
+    _ticks(lp, 5)
+    start = pose_from7(proc.read().f.rel_goal.copy())
+    jump = start * pin.SE3(np.eye(3), np.array([0.25, 0.0, 0.0]))  # 25 cm in one update
+    proc.set_relative_goal(pose_to7(jump))
+    lp.safe_tick()
+    track = []
+    for _ in range(1200):
+        lp.safe_tick()
+        track.append(lp.ctrl.relative_task.target.current.translation.copy())
+    steps = np.linalg.norm(np.diff(np.array(track), axis=0), axis=1)
+    assert steps.max() <= 0.3 * lp.dt * (1 + 1e-6)  # the tracked target moves at <= 0.3 m/s
+    assert np.linalg.norm(track[-1] - jump.translation) < 1e-9  # and gets there
+    _, vhi = lp.system.velocity_limits()
+    assert np.all(np.abs(lp.ctrl.v) <= vhi + 1e-9)
+
+
 def test_loop_exception_in_a_tick_stops_the_robot_and_carries_on(loop, monkeypatch):
     lp, proc = loop
     _ticks(lp, 5)
@@ -490,6 +530,35 @@ def test_unreachable_drag_is_reported_and_the_target_pulled_back(app, client):
     assert np.linalg.norm(m.f.rel_goal[:3] - far) > 0.3
     client.set_value("Base type", "preset")
     _wait(lambda: list(_state(app).f.base_kind) == [1, 1], 10.0, "omni bases again")
+
+
+def test_base_gizmo_commands_the_base(app, client):
+    _fresh(app, client)
+    x, y, yaw = _state(app).f.base_pose[0]
+    goal = (x - 0.25, y + 0.15, yaw + 0.4)
+    wxyz = (math.cos(goal[2] / 2), 0.0, 0.0, math.sin(goal[2] / 2))
+    client.drag("/base_target_a", [((goal[0], goal[1], 0.02), wxyz)] * 3)
+    _wait(lambda: _state(app).f.base_cmd[0] == 1, 5.0, "base A commanded")
+
+    def arrived():
+        p = _state(app).f.base_pose[0]
+        return np.hypot(p[0] - goal[0], p[1] - goal[1]) < 0.01 and abs(p[2] - goal[2]) < 0.02
+
+    _wait(arrived, 15.0, "base A at its gizmo's pose")
+    assert _state(app).f.rel_pos_err[()] < 2e-3  # B kept its pose relative to A meanwhile
+    client.set_value("Command base A", False)
+    _wait(lambda: _state(app).f.base_cmd[0] == 0, 5.0, "base A back to the QP")
+
+
+def test_collision_geometry_checkbox(app, client):
+    _fresh(app, client)
+    client.set_value("Show collision geometry", True)
+    client.wait_for(
+        lambda c: sum(n.startswith("/collision/") for n in c.nodes) >= 16, 10.0, "shapes"
+    )
+    text = client.wait_text("Closest pair", timeout=10.0)
+    assert " mm " in text
+    client.set_value("Show collision geometry", False)
 
 
 def test_second_browser_sees_the_same_robot_and_disconnects_harmlessly(app, client):

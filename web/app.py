@@ -82,7 +82,16 @@ class WebApp:
         self.server = viser.ViserServer(host=self.host, port=self.requested_port, verbose=False)
         self.server.gui.set_panel_label("dualarm-qp")
         self.scene = Scene(self.server, self.system)
-        self.panel = Panel(self.server, self.proc, self.scene, entries)
+        self.collision = None
+        try:
+            import dualarm_qp.collision  # noqa: F401
+
+            from .collision_view import CollisionView
+
+            self.collision = CollisionView(self.server, self.preset)
+        except ImportError as exc:
+            log.info("no collision view: %s", exc)
+        self.panel = Panel(self.server, self.proc, self.scene, entries, self.collision)
         self._thread = threading.Thread(target=self._publish_loop, name="publisher", daemon=True)
         self._thread.start()
         return self.url
@@ -139,6 +148,12 @@ class WebApp:
             with self.server.atomic():
                 self.scene.update(m)
                 self.panel.sync_gizmos(m)
+        if self.collision is not None:
+            try:
+                self.collision.update(m, now)
+            except Exception:  # a geometry problem must not stop the publisher
+                log.exception("collision view failed; turning it off")
+                self.collision.set_visible(False)
         self.panel.update(m, now)
         self.publish_count += 1
 

@@ -55,7 +55,10 @@ class Panel:
     """Builds the panel, wires every control and gizmo to the :class:`ControlProcess`, and
     refreshes the status text and plots from the published state."""
 
-    def __init__(self, server: viser.ViserServer, proc: ControlProcess, scene: Scene, entries):
+    def __init__(
+        self, server: viser.ViserServer, proc: ControlProcess, scene: Scene, entries, collision=None
+    ):
+        self.collision = collision  # a CollisionView, or None
         self.server = server
         self.proc = proc
         self.scene = scene
@@ -154,6 +157,12 @@ class Panel:
                 initial_value=0.0,
                 hint="Impose a speed on A's joint six; try it with the 'no Psi' form",
             )
+            self.collision_box = gui.add_checkbox(
+                "Show collision geometry",
+                False,
+                disabled=self.collision is None,
+                hint="The shapes the QP's collision rows use; pairs within reach in red",
+            )
             self.restart_button = gui.add_button(
                 "Restart controller", hint="Start a new control process", visible=False
             )
@@ -177,6 +186,8 @@ class Panel:
             self.proc.restart()
 
         self._checkbox(self.reference_box, self._set_reference)
+        if self.collision is not None:
+            self._checkbox(self.collision_box, self.collision.set_visible)
         for i, box in enumerate(self.base_boxes):
             self._checkbox(box, lambda on, i=i: proc.set_base(i, commanded=on))
         self._number(self.spin, "spin (rev/s)", SPIN_RANGE[0], SPIN_RANGE[1], proc.set_spin)
@@ -483,6 +494,8 @@ class Panel:
             j = int(f.vel_ratio_index[()])
             jn = names_now[j] if 0 <= j < len(names_now) else "?"
             lines.append(f"**Largest |v|/limit** {f.vel_ratio[()] * 100:.0f} % ({jn})")
+            if self.collision is not None and self.collision.summary:
+                lines.append(self.collision.summary)
             if f.hold[()]:
                 lines.append("### 🛑 HOLD: zero velocity commanded")
             if f.stale[()]:
