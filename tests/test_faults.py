@@ -213,28 +213,12 @@ def test_malformed_solver_output_is_a_safe_stop(systems, out):
 # -- regressions from the property search --------------------------------------------------
 
 
-@pytest.mark.parametrize(
-    "backend",
-    [
-        pytest.param(
-            "proxsuite",
-            marks=pytest.mark.xfail(
-                strict=True, reason="BUG: strict level 2 PROXQP_PRIMAL_INFEASIBLE every tick"
-            ),
-        ),
-        pytest.param(
-            "osqp",
-            marks=pytest.mark.xfail(
-                strict=True, reason="BUG: strict level 2 osqp max iterations / inaccurate"
-            ),
-        ),
-        "daqp",
-    ],
-)
+@pytest.mark.parametrize("backend", SOLVERS)
 def test_strict_mode_does_not_stop_on_a_far_rotated_target(systems, backend):
-    """From the neutral pose, a target 0.3 m up and turned 1.5 rad: the level-2 equality
-    ``A1 v = A1 v1`` is infeasible at the solver tolerance once velocity limits are active
-    (v1 sits on its box to ~1e-9), so strict mode commands a safe stop every tick."""
+    """From the neutral pose, a target 0.3 m up and turned 1.5 rad. Before 3898658 the
+    level-2 equality ``A1 v = A1 v1`` was infeasible at the solver tolerance once velocity
+    limits were active (v1 sat on its box to ~1e-9): a safe stop every tick with proxsuite
+    and osqp."""
     system = systems["dual_ur5_omni", "fixed"]
     ctrl = dq.Controller(system, dt=1e-3, hierarchy="strict", solver=backend)
     q = system.neutral()

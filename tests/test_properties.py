@@ -157,8 +157,8 @@ def test_random_draws_hold_every_limit(systems, hierarchy, data):
 
 @pytest.mark.xfail(
     strict=True,
-    reason="BUG: strict mode's level-2 equality A1 v = A1 v1 is infeasible at the solver "
-    "tolerance when limits are active (safe stop every tick); see tests/test_faults.py",
+    reason="BUG: strict level 1 still fails now and then (osqp 'maximum iterations reached' / "
+    "'solved inaccurate', proxsuite PROXQP_MAX_ITER_REACHED after a warm start): safe stop",
 )
 @SETTINGS
 @given(data=st.data())
