@@ -250,6 +250,41 @@ def test_weighted_acceleration_limited_run_from_outside_the_limits_does_not_fail
         q = system.integrate(q, v, 1e-2)
 
 
+@pytest.mark.xfail(
+    strict=True,
+    reason="BUG: OSQP stops at 'maximum iterations reached' / 'solved inaccurate' on this "
+    "degenerate box (every bound active at a singular pose); proxsuite and daqp solve it",
+)
+def test_osqp_on_every_lower_limit_with_one_joint_outside(systems):
+    """Found by the 1000-example property search: every arm joint on its lower limit (-2 pi,
+    the stretched, wrist-singular UR5 pose), A's joint 2 0.0625 rad beyond it, hold still."""
+    system = systems["dual_ur5_omni", "fixed"]
+    lo, _ = system.position_limits()
+    q = lo.copy()
+    q[1] -= 0.0625
+    ctrl = dq.Controller(system, dt=1e-3, solver="osqp")
+    ctrl.set_relative_target(system.relative_pose(q))
+    for _ in range(25):
+        v = ctrl.step(q)
+        assert ctrl.last.solver_ok, ctrl.last.message
+        q = system.integrate(q, v, 1e-3)
+
+
+@pytest.mark.parametrize("backend", ["proxsuite", "daqp"])
+def test_other_backends_on_every_lower_limit_with_one_joint_outside(systems, backend):
+    system = systems["dual_ur5_omni", "fixed"]
+    lo, _ = system.position_limits()
+    q = lo.copy()
+    q[1] -= 0.0625
+    ctrl = dq.Controller(system, dt=1e-3, solver=backend)
+    ctrl.set_relative_target(system.relative_pose(q))
+    for _ in range(25):
+        v = ctrl.step(q)
+        assert ctrl.last.solver_ok, ctrl.last.message
+        q = system.integrate(q, v, 1e-3)
+    assert q[1] > lo[1] - 0.0625  # moving back in
+
+
 # -- jumping targets ------------------------------------------------------------------------
 
 
