@@ -15,7 +15,8 @@ and the optional acceleration limit, then runs a few ticks. For every draw:
   target the controller keeps tracking the last valid one.
 
 Examples are derandomized, so a failure reproduces run after run. The default run draws 50
-examples per test; set ``DUALARM_PROPERTY_EXAMPLES=1000`` for a long search.
+examples per test; set ``DUALARM_PROPERTY_EXAMPLES=1000`` for a long search, and
+``DUALARM_PROPERTY_SOLVERS=proxsuite,daqp`` to draw from fewer backends.
 """
 
 import os
@@ -31,7 +32,7 @@ from dualarm_qp.robot import BASE_TYPES
 
 PRESETS = tuple(dq.list_presets())
 KEYS = [(p, b) for p in PRESETS for b in BASE_TYPES]
-SOLVERS = ("proxsuite", "osqp", "daqp")
+SOLVERS = tuple(os.environ.get("DUALARM_PROPERTY_SOLVERS", "proxsuite,osqp,daqp").split(","))
 MAX_ARM = 7  # the largest arm shipped (SRS7)
 # Positions: a step that reaches a limit may overshoot it by rounding only.
 POSITION_TOL = 1e-12
