@@ -471,6 +471,8 @@ def test_play_a_scenario_from_the_gui(app, client):
     t_paused = _state(app).f.scenario_time[()]
     time.sleep(0.5)
     assert _state(app).f.scenario_time[()] == pytest.approx(t_paused)
+    # Paused, the robot settles on the frozen targets (no leftover feed-forward).
+    _wait(lambda: _state(app).f.ref_pos_err[()] < 2e-3, 5.0, "settling while paused")
     client.click("Stop")
     _wait(lambda: _state(app).f.scenario_index[()] == -1, 10.0, "stop")
 

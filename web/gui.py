@@ -539,6 +539,8 @@ class Panel:
             self.scenario_text.content = ""
             return
         e = self.entries[idx]
+        if f.scenario_playing[()] and self.scenario_menu.value != e.label:
+            self.scenario_menu.value = e.label  # every browser shows what is playing
         state = (
             "finished"
             if f.scenario_done[()]

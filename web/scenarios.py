@@ -158,8 +158,15 @@ class ScenarioPlayer:
         self._apply(loop, self.time)
 
     def pause(self, loop) -> None:
-        """Targets stay; imposed spins and drives stop until play resumes."""
+        """Targets stay where they are (without their feed-forward, which would otherwise keep
+        pushing the robot off a target that no longer moves); imposed spins and drives stop
+        until play resumes."""
         self._impose(loop, {})
+        if self.rel is None or self.done:
+            return
+        loop.ctrl.set_relative_target(self.rel.sample(self.time)[0])
+        if self.ref is not None:
+            loop.ctrl.set_reference_target(self.ref.sample(self.time)[0])
 
     def stop(self, loop) -> None:
         """Hand the robot back to the viewer's controller, where it is now."""

@@ -109,6 +109,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--width", type=int, default=1400)
     parser.add_argument("--height", type=int, default=860)
     parser.add_argument("--spin", type=float, default=0.0, help="rev/s on A's joint six")
+    parser.add_argument("--scenario", default=None, help="play this shipped scenario first")
+    parser.add_argument("--at", type=float, default=4.0, help="pause the scenario at (s)")
+    parser.add_argument("--collision", action="store_true", help="show the collision geometry")
     args = parser.parse_args(argv)
     from .app import WebApp
 
@@ -120,6 +123,19 @@ def main(argv: list[str] | None = None) -> int:
             return 1
         if args.spin:
             app.proc.set_spin(args.spin)
+        if args.scenario:
+            labels = [e.label for e in app.panel.entries]
+            if args.scenario not in labels:
+                print(f"unknown scenario {args.scenario!r}; shipped: {labels}", file=sys.stderr)
+                return 2
+            idx = labels.index(args.scenario)
+            app.proc.scenario(idx, play=True)
+            t_end = time.monotonic() + 120
+            while time.monotonic() < t_end and app.proc.read().f.scenario_time[()] < args.at:
+                time.sleep(0.05)
+            app.proc.scenario(idx, play=False)
+        if args.collision:
+            app.panel.collision_box.value = True
         img = capture(app.url, args.out, args.width, args.height)
         a, b = robot_pixels(img)
         print(f"saved {args.out} ({img.shape[1]}x{img.shape[0]}): robot A {a} px, robot B {b} px")
