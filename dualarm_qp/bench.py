@@ -70,7 +70,7 @@ ROUNDS = 10
 AGREE_TICKS = 500
 AGREE_TOL_V = 1e-6  # max |v_ours - v_pink| on any tick, rad/s or m/s
 AGREE_TOL_ERR = 1e-7  # |task error ours - task error pink| after AGREE_TICKS, m or rad
-MEMORY_TOL_BYTES = 8192  # traced growth over the --memory run that still counts as none
+MEMORY_TOL_BYTES = 64 * 1024  # traced change over the --memory run that still counts as none
 
 
 # -- the workload --------------------------------------------------------------------------
@@ -721,14 +721,17 @@ def agreement(ticks: int = AGREE_TICKS, solver: str = "daqp") -> dict:
 
 
 # -- memory --------------------------------------------------------------------------------
-def memory_growth(ticks: int = 100_000, warmup: int = 1000, top: int = 5) -> dict:
+def memory_growth(
+    ticks: int = 100_000, warmup: int = 1000, top: int = 5, samples: int = 20
+) -> dict:
     """Traced Python memory of the default controller over ``ticks`` ticks (tracemalloc).
 
     Untraced warm-up first (solver workspaces, caches), then tracing starts and one tenth of
-    ``ticks`` (at least 100) runs before the baseline, so the objects alive at any tick boundary
-    (the current targets, numpy's cached helpers) are counted in the baseline and at the end
-    alike. Growth is the traced size after ``ticks`` more ticks minus that baseline, with the
-    lines that grew most.
+    ``ticks`` (at least 100) runs before the baseline. Growth is the traced size after
+    ``ticks`` more ticks minus the baseline; ``samples`` checkpoints in between give the
+    range and the least-squares trend (bytes per 1k ticks), which is what a leak shows as.
+    Even a loop that only creates ``pin.SE3`` objects leaves a few kB to a few tens of kB of
+    blocks alive at random between snapshots, so a bounded range, not zero, is "no growth".
     """
     system = load_system()
     wl = Workload.for_system(system)
@@ -741,10 +744,17 @@ def memory_growth(ticks: int = 100_000, warmup: int = 1000, top: int = 5) -> dic
         gc.collect()
         start_snap = tracemalloc.take_snapshot()
         start, _ = tracemalloc.get_traced_memory()
+        marks, sizes = [0], [start]
         t0 = time.perf_counter()
-        _run(r, wl, ticks, [], timed=False)
+        done = 0
+        for i in range(1, samples + 1):
+            n = ticks * i // samples - done
+            _run(r, wl, n, [], timed=False)
+            done += n
+            gc.collect()
+            marks.append(done)
+            sizes.append(tracemalloc.get_traced_memory()[0])
         wall = time.perf_counter() - t0
-        gc.collect()
         end, peak = tracemalloc.get_traced_memory()
         end_snap = tracemalloc.take_snapshot()
     finally:
@@ -759,13 +769,17 @@ def memory_growth(ticks: int = 100_000, warmup: int = 1000, top: int = 5) -> dic
         for d in diff[:top]
         if d.size_diff > 0
     ]
+    slope = float(np.polyfit(marks, sizes, 1)[0]) if len(marks) > 1 else 0.0
     return {
         "ticks": ticks,
         "start_bytes": int(start),
         "end_bytes": int(end),
         "growth_bytes": int(end - start),
+        "range_bytes": int(max(sizes) - min(sizes)),
+        "trend_per_1k_ticks_bytes": slope * 1000.0,
         "peak_bytes": int(peak),
         "growth_per_1k_ticks_bytes": (end - start) * 1000.0 / ticks,
+        "checkpoints": [[int(m), int(b)] for m, b in zip(marks, sizes, strict=True)],
         "top_growth": growers,
         "wall_s": wall,
         "failures": int(r.ctrl.last.failures),
@@ -834,13 +848,11 @@ def goals(table: dict, memory: dict | None) -> dict:
         },
     }
     if memory is not None:
-        # "No growth": under 8 kB over the whole run, i.e. a handful of objects that happen to be
-        # alive at one snapshot and not the other. One leaked 3-vector per tick would be
-        # ~11 MB over 100k ticks; one per 100 ticks, ~100 kB.
-        out["no_memory_growth"] = {
-            "value": memory["growth_bytes"],
-            "ok": memory["growth_bytes"] < MEMORY_TOL_BYTES,
-        }
+        # "No growth": the traced size stays within MEMORY_TOL_BYTES of the baseline at every
+        # checkpoint. One leaked 3-vector (112 B) per tick would be ~11 MB over 100k ticks; one
+        # per 100 ticks, ~110 kB.
+        worst = max(abs(b - memory["start_bytes"]) for _, b in memory["checkpoints"])
+        out["no_memory_growth"] = {"value": memory["growth_bytes"], "ok": worst < MEMORY_TOL_BYTES}
     return out
 
 
@@ -942,8 +954,9 @@ def _print(result: dict) -> None:
     mem = result["memory"]
     if mem:
         con.print(
-            f"Memory over {mem['ticks']} ticks (tracemalloc): {mem['growth_bytes']} B growth "
-            f"({mem['growth_per_1k_ticks_bytes']:.1f} B per 1k ticks), "
+            f"Memory over {mem['ticks']} ticks (tracemalloc): {mem['growth_bytes']} B growth, "
+            f"range {mem['range_bytes']} B over {len(mem['checkpoints'])} checkpoints, "
+            f"trend {mem['trend_per_1k_ticks_bytes']:.1f} B per 1k ticks, "
             f"peak {mem['peak_bytes'] / 1e3:.0f} kB"
         )
         for g in mem["top_growth"]:

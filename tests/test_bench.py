@@ -68,6 +68,7 @@ def test_tables_agreement_memory_and_goals(quick_result):
     m = r["memory"]
     assert m["ticks"] == 50 and isinstance(m["growth_bytes"], int) and m["failures"] == 0
     assert m["peak_bytes"] >= m["end_bytes"] >= 0
+    assert [c[0] for c in m["checkpoints"]][-1] == 50 and len(m["checkpoints"]) == 21
     assert set(r["goals"]) >= {
         "weighted_median_le_80us",
         "strict_median_le_150us",
