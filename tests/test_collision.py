@@ -349,12 +349,24 @@ def test_unused_rows_are_trivial_and_row_count_is_fixed(systems):
     lim.inequalities(kin, 1e-2, C, cl, cu)
     k = len(lim.active_pairs)
     assert 0 < k < 12
-    assert np.all(C[k:] == 0) and np.all(cl[k:] == -np.inf) and np.all(cu == np.inf)
-    # Active rows: the damper bound of each pair's distance.
+    rows = lim.active_rows
+    unused = np.setdiff1d(np.arange(12), rows)
+    assert sorted(rows.tolist()) == sorted(set(rows.tolist())) and unused.size == 12 - k
+    assert np.all(C[unused] == 0) and np.all(cl[unused] == -np.inf) and np.all(cu == np.inf)
+    # Active rows: the damper bound of each pair's distance (none is inside d_s here).
     cfg = lim.config
     expect = -cfg.xi * (lim.distances - cfg.d_s) / (cfg.d_i - cfg.d_s)
-    assert np.allclose(cl[:k], expect)
-    assert np.all(np.abs(C[:k]).sum(axis=1) > 0)
+    assert np.all(lim.distances > cfg.d_s)
+    assert np.allclose(cl[rows], np.minimum(expect, -1e-3))
+    assert np.all(np.abs(C[rows]).sum(axis=1) > 0)
+    # The next tick keeps each pair on its row (warm starts stay with their pair).
+    before = dict(zip(lim.active_pairs, rows.tolist(), strict=True))
+    q2 = system.neutral()
+    q2[system.q_arm_b.start + 2] += 0.05
+    lim.inequalities(system.update(q2, system.new_kinematics()), 1e-2, C, cl, cu)
+    after = dict(zip(lim.active_pairs, lim.active_rows.tolist(), strict=True))
+    common = before.keys() & after.keys()
+    assert common and all(before[p] == after[p] for p in common)
     assert math.isfinite(lim.min_distance) and lim.min_distance <= cfg.d_i
 
 
@@ -429,9 +441,9 @@ def test_push_apart_rows_and_relax(systems):
     n = lim.n_in
     C, cl, cu = np.zeros((n, system.nv)), np.zeros(n), np.zeros(n)
     lim.inequalities(kin, ctrl.dt, C, cl, cu)
-    k = len(lim.active_pairs)
+    rows = lim.active_rows
     band = (lim.distances >= 0) & (lim.distances < D_S)
-    assert band.any() and np.all(cl[:k][band] > 0)
-    assert np.all(cl[:k][~band] < 0)
+    assert band.any() and np.all(cl[rows][band] > 0)
+    assert np.all(cl[rows][~band] < 0)
     assert lim.relax()
-    assert np.all(cl[:k] < 0) and not lim.relax()
+    assert np.all(cl[rows] < 0) and not lim.relax()

@@ -71,11 +71,17 @@ class CollisionLimit(Limit):
         self._active = np.zeros(0, int)
         self.box: tuple[np.ndarray, np.ndarray] | None = None
         self._cl: np.ndarray | None = None
+        self._slots = np.zeros(0, int)
 
     @property
     def active_pairs(self) -> list[tuple[str, str]]:
         """Link-name pairs that got a row in the last tick, closest first."""
         return self.model.pair_names(self._active) if self.model is not None else []
+
+    @property
+    def active_rows(self) -> np.ndarray:
+        """The row (of this limit's ``n_in``) each active pair got, in ``active_pairs`` order."""
+        return self._slots if self._cl is not None else np.zeros(0, int)
 
     @property
     def active_geometry(self) -> list[tuple[int, int]]:
@@ -97,6 +103,9 @@ class CollisionLimit(Limit):
         self.model = CollisionModel(system, cfg)
         self.n_in = cfg.max_pairs
         self._v0 = np.zeros(system.nv)
+        self._rows = np.zeros((self.n_in, system.nv))
+        self._low = np.zeros(self.n_in)
+        self._slot_of: dict[int, int] = {}
         self._scale = cfg.xi / (cfg.d_i - cfg.d_s)
 
     def attach_box(self, lo: np.ndarray, hi: np.ndarray) -> None:
@@ -107,18 +116,19 @@ class CollisionLimit(Limit):
         cm = self.model
         act = cm.compute(kin.q)
         k = act.size
-        C[k:] = 0.0
-        cl[k:] = -np.inf
-        cu[:] = np.inf
         self.min_distance, self.min_pair = cm.min_distance, cm.min_pair
-        d = cm.rows(kin, C)
-        self.distances = d
         self._active = act
+        C[:] = 0.0
+        cl[:] = -np.inf
+        cu[:] = np.inf
         if k == 0:
+            self.distances = cm.active_distance
+            self._slot_of = {}
             self._cl = None
             return
-        np.multiply(d - self.config.d_s, -self._scale, out=cl[:k])
-        rows = C[:k]
+        rows, low = self._rows[:k], self._low[:k]
+        d = self.distances = cm.rows(kin, rows)
+        np.multiply(d - self.config.d_s, -self._scale, out=low)
         # v0: the point of the box nearest to zero (zero unless a limit imposes motion).
         if self.box is not None:
             np.clip(0.0, self.box[0], self.box[1], out=self._v0)
@@ -128,21 +138,35 @@ class CollisionLimit(Limit):
         # linearisation error; those are capped at what the box can reach on its own.
         band = (d >= 0.0) & (d < self.config.d_s)
         slack = 1e-3 + 0.02 * np.abs(v0_rate)  # a margin the solvers resolve (m/s)
-        np.minimum(cl[:k], np.where(band, np.inf, v0_rate - slack), out=cl[:k])
+        np.minimum(low, np.where(band, np.inf, v0_rate - slack), out=low)
         if band.any() and self.box is not None:
             lo, hi = self.box
             b = rows[band]
-            reach = np.maximum(b, 0.0) @ np.minimum(hi, _BIG) + np.minimum(b, 0.0) @ np.maximum(
-                lo, -_BIG
-            )
-            cl[:k][band] = np.minimum(cl[:k][band], reach - 1e-3 - 0.05 * np.abs(reach))
-        self._cl, self._v0_cap = cl[:k], v0_rate - slack
+            reach = np.maximum(b, 0.0) @ np.minimum(hi, _BIG)
+            reach += np.minimum(b, 0.0) @ np.maximum(lo, -_BIG)
+            low[band] = np.minimum(low[band], reach - 1e-3 - 0.05 * np.abs(reach))
+        # A pair keeps its row from tick to tick, so the solver's warm start (its dual values
+        # per row) stays attached to the same pair; new pairs take the free rows.
+        slots = self._assign_slots(act.tolist())
+        C[slots] = rows
+        cl[slots] = low
+        self._cl, self._slots, self._v0_cap = cl, slots, v0_rate - slack
+
+    def _assign_slots(self, pairs: list[int]) -> np.ndarray:
+        prev = self._slot_of
+        slots = [prev.get(p, -1) for p in pairs]
+        taken = set(slots)
+        free = (s for s in range(self.n_in) if s not in taken)
+        slots = [s if s >= 0 else next(free) for s in slots]
+        self._slot_of = dict(zip(pairs, slots, strict=True))
+        return np.array(slots)
 
     def relax(self) -> bool:
         """Lower the push-apart rows of the last tick to what v0 satisfies, so the QP is
         feasible for certain; True if anything changed (the controller then solves again)."""
-        if self._cl is None or self._cl.size == 0:
+        if self._cl is None:
             return False
-        changed = bool(np.any(self._cl > self._v0_cap))
-        np.minimum(self._cl, self._v0_cap, out=self._cl)
+        cur = self._cl[self._slots]
+        changed = bool(np.any(cur > self._v0_cap))
+        self._cl[self._slots] = np.minimum(cur, self._v0_cap)
         return changed
