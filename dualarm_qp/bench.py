@@ -730,8 +730,9 @@ def memory_growth(
     ``ticks`` (at least 100) runs before the baseline. Growth is the traced size after
     ``ticks`` more ticks minus the baseline; ``samples`` checkpoints in between give the
     range and the least-squares trend (bytes per 1k ticks), which is what a leak shows as.
-    Even a loop that only creates ``pin.SE3`` objects leaves a few kB to a few tens of kB of
-    blocks alive at random between snapshots, so a bounded range, not zero, is "no growth".
+    The traced size first fills by ~10-15 kB over the first few thousand traced ticks
+    (interpreter free lists and caches, attributed to the lines that first allocated them) and
+    then stays flat, so a bounded range, not zero, is "no growth".
     """
     system = load_system()
     wl = Workload.for_system(system)
@@ -741,19 +742,18 @@ def memory_growth(
     tracemalloc.start(1)
     try:
         _run(r, wl, max(100, ticks // 10), [], timed=False)
+        # Preallocated, so that recording the checkpoints allocates nothing that stays.
+        marks = np.array([ticks * i // samples for i in range(samples + 1)], dtype=np.int64)
+        sizes = np.zeros(samples + 1, dtype=np.int64)
         gc.collect()
         start_snap = tracemalloc.take_snapshot()
         start, _ = tracemalloc.get_traced_memory()
-        marks, sizes = [0], [start]
+        sizes[0] = start
         t0 = time.perf_counter()
-        done = 0
         for i in range(1, samples + 1):
-            n = ticks * i // samples - done
-            _run(r, wl, n, [], timed=False)
-            done += n
+            _run(r, wl, int(marks[i] - marks[i - 1]), [], timed=False)
             gc.collect()
-            marks.append(done)
-            sizes.append(tracemalloc.get_traced_memory()[0])
+            sizes[i] = tracemalloc.get_traced_memory()[0]
         wall = time.perf_counter() - t0
         end, peak = tracemalloc.get_traced_memory()
         end_snap = tracemalloc.take_snapshot()
@@ -769,17 +769,17 @@ def memory_growth(
         for d in diff[:top]
         if d.size_diff > 0
     ]
-    slope = float(np.polyfit(marks, sizes, 1)[0]) if len(marks) > 1 else 0.0
+    slope = float(np.polyfit(marks, sizes, 1)[0]) if samples else 0.0
     return {
         "ticks": ticks,
         "start_bytes": int(start),
         "end_bytes": int(end),
         "growth_bytes": int(end - start),
-        "range_bytes": int(max(sizes) - min(sizes)),
+        "range_bytes": int(sizes.max() - sizes.min()),
         "trend_per_1k_ticks_bytes": slope * 1000.0,
         "peak_bytes": int(peak),
         "growth_per_1k_ticks_bytes": (end - start) * 1000.0 / ticks,
-        "checkpoints": [[int(m), int(b)] for m, b in zip(marks, sizes, strict=True)],
+        "checkpoints": np.column_stack([marks, sizes]).tolist(),
         "top_growth": growers,
         "wall_s": wall,
         "failures": int(r.ctrl.last.failures),
