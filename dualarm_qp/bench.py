@@ -587,25 +587,29 @@ def main_table(ticks: int, warmup: int = WARMUP, rounds: int = ROUNDS, progress=
     }
 
 
+_STUB_DIR: tempfile.TemporaryDirectory | None = None  # removed at interpreter exit
+
+
 def _one_arm_system(base: str = "omni") -> DualArmSystem:
     """Robot A alone, in the dual-arm API: robot B is a two-joint stand-in (the library needs
     two robots; a one-joint arm trips ``Robot.update``, whose 6x1 Jacobian comes back from
-    Pinocchio as a (6,) vector), on a fixed base, with no task on it."""
+    Pinocchio as a (6,) vector), on a fixed base, with no task on it. The stub's URDF stays on
+    disk for the life of the process: the system may read it again (collision geometry)."""
+    global _STUB_DIR
     full = load_system(base=base)
-    with tempfile.TemporaryDirectory(prefix="dualarm-bench-") as d:
-        urdf = Path(d) / "stub.urdf"
-        urdf.write_text(
-            '<robot name="stub"><link name="root"/><link name="mid"/><link name="tip"/>'
-            '<joint name="j1" type="revolute"><parent link="root"/><child link="mid"/>'
-            '<origin xyz="0 0 0.1"/><axis xyz="0 0 1"/>'
-            '<limit lower="-3" upper="3" velocity="3" effort="1"/></joint>'
-            '<joint name="j2" type="revolute"><parent link="mid"/><child link="tip"/>'
-            '<origin xyz="0 0 0.1"/><axis xyz="0 1 0"/>'
-            '<limit lower="-3" upper="3" velocity="3" effort="1"/></joint></robot>'
-        )
-        stub = Robot(
-            "robot_b", urdf, "tip", make_base("fixed", (5.0, 0.0, 0.0)), pin.SE3.Identity()
-        )
+    if _STUB_DIR is None:
+        _STUB_DIR = tempfile.TemporaryDirectory(prefix="dualarm-bench-")
+    urdf = Path(_STUB_DIR.name) / "stub.urdf"
+    urdf.write_text(
+        '<robot name="stub"><link name="root"/><link name="mid"/><link name="tip"/>'
+        '<joint name="j1" type="revolute"><parent link="root"/><child link="mid"/>'
+        '<origin xyz="0 0 0.1"/><axis xyz="0 0 1"/>'
+        '<limit lower="-3" upper="3" velocity="3" effort="1"/></joint>'
+        '<joint name="j2" type="revolute"><parent link="mid"/><child link="tip"/>'
+        '<origin xyz="0 0 0.1"/><axis xyz="0 1 0"/>'
+        '<limit lower="-3" upper="3" velocity="3" effort="1"/></joint></robot>'
+    )
+    stub = Robot("robot_b", urdf, "tip", make_base("fixed", (5.0, 0.0, 0.0)), pin.SE3.Identity())
     return DualArmSystem(full.robot_a, stub, name="one_arm")
 
 
