@@ -10,7 +10,9 @@ and times one *tick*: setting both targets and computing ``v`` from ``q``.
 Rows:
 
 - ``ours <hierarchy> <solver>``: :class:`~dualarm_qp.controller.Controller` for each solver
-  (proxsuite, daqp, osqp) and hierarchy (weighted, strict);
+  (proxsuite, daqp, osqp) and hierarchy (weighted, strict), with collision avoidance off
+  (``collision=False``: pink's problem has none); one more row, ``... +collision``, is the
+  default controller with it on, to show what it costs;
 - ``pink <solver>``: pink's ``solve_ik`` (daqp and proxqp) on ONE Pinocchio model holding both
   robots (:func:`combined_model`), with the same tasks, weights and limits
   (:class:`PinkRunner`; the mapping is written there);
@@ -142,16 +144,25 @@ class OursRunner:
         tasks=None,
         name: str | None = None,
         record: int = 0,
+        collision: bool | None = False,
     ):
+        params = inspect.signature(Controller).parameters
         if solver is None:  # the controller's default
-            solver = inspect.signature(Controller).parameters["solver"].default
+            solver = params["solver"].default
+        kw = {}
+        if "collision" in params:
+            if collision is None:  # the controller's default
+                collision = params["collision"].default
+            kw["collision"] = collision
+        self.collision = bool(kw.get("collision", False))
         self.solver = solver
-        self.name = name or f"ours {hierarchy} {solver}"
+        suffix = " +collision" if self.collision else ""
+        self.name = name or f"ours {hierarchy} {solver}{suffix}"
         self.kind = "ours"
         self.system = system
         self.workload = workload
         self.ctrl = Controller(
-            system, dt=workload.dt, tasks=tasks, hierarchy=hierarchy, solver=solver
+            system, dt=workload.dt, tasks=tasks, hierarchy=hierarchy, solver=solver, **kw
         )
         self.has_ref = self.ctrl.reference_task is not None
         self.has_rel = self.ctrl.relative_task is not None
@@ -542,6 +553,9 @@ def main_table(ticks: int, warmup: int = WARMUP, rounds: int = ROUNDS, progress=
                     system, wl, h, s, record=record if (h, s) == ("weighted", "proxsuite") else 0
                 )
             )
+    if "collision" in inspect.signature(Controller).parameters:
+        # Not in pink's problem: one extra row for what collision avoidance costs.
+        runners.append(OursRunner(system, wl, "weighted", None, collision=True))
     missing = _pink_available()
     if missing is None:
         # pink runs without feed-forward (its tasks take none): the same targets otherwise.
@@ -564,9 +578,13 @@ def main_table(ticks: int, warmup: int = WARMUP, rounds: int = ROUNDS, progress=
     floor_times = measure(floors, wl, ticks, warmup, rounds)
     rows = []
     for r, ns in zip(runners, all_times, strict=True):
-        h, s = r.ctrl.hierarchy, r.name.split()[-1]
         failures = int(r.ctrl.last.failures)
-        rows.append(stats(r.name, ns, kind="ours", hierarchy=h, solver=s, failures=failures))
+        rows.append(
+            stats(
+                r.name, ns, kind="ours", hierarchy=r.ctrl.hierarchy, solver=r.solver,
+                collision=r.collision, failures=failures,
+            )
+        )  # fmt: skip
     for r, ns in zip(pink_runners, pink_times, strict=True):
         rows.append(stats(r.name, ns, kind="pink", solver=r.solver))
     for r, ns in zip(floors, floor_times, strict=True):
@@ -575,7 +593,11 @@ def main_table(ticks: int, warmup: int = WARMUP, rounds: int = ROUNDS, progress=
     best_pink = min(pink_rows, key=lambda r: r["median_us"]) if pink_rows else None
     for r in rows:
         r["speedup_vs_pink"] = best_pink["median_us"] / r["median_us"] if best_pink else None
-    ours_w = [r for r in rows if r["kind"] == "ours" and r["hierarchy"] == "weighted"]
+    ours_w = [
+        r
+        for r in rows
+        if r["kind"] == "ours" and r["hierarchy"] == "weighted" and not r["collision"]
+    ]
     best_ours = min(ours_w, key=lambda r: r["median_us"])
     return {
         "nv": system.nv,
@@ -728,7 +750,8 @@ def agreement(ticks: int = AGREE_TICKS, solver: str = "daqp") -> dict:
 def memory_growth(
     ticks: int = 100_000, warmup: int = 1000, top: int = 5, samples: int = 20
 ) -> dict:
-    """Traced Python memory of the default controller over ``ticks`` ticks (tracemalloc).
+    """Traced Python memory of the default controller (default solver, collision avoidance as
+    the controller has it by default) over ``ticks`` ticks (tracemalloc).
 
     Untraced warm-up first (solver workspaces, caches), then tracing starts and one tenth of
     ``ticks`` (at least 100) runs before the baseline. Growth is the traced size after
@@ -740,7 +763,7 @@ def memory_growth(
     """
     system = load_system()
     wl = Workload.for_system(system)
-    r = OursRunner(system, wl)
+    r = OursRunner(system, wl, solver=None, collision=None)  # the default controller
     _run(r, wl, warmup, [], timed=False)
     gc.collect()
     tracemalloc.start(1)
@@ -822,7 +845,7 @@ def machine() -> dict:
 
 def goals(table: dict, memory: dict | None) -> dict:
     """The issue's goals, as measured in this run (reported, never asserted)."""
-    rows = [r for r in table["rows"] if r["kind"] == "ours"]
+    rows = [r for r in table["rows"] if r["kind"] == "ours" and not r.get("collision")]
     best = {
         h: min((r for r in rows if r["hierarchy"] == h), key=lambda r: r["median_us"])
         for h in HIERARCHIES

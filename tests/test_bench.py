@@ -1,6 +1,7 @@
 """Smoke tests of ``dualarm-qp bench``: its structure and the like-for-like check, never timings."""
 
 import contextlib
+import inspect
 import io
 import json
 
@@ -48,7 +49,12 @@ def test_json_has_every_row_and_the_issue_keys(quick_result):
 def test_no_scaling_flag(capsys):
     assert cli_main(["bench", "--json", "--ticks", "2", "--warmup", "1", "--no-scaling"]) == 0
     out = json.loads(capsys.readouterr().out)
-    assert out["scaling"] == [] and out["memory"] is None and len(out["rows"]) == 11
+    assert out["scaling"] == [] and out["memory"] is None
+    extra = int("collision" in inspect.signature(dq.Controller).parameters)  # the +collision row
+    assert len(out["rows"]) == 6 + 2 + 3 + extra
+    # pink's problem has no collision avoidance: every compared row runs without it.
+    assert sum(r.get("collision", False) for r in out["rows"]) == extra
+    assert not next(r for r in out["rows"] if r["name"] == out["speedup_row"])["collision"]
 
 
 def test_tables_agreement_memory_and_goals(quick_result):
