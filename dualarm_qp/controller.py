@@ -22,6 +22,7 @@ again on the next tick.
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass, field
 
@@ -32,6 +33,7 @@ from .errors import DualArmError, check_vector
 from .limits import (
     AccelerationLimit,
     BaseVelocityLimit,
+    CollisionLimit,
     JointPositionLimit,
     JointVelocityLimit,
     Limit,
@@ -75,6 +77,13 @@ class StepInfo:
     hi: np.ndarray = field(default_factory=lambda: np.zeros(0))
     free: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=bool))
     box_valid: bool = False
+    min_distance: float = math.inf  # m, closest collision pair the broad phase kept
+    collision: object = field(default=None, repr=False)  # the CollisionLimit, if any
+
+    @property
+    def collision_pairs(self) -> list[tuple[str, str]]:
+        """Link-name pairs that got a collision row in the last tick, closest first."""
+        return self.collision.active_pairs if self.collision is not None else []
 
     @property
     def active_mask(self) -> np.ndarray:
@@ -108,6 +117,9 @@ class Controller:
         form: Jacobian form of the default relative task: ``exact``, ``paper`` or ``no_wrench``.
         secondary: ``"projected"`` (eq. 18) or ``"lexicographic"``, for ``hierarchy="strict"``.
         acceleration_limit: add an :class:`~dualarm_qp.limits.AccelerationLimit` (or pass one).
+        collision: avoid collisions between the arms, the bases and each arm itself (a
+            :class:`~dualarm_qp.limits.CollisionLimit` with the preset's ``[collision]``
+            settings, or the one you pass). ``False`` turns avoidance off, for comparison.
         solve_timeout: seconds; a solve slower than this is discarded for a safe stop.
     """
 
@@ -122,6 +134,7 @@ class Controller:
         form: str = "exact",
         secondary: str = "projected",
         acceleration_limit: bool | AccelerationLimit = False,
+        collision: bool | Limit = True,
         solve_timeout: float | None = None,
         strict_epsilon: float = 1e-10,
     ):
@@ -158,6 +171,8 @@ class Controller:
             limits.append(
                 acceleration_limit if isinstance(acceleration_limit, Limit) else AccelerationLimit()
             )
+        if collision and not any(isinstance(lim, CollisionLimit) for lim in limits):
+            limits.append(collision if isinstance(collision, Limit) else CollisionLimit())
         self.relative_task = next((t for t in tasks if isinstance(t, RelativePoseTask)), None)
         self.reference_task = next((t for t in tasks if isinstance(t, FramePoseTask)), None)
         self.posture_task = next((t for t in tasks if isinstance(t, PostureTask)), None)
@@ -166,6 +181,7 @@ class Controller:
         self.problem = Problem(system, tasks, limits)
         self.tasks = self.problem.tasks
         self.limits = self.problem.limits
+        self.collision = next((lim for lim in self.limits if isinstance(lim, CollisionLimit)), None)
         self.acceleration = next(
             (lim for lim in self.limits if isinstance(lim, AccelerationLimit)), None
         )
@@ -185,6 +201,7 @@ class Controller:
             lo=self.problem.lo,
             hi=self.problem.hi,
             free=np.ones(nv, dtype=bool),
+            collision=self.collision,
         )
         self._l1 = self.problem.levels.get(1)
         self._l2 = self.problem.levels.get(2)
@@ -273,13 +290,15 @@ class Controller:
             prob.compute_bounds(kin, self.dt, self.v_prev)
             for i, val in self._imposed.items():
                 prob.lo[i] = prob.hi[i] = val
-            try:
-                if self.hierarchy == "weighted":
-                    v, status = self._solve_weighted()
-                else:
-                    v, status = self._solve_strict()
-            except Exception as exc:  # a backend that raises is a failed solve, not a crash
-                v, status = None, f"failed: {type(exc).__name__}: {exc}"
+            prob.compute_inequalities(kin, self.dt)
+            v, status = self._solve_qp()
+            if v is None and self.collision is not None and self.collision.relax():
+                # Deep in penetration several push-apart rows can conflict: relaxed to what
+                # the box's own point nearest zero meets, the QP is feasible for certain.
+                for s in self._solvers.values():
+                    s.reset()
+                v, status = self._solve_qp()
+                self._strict_note = "collision rows relaxed to stay feasible"
         solve_time = time.perf_counter() - ts
         if v is not None and self.solve_timeout is not None and solve_time > self.solve_timeout:
             took, budget = solve_time * 1e3, self.solve_timeout * 1e3
@@ -313,6 +332,14 @@ class Controller:
     def _ineq(self):
         p = self.problem
         return (p.C, p.cl, p.cu) if p.n_in else (None, None, None)
+
+    def _solve_qp(self):
+        try:
+            if self.hierarchy == "weighted":
+                return self._solve_weighted()
+            return self._solve_strict()
+        except Exception as exc:  # a backend that raises is a failed solve, not a crash
+            return None, f"failed: {type(exc).__name__}: {exc}"
 
     def _solve_weighted(self):
         p = self.problem
@@ -426,6 +453,8 @@ class Controller:
         elif not solved:
             info.relative_task_met = False
         info.box_valid = solved and self.hierarchy != "eq18"
+        if self.collision is not None:
+            info.min_distance = self.collision.min_distance
         info.status = status
         info.message = message
         self.v_prev[:] = self.v

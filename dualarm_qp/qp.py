@@ -51,6 +51,9 @@ class Problem:
         self._tmp = np.zeros(nv)
         self.H = np.zeros((nv, nv))
         self.g = np.zeros(nv)
+        for lim in self.limits:
+            if hasattr(lim, "attach_box"):  # rows that must stay feasible within the box
+                lim.attach_box(self.lo, self.hi)
 
     def compute_rows(self, kin, dt: float) -> None:
         for t in self.tasks:
@@ -111,6 +114,7 @@ class Problem:
         return stages
 
     def compute_bounds(self, kin, dt: float, v_prev: np.ndarray) -> None:
+        """The box: every limit's bounds, intersected in priority order."""
         lo, hi, tmp = self.lo, self.hi, self._tmp
         first = True
         for stage in self._stages:
@@ -126,6 +130,9 @@ class Problem:
         if first:
             lo[:] = -np.inf
             hi[:] = np.inf
+
+    def compute_inequalities(self, kin, dt: float) -> None:
+        """Fill the inequality rows; after the box, which rows may need to stay feasible in."""
         row = 0
         for lim in self.limits:
             if lim.n_in:

@@ -242,6 +242,17 @@ class DualArmSystem:
         k = self._kin(q)
         return k.a.J_base.copy(), k.b.J_base.copy()
 
+    def min_distance(self, q: np.ndarray) -> tuple[float, tuple[str, str] | None]:
+        """The smallest distance between any collision pair (m) and the names of that pair.
+
+        Pairs: arm A against arm B link by link, each arm against the other robot's base, and
+        each arm against itself for non-adjacent links, filtered by the preset's
+        ``[collision]`` table (see :mod:`dualarm_qp.collision`). Computed with coal.
+        """
+        from .collision import min_distance
+
+        return min_distance(self, self.check_q(q))
+
     def __repr__(self) -> str:
         ra, rb = self.robot_a, self.robot_b
         return (

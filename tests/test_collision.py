@@ -243,7 +243,9 @@ def test_min_distance_is_the_exact_minimum_over_all_pairs(systems, rng):
         cm.place(q)
         brute = [cm.exact(k) for k in range(len(cm.pairs))]
         k = int(np.argmin(brute))
-        assert d == pytest.approx(brute[k], abs=1e-9)
+        # GJK stops at coal's gjk_tolerance (1e-6): a warm-started query and a fresh one can
+        # differ by ~1e-9, so compare at that tolerance, not at rounding.
+        assert d == pytest.approx(brute[k], abs=1e-6)
         assert set(names) == {cm.pairs[k].name1, cm.pairs[k].name2}
     with pytest.raises(DualArmError, match="'q'"):
         min_distance(system, np.zeros(3))

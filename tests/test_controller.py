@@ -125,11 +125,14 @@ def test_joint_position_limits_become_active_and_hold(systems):
         robot.arm_upper[:] = old
 
 
+@pytest.mark.parametrize("collision", [False, True])
 @pytest.mark.parametrize("base", BASE_TYPES)
-def test_unreachable_target_no_exception_limits_held_error_to_reachable_minimum(systems, base):
+def test_unreachable_target_no_exception_limits_held_error_to_reachable_minimum(
+    systems, base, collision
+):
     system = systems["dual_ur5_omni", base]
     dt = 1e-2
-    ctrl = dq.Controller(system, dt=dt)
+    ctrl = dq.Controller(system, dt=dt, collision=collision)
     q = system.neutral()
     T = system.relative_pose(q)
     ctrl.set_relative_target(offset(T, [0.0, 0.0, 3.0]))  # 3 m apart: out of reach of both arms
@@ -146,8 +149,9 @@ def test_unreachable_target_no_exception_limits_held_error_to_reachable_minimum(
     errs = np.array(errs)
     assert unmet > 0  # step() said the task was not met
     if base == "fixed":
-        # The error decreases (never grows by more than noise) and settles at its minimum.
-        assert np.all(np.diff(errs) < 1e-6)
+        # The error decreases and settles at its minimum. With collision rows on, a pair that
+        # reaches d_s is pushed back out, which may cost the task a few micrometres at once.
+        assert np.all(np.diff(errs) < (2e-5 if collision else 1e-6))
         assert errs[-1] < errs[0] - 0.3
         assert abs(errs[-1] - errs[-50]) < 1e-3
         assert errs[-1] > 0.3  # and it really is unreachable
@@ -209,8 +213,12 @@ def test_strict_lexicographic_is_optimal_for_the_secondary(systems):
 def test_solvers_agree(systems, hierarchy):
     system = systems["dual_ur5_omni", "omni"]
     rng = np.random.default_rng(11)
-    for _ in range(5):
+    checked = 0
+    while checked < 5:
         q = system.random_configuration(rng)
+        if system.min_distance(q)[0] <= 0.0:
+            continue  # starts in collision are a different test (test_collision.py)
+        checked += 1
         T = system.relative_pose(system.neutral())
         vs = {}
         for solver in ("proxsuite", "daqp", "osqp"):
