@@ -286,7 +286,9 @@ def test_loop_spin_with_and_without_psi(loop):
     worst = {}
     for form in ("exact", "no_wrench"):
         proc.reset()
-        proc.update_settings(form=form)
+        # Collision rows off: near the start pose A's wrist links are within the influence
+        # distance of each other, and those rows (rightly) win over the relative task.
+        proc.update_settings(form=form, collision=False)
         proc.set_spin(1.0)
         _ticks(lp, 300)
         errs = []
@@ -356,12 +358,91 @@ def test_loop_plays_a_shipped_scenario(loop):
     assert m.f.rel_pos_err[()] < 5e-3
 
 
+# -- processes: the CLI and a killed viewer (before the shared app starts, for CPU) ------------
+def test_cli_moves_off_a_busy_port_prints_the_real_url_and_stops_on_ctrl_c():
+    busy = socket.socket()
+    busy.bind(("127.0.0.1", 0))
+    busy.listen(1)
+    port = busy.getsockname()[1]
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "dualarm_qp.cli",
+            "web",
+            "--port",
+            str(port),
+            "--rate",
+            "500",
+            "--priority",
+            "normal",
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
+    try:
+        url = None
+        t_end = time.monotonic() + 60
+        lines = []
+        while time.monotonic() < t_end and url is None:
+            line = proc.stdout.readline()
+            if not line:
+                break
+            lines.append(line)
+            if line.startswith("dualarm-qp web: open "):
+                url = line.split()[3]
+        assert url is not None, "".join(lines)
+        real = int(url.rsplit(":", 1)[1])
+        assert real != port
+        with urllib.request.urlopen(url, timeout=10) as r:
+            assert r.status == 200
+        proc.send_signal(signal.SIGINT)
+        assert proc.wait(20) == 0
+    finally:
+        with contextlib.suppress(Exception):
+            proc.kill()
+        busy.close()
+
+
+ORPHAN_SCRIPT = """
+import sys, time
+from dualarm_qp.web.control_process import ControlProcess
+if __name__ == "__main__":
+    proc = ControlProcess("dual_ur5_omni", rate=500.0, priority="normal")
+    proc.start()
+    assert proc.wait_ready(60)
+    print(proc.process.pid, flush=True)
+    time.sleep(120)
+"""
+
+
+def test_control_process_never_outlives_a_killed_viewer(tmp_path):
+    script = tmp_path / "viewer.py"
+    script.write_text(ORPHAN_SCRIPT)
+    viewer = subprocess.Popen([sys.executable, str(script)], stdout=subprocess.PIPE, text=True)
+    try:
+        pid = int(viewer.stdout.readline())
+        assert os.path.exists(f"/proc/{pid}")
+        viewer.kill()  # SIGKILL: no cleanup, no quit command
+        viewer.wait(10)
+        _wait(lambda: not os.path.exists(f"/proc/{pid}"), 10.0, "the orphan to exit")
+    finally:
+        with contextlib.suppress(Exception):
+            viewer.kill()
+
+
 # -- end to end ----------------------------------------------------------------------------------
 @pytest.fixture(scope="module")
 def app():
     from dualarm_qp.web.app import WebApp
 
-    a = WebApp(system="dual_ur5_omni", host="127.0.0.1", port=0, rate=1000.0, verbose=False)
+    # nice -10 rather than SCHED_FIFO: on a shared 2-core machine two real-time loops (this
+    # app's and the CLI test's) would starve everything else in the run.
+    a = WebApp(
+        system="dual_ur5_omni", host="127.0.0.1", port=0, rate=1000.0, verbose=False,
+        priority="high",
+    )  # fmt: skip
     a.start()
     assert a.wait_ready(60), a.proc.read().text("error")
     yield a
@@ -394,6 +475,10 @@ def _wait(pred, timeout=10.0, what="condition"):
 
 def _fresh(app, client):
     """Back to the start pose with default settings, and wait until the robot is there."""
+    client.set_value("Base type", "preset")  # what a failed test may have left changed
+    client.set_value("Target speed cap (m/s)", 0.5)
+    _wait(lambda: app.proc.settings.base == "preset", 5.0, "default settings")
+    _wait(lambda: list(_state(app).f.base_kind) == [1, 1], 10.0, "omni bases")
     client.click("Reset")
     _wait(lambda: _state(app).f.sim_time[()] < 0.5 and _state(app).f.tick[()] > 0, what="reset")
     _wait(lambda: _state(app).f.rel_goal_version[()] > 0, what="targets latched")
@@ -517,20 +602,26 @@ def test_bad_gui_values_are_ignored_with_a_log_line(app, client, caplog):
 def test_unreachable_drag_is_reported_and_the_target_pulled_back(app, client):
     _fresh(app, client)
     client.set_value("Base type", "fixed")  # rebuilds the controller with fixed bases
+    client.set_value("Target speed cap (m/s)", 2.0)  # the target gets out there in 2 s
     _wait(lambda: list(_state(app).f.base_kind) == [0, 0], 10.0, "fixed bases")
+    _wait(lambda: app.proc.settings.max_lin_speed == 2.0, 5.0, "speed cap")
     time.sleep(0.3)
     g = _state(app).f.rel_goal.copy()
     far = g[:3] + np.array([0.0, 0.0, 4.0])  # 4 m along A's tool axis: out of reach
     client.drag_start(REL)
-    for _ in range(30):  # hold the gizmo out there for 1.5 s at 20 Hz
+    t_end = time.monotonic() + 30.0
+    while time.monotonic() < t_end:  # hold the gizmo out there, updating at 20 Hz
         client.drag_update(REL, far, g[3:])
         time.sleep(0.05)
-    client.wait_text("Target out of reach", timeout=10.0)
+        if any("Target out of reach" in t for t in client.markdown()):
+            break
+    client.wait_text("Target out of reach", timeout=1.0)
     client.drag_end(REL)
     client.wait_text("moved it to the closest reachable pose", timeout=15.0)
     m = _state(app)
     assert np.linalg.norm(m.f.rel_goal[:3] - far) > 0.3
     client.set_value("Base type", "preset")
+    client.set_value("Target speed cap (m/s)", 0.5)
     _wait(lambda: list(_state(app).f.base_kind) == [1, 1], 10.0, "omni bases again")
 
 
@@ -600,38 +691,3 @@ def test_killed_control_process_is_reported_and_restartable(app, client):
     tick = _state(app).f.tick[()]
     _wait(lambda: _state(app).f.tick[()] > tick + 100, 10.0, "ticks after the restart")
     client.wait_text("**Tick**", timeout=10.0)
-
-
-def test_cli_moves_off_a_busy_port_prints_the_real_url_and_stops_on_ctrl_c():
-    busy = socket.socket()
-    busy.bind(("127.0.0.1", 0))
-    busy.listen(1)
-    port = busy.getsockname()[1]
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "dualarm_qp.cli", "web", "--port", str(port), "--rate", "500"],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.STDOUT,
-        text=True,
-    )
-    try:
-        url = None
-        t_end = time.monotonic() + 60
-        lines = []
-        while time.monotonic() < t_end and url is None:
-            line = proc.stdout.readline()
-            if not line:
-                break
-            lines.append(line)
-            if line.startswith("dualarm-qp web: open "):
-                url = line.split()[3]
-        assert url is not None, "".join(lines)
-        real = int(url.rsplit(":", 1)[1])
-        assert real != port
-        with urllib.request.urlopen(url, timeout=10) as r:
-            assert r.status == 200
-        proc.send_signal(signal.SIGINT)
-        assert proc.wait(20) == 0
-    finally:
-        with contextlib.suppress(Exception):
-            proc.kill()
-        busy.close()

@@ -171,7 +171,7 @@ def main(args: argparse.Namespace) -> int:
         priority=getattr(args, "priority", "realtime"),
     )
     url = app.start()
-    if app.port != app.requested_port:
+    if app.requested_port and app.port != app.requested_port:
         print(f"dualarm-qp web: port {app.requested_port} is busy; using {app.port}", flush=True)
     print(f"dualarm-qp web: open {url}  (Ctrl-C stops)", flush=True)
     stop = threading.Event()

@@ -28,6 +28,7 @@ from __future__ import annotations
 import contextlib
 import ctypes
 import gc
+import inspect
 import logging
 import math
 import multiprocessing as mp
@@ -91,6 +92,7 @@ class Settings:
     solver: str = "proxsuite"
     base: str = "preset"
     acceleration_limit: bool = False
+    collision: bool = True
     rel_gain: float = 20.0
     ref_gain: float = 10.0
     max_lin_speed: float = 0.5
@@ -100,7 +102,14 @@ class Settings:
 
     def structural(self) -> tuple:
         """What needs a new controller (or a new system, for the base) when it changes."""
-        return (self.hierarchy, self.form, self.solver, self.base, self.acceleration_limit)
+        return (
+            self.hierarchy,
+            self.form,
+            self.solver,
+            self.base,
+            self.acceleration_limit,
+            self.collision,
+        )
 
 
 def clamp_setting(name: str, value: float, problems: list[str]) -> float | None:
@@ -137,6 +146,7 @@ def settings_from_commands(f, previous: Settings) -> tuple[Settings, list[str]]:
     new.solver = _choice("solver", SOLVERS, f.solver, previous.solver, problems)
     new.base = _choice("base", BASE_CHOICES, f.base, previous.base, problems)
     new.acceleration_limit = bool(f.acceleration_limit)
+    new.collision = bool(f.collision)
     for name in RANGES:
         x = clamp_setting(name, getattr(f, name)[()], problems)
         if x is not None:
@@ -151,6 +161,7 @@ def write_settings(f, s: Settings) -> None:
     f.solver[()] = SOLVERS.index(s.solver)
     f.base[()] = BASE_CHOICES.index(s.base)
     f.acceleration_limit[()] = int(s.acceleration_limit)
+    f.collision[()] = int(s.collision)
     for name in RANGES:
         getattr(f, name)[()] = getattr(s, name)
 
@@ -318,6 +329,9 @@ class ControlLoop:
         ]
         if system.robot_a.base.nq or system.robot_b.base.nq:
             tasks.append(self.base_task)
+        extra = {}
+        if "collision" in inspect.signature(dq.Controller).parameters:
+            extra["collision"] = s.collision
         ctrl = dq.Controller(
             system,
             dt=self.dt,
@@ -326,6 +340,7 @@ class ControlLoop:
             solver=s.solver,
             form=s.form,
             acceleration_limit=s.acceleration_limit,
+            **extra,
         )
         self.adopt(system, ctrl, q, scenario=False)
         self._apply_gains()
@@ -517,6 +532,7 @@ class ControlLoop:
         self.stop_scenario()
         self.rel.reset(None)
         self.ref.reset(None)
+        self.base_cmd = [False, False]  # the bases go back to the QP
         self.hold = bool(self.cm.f.hold[()])
         self.build(carry=False)
         self.ctrl.reset()
@@ -734,6 +750,9 @@ class ControlLoop:
             s.ref_rot_err[()] = info.reference_rotation_error
             s.solve_time[()] = info.solve_time
             s.tick_time[()] = info.tick_time
+            s.min_distance[()] = getattr(info, "min_distance", math.inf)
+            has_collision = getattr(info, "collision", None) is not None
+            s.collision_rows[()] = len(info.collision_pairs) if has_collision else -1
             s.vel_ratio[()] = ratio[j] if nv else 0.0
             s.vel_ratio_index[()] = j
             a, b = kin.a, kin.b
@@ -784,6 +803,7 @@ class ControlLoop:
         self.rate_hz = 0.0
         self.overruns = 0
         count, count_t0 = 0, time.perf_counter()
+        parent = os.getppid()
         deadline = time.perf_counter()
         last_start = None
         while not self.quit:
@@ -798,6 +818,10 @@ class ControlLoop:
             if start - count_t0 >= 1.0:
                 self.rate_hz = count / (start - count_t0)
                 count, count_t0 = 0, start
+            if count % 100 == 0 and os.getppid() != parent:
+                # The viewer died without telling us (killed): never outlive it.
+                log.warning("the viewer process is gone; the control loop stops")
+                break
             deadline += period
             if time.perf_counter() - deadline > 2 * period:
                 # Behind by more than two ticks (a stall): restart the schedule from now
@@ -1009,6 +1033,7 @@ class ControlProcess:
         with self.commands() as f:
             f.reset[()] += 1
             f.hold[()] = 0
+            f.base_cmd[:] = 0
             f.scenario_play[()] = 0
             f.scenario_index[()] = -1
 

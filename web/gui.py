@@ -11,11 +11,14 @@ value.
 
 from __future__ import annotations
 
+import inspect
 import logging
 import math
 
 import numpy as np
 import viser
+
+from dualarm_qp import Controller
 
 from .control_process import RANGES, SPIN_RANGE, ControlProcess, Settings
 from .scene import Scene, wxyz_yaw, yaw_wxyz
@@ -178,6 +181,8 @@ class Panel:
         @self.reset_button.on_click
         async def _(event) -> None:
             proc.reset()
+            for box in self.base_boxes:
+                box.value = False
 
         @self.restart_button.on_click
         async def _(event) -> None:
@@ -236,6 +241,11 @@ class Panel:
             solver = gui.add_dropdown("Solver", solvers, initial_value=s.solver)
             base = gui.add_dropdown("Base type", BASE_CHOICES, initial_value=s.base)
             accel = gui.add_checkbox("Acceleration limit", s.acceleration_limit)
+            coll = gui.add_checkbox(
+                "Collision avoidance",
+                s.collision,
+                hint="Collision rows in the QP (arms, bases, self); off to compare",
+            )
             sliders = {}
             specs = {
                 "rel_gain": ("Relative gain (1/s)", 0.5),
@@ -262,6 +272,7 @@ class Panel:
         self._choice(solver, "solver", solvers, lambda x: proc.update_settings(solver=x))
         self._choice(base, "base type", BASE_CHOICES, lambda x: proc.update_settings(base=x))
         self._checkbox(accel, lambda on: proc.update_settings(acceleration_limit=on))
+        self._checkbox(coll, lambda on: proc.update_settings(collision=on))
         for name, handle in sliders.items():
             lo, hi, _ = RANGES[name]
             self._number(
@@ -494,6 +505,13 @@ class Panel:
             j = int(f.vel_ratio_index[()])
             jn = names_now[j] if 0 <= j < len(names_now) else "?"
             lines.append(f"**Largest |v|/limit** {f.vel_ratio[()] * 100:.0f} % ({jn})")
+            rows = int(f.collision_rows[()])
+            if rows >= 0:
+                d = float(f.min_distance[()])
+                dist = f"{d * 1e3:.0f} mm" if math.isfinite(d) else "none near"
+                lines.append(f"**Collision avoidance** on · closest {dist} · {rows} rows")
+            elif "collision" in inspect.signature(Controller).parameters:
+                lines.append("**Collision avoidance** off")
             if self.collision is not None and self.collision.summary:
                 lines.append(self.collision.summary)
             if f.hold[()]:

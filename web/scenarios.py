@@ -32,35 +32,59 @@ class ScenarioEntry:
         return f"{self.path}::{self.variant}"
 
 
-def _same_robots(a, b) -> bool:
-    def key(system):
-        return [
-            (r.urdf.resolve(), r.base_urdf.resolve() if r.base_urdf else None, r.ee_frame)
-            for r in (system.robot_a, system.robot_b)
-        ]
+def _preset_path(file: Path, name: str) -> Path | None:
+    """The preset file a scenario names (as :mod:`dualarm_qp.scenario` resolves it)."""
+    from dualarm_qp.preset import resolve_preset
 
-    return key(a) == key(b)
+    try:
+        if name.endswith(".toml") or "/" in name:
+            return (file.parent / name).resolve()
+        return resolve_preset(name).resolve()
+    except Exception:
+        return None
 
 
 def list_scenarios(system, folder: Path | None = None) -> tuple[list[ScenarioEntry], list[str]]:
-    """Entries playable on ``system``'s robots, and a note per file skipped (and why)."""
+    """Entries playable on ``system``'s preset, and a note per file skipped (and why).
+
+    Only the files' headers are read here (a TOML parse each), so the viewer starts fast; a
+    file with a mistake further in is reported when it is played, never fatally.
+    """
+    try:
+        import tomllib
+    except ImportError:  # Python 3.10
+        import tomli as tomllib
+
     from dualarm_qp.resources import scenarios_dir
-    from dualarm_qp.scenario import Scenario
 
     folder = folder or scenarios_dir()
+    ours = Path(system.source).resolve() if system.source else None
     entries, skipped = [], []
     for path in sorted(Path(folder).glob("*.toml")):
         try:
-            sc = Scenario.load(path)
+            with open(path, "rb") as f:
+                data = tomllib.load(f)
         except Exception as exc:  # a broken shipped file must not take the viewer down
             skipped.append(f"{path.name}: {exc}")
             continue
-        if not _same_robots(sc.system, system):
-            skipped.append(f"{path.name}: other robots ({sc.preset})")
+        preset = _preset_path(path, str(data.get("system", "dual_ur5_omni")))
+        if preset is None or preset != ours:
+            skipped.append(f"{path.name}: another preset ({data.get('system')})")
             continue
-        for var in sc.variants:
-            label = sc.name if len(sc.variants) == 1 else f"{sc.name} · {var.name}"
-            entries.append(ScenarioEntry(path, var.name, label, sc.description, sc.duration))
+        name = str(data.get("name", path.stem))
+        variants = [str(v.get("name")) for v in data.get("variant", []) if isinstance(v, dict)]
+        for var in variants or ["default"]:
+            label = name if len(variants) <= 1 else f"{name} · {var}"
+            duration = data.get("duration", 0.0)
+            entries.append(
+                ScenarioEntry(
+                    path,
+                    var,
+                    label,
+                    str(data.get("description", "")),
+                    float(duration) if isinstance(duration, (int, float)) else 0.0,
+                )
+            )
     return entries, skipped
 
 

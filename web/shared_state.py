@@ -70,6 +70,8 @@ STATE_FIELDS: list[Field] = [
     ("ref_rot_err", "f8", ()),
     ("solve_time", "f8", ()),
     ("tick_time", "f8", ()),
+    ("min_distance", "f8", ()),  # m, closest collision pair the controller saw (inf: none)
+    ("collision_rows", "i8", ()),  # collision rows in the last QP (-1: no collision limit)
     ("vel_ratio", "f8", ()),  # max_i |v_i| / limit_i
     ("vel_ratio_index", "i8", ()),
     ("ee_a", "f8", (7,)),  # A's end-effector {2} in the world
@@ -128,6 +130,7 @@ COMMAND_FIELDS: list[Field] = [
     ("max_ang_speed", "f8", ()),
     ("velocity_scale", "f8", ()),
     ("acceleration_limit", "i8", ()),
+    ("collision", "i8", ()),  # collision avoidance on (if the controller has it)
     ("stale_timeout", "f8", ()),
     # Scenario playback.
     ("scenario_index", "i8", ()),
