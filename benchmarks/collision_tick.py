@@ -12,6 +12,7 @@ process, interleaved round by round; medians of ``ctrl.last.tick_time``.
 from __future__ import annotations
 
 import argparse
+import inspect
 import statistics
 
 import numpy as np
@@ -37,7 +38,8 @@ def d_i_for(system, q: np.ndarray, n: int, d_s: float) -> float:
 
 def controllers(system, q):
     base = [JointVelocityLimit(), BaseVelocityLimit(), JointPositionLimit()]
-    out = {"no collision": dq.Controller(system, dt=1e-3, limits=list(base))}
+    off = {"collision": False} if "collision" in inspect.signature(dq.Controller).parameters else {}
+    out = {"no collision": dq.Controller(system, dt=1e-3, limits=list(base), **off)}
     d_s = CollisionConfig().d_s
     for n in COUNTS:
         lim = CollisionLimit(d_s=d_s, d_i=d_i_for(system, q, n, d_s), max_pairs=20)
