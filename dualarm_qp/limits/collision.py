@@ -132,13 +132,16 @@ class CollisionLimit(Limit):
         # v0: the point of the box nearest to zero (zero unless a limit imposes motion).
         if self.box is not None:
             np.clip(0.0, self.box[0], self.box[1], out=self._v0)
-        v0_rate = rows @ self._v0
+        if self._v0.any():
+            v0_rate = rows @ self._v0
+            cap = v0_rate - (1e-3 + 0.02 * np.abs(v0_rate))  # a margin the solvers resolve
+        else:
+            cap = -1e-3
         # Rows that v0 satisfies keep the QP feasible whatever the others do: every row except
         # the push-apart rows of pairs just inside d_s (0 <= d < d_s), which undo the tick's
         # linearisation error; those are capped at what the box can reach on its own.
         band = (d >= 0.0) & (d < self.config.d_s)
-        slack = 1e-3 + 0.02 * np.abs(v0_rate)  # a margin the solvers resolve (m/s)
-        np.minimum(low, np.where(band, np.inf, v0_rate - slack), out=low)
+        np.minimum(low, cap, out=low, where=~band)
         if band.any() and self.box is not None:
             lo, hi = self.box
             b = rows[band]
@@ -150,7 +153,7 @@ class CollisionLimit(Limit):
         slots = self._assign_slots(act.tolist())
         C[slots] = rows
         cl[slots] = low
-        self._cl, self._slots, self._v0_cap = cl, slots, v0_rate - slack
+        self._cl, self._slots, self._v0_cap = cl, slots, cap
 
     def _assign_slots(self, pairs: list[int]) -> np.ndarray:
         prev = self._slot_of
