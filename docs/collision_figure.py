@@ -11,6 +11,7 @@ distance plotted is coal's exact minimum over every checked pair after each tick
 from __future__ import annotations
 
 import argparse
+import inspect
 from pathlib import Path
 
 import matplotlib
@@ -53,7 +54,8 @@ def run(system, scenario: str, on: bool) -> tuple[np.ndarray, np.ndarray]:
     limits = [JointVelocityLimit(), BaseVelocityLimit(), JointPositionLimit()]
     if on:
         limits.append(CollisionLimit())
-    ctrl = dq.Controller(system, dt=DT, limits=limits)
+    off = {"collision": False} if "collision" in inspect.signature(dq.Controller).parameters else {}
+    ctrl = dq.Controller(system, dt=DT, limits=limits, **off)
     ctrl.set_relative_target(target(system, scenario))
     q = system.neutral()
     d, err = [], []
