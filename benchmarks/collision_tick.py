@@ -6,7 +6,8 @@ The robot holds the preset's neutral pose under a relative target 5 cm away (so 
 task has work to do), and the influence distance ``d_i`` is set between the N-th and (N+1)-th
 smallest pair distance there, so exactly N pairs get a row. The QP always carries
 ``max_pairs = 20`` collision rows (unused ones trivial). Every configuration runs in the same
-process, interleaved round by round; medians of ``ctrl.last.tick_time``.
+process, interleaved round by round; medians of ``ctrl.last.tick_time`` and of the collision
+limit's own share (broad phase, distances, rows).
 """
 
 from __future__ import annotations
@@ -14,6 +15,7 @@ from __future__ import annotations
 import argparse
 import inspect
 import statistics
+import time
 
 import numpy as np
 import pinocchio as pin
@@ -47,6 +49,15 @@ def controllers(system, q):
     return out
 
 
+def _timed(f, out: list[float]):
+    def wrapper(*args):
+        t0 = time.perf_counter()
+        f(*args)
+        out.append(time.perf_counter() - t0)
+
+    return wrapper
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--ticks", type=int, default=3000)
@@ -64,6 +75,11 @@ def main(argv: list[str] | None = None) -> int:
         c.set_relative_target(target)
         for _ in range(50):  # warm-up: solver workspaces, caches
             c.step(q)
+    row_times: dict[str, list[float]] = {k: [] for k in ctrls}
+    for name, c in ctrls.items():  # time the collision rows inside the tick too
+        for lim in c.limits:
+            if isinstance(lim, CollisionLimit):
+                lim.inequalities = _timed(lim.inequalities, row_times[name])
     for _ in range(args.ticks):
         for name, c in ctrls.items():
             c.step(q)
@@ -76,7 +92,11 @@ def main(argv: list[str] | None = None) -> int:
     for name, t in times.items():
         med = statistics.median(t)
         ratio = med / base_med
-        print(f"  {name:>13}: {med * 1e6:7.1f} us  (x{ratio:.2f})  active rows: {active[name]}")
+        rows = statistics.median(row_times[name]) * 1e6 if row_times[name] else 0.0
+        print(
+            f"  {name:>13}: {med * 1e6:7.1f} us  (x{ratio:.2f})  collision rows {rows:5.1f} us"
+            f"  active rows: {active[name]}"
+        )
     return 0
 
 
