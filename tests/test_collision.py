@@ -449,3 +449,11 @@ def test_push_apart_rows_and_relax(systems):
     assert np.all(cl[rows][~band] < 0)
     assert lim.relax()
     assert np.all(cl[rows] < 0) and not lim.relax()
+
+
+def test_strict_hierarchy_keeps_the_distance(systems):
+    system = systems[("dual_ur5_omni", "omni")]
+    limits = [JointVelocityLimit(), BaseVelocityLimit(), JointPositionLimit(), CollisionLimit()]
+    ctrl = dq.Controller(system, dt=1e-2, limits=limits, hierarchy="strict")
+    d, unmet, _ = _run(system, ctrl, _target(system, "tool_behind_wrist"), ticks=150)
+    assert d.min() >= D_S - TOL and unmet > 0
