@@ -5,6 +5,8 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import numpy as np
 import pinocchio as pin
 
@@ -13,38 +15,39 @@ from .robot import BASE_TYPES
 from .system import FORMS, DualArmSystem
 
 
-def finite_difference_relative_jacobian(
-    system: DualArmSystem, q: np.ndarray, h: float = 1e-6
+def finite_difference_twist_jacobian(
+    system: DualArmSystem, pose: Callable[[np.ndarray], pin.SE3], q: np.ndarray, h: float = 1e-6
 ) -> np.ndarray:
-    """Central differences of ``relative_pose`` over ``integrate``, column by column.
+    """Central differences of ``pose(q)`` over ``integrate``, column by column.
 
-    Linear rows: ``(2p3(q+) - 2p3(q-)) / 2h``. Angular rows: ``log3(2R3(q+) 2R3(q-)^T) / 2h``,
-    the angular velocity of {3} relative to {2} in {2} coordinates.
+    Linear rows: ``(p(q+) - p(q-)) / 2h``. Angular rows: ``log3(R(q+) R(q-)^T) / 2h``, the
+    angular velocity in the pose's parent frame: the ``[d/dt p; w]`` representation of
+    ``relative_jacobian`` ({2} axes) and ``reference_jacobian`` (world axes).
     """
     J = np.zeros((6, system.nv))
+    dv = np.zeros(system.nv)
     for i in range(system.nv):
-        dv = np.zeros(system.nv)
+        dv[:] = 0.0
         dv[i] = h
-        Tp = system.relative_pose(system.integrate(q, dv, 1.0))
-        Tm = system.relative_pose(system.integrate(q, -dv, 1.0))
+        Tp = pose(system.integrate(q, dv, 1.0))
+        Tm = pose(system.integrate(q, -dv, 1.0))
         J[:3, i] = (Tp.translation - Tm.translation) / (2 * h)
         J[3:, i] = pin.log3(Tp.rotation @ Tm.rotation.T) / (2 * h)
     return J
+
+
+def finite_difference_relative_jacobian(
+    system: DualArmSystem, q: np.ndarray, h: float = 1e-6
+) -> np.ndarray:
+    """Finite-difference ``JRT``: B's tool {3} relative to A's end-effector {2}."""
+    return finite_difference_twist_jacobian(system, system.relative_pose, q, h)
 
 
 def finite_difference_reference_jacobian(
     system: DualArmSystem, q: np.ndarray, h: float = 1e-6
 ) -> np.ndarray:
-    """Central differences of ``reference_pose`` (A's end-effector in the world)."""
-    J = np.zeros((6, system.nv))
-    for i in range(system.nv):
-        dv = np.zeros(system.nv)
-        dv[i] = h
-        Tp = system.reference_pose(system.integrate(q, dv, 1.0))
-        Tm = system.reference_pose(system.integrate(q, -dv, 1.0))
-        J[:3, i] = (Tp.translation - Tm.translation) / (2 * h)
-        J[3:, i] = pin.log3(Tp.rotation @ Tm.rotation.T) / (2 * h)
-    return J
+    """Finite-difference reference Jacobian: A's end-effector in the world."""
+    return finite_difference_twist_jacobian(system, system.reference_pose, q, h)
 
 
 def jacobian_report(samples: int = 20, seed: int = 0) -> list[dict]:
