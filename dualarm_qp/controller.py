@@ -282,15 +282,16 @@ class Controller:
             return self.v.copy()
         prob = self.problem
         prob.compute_rows(kin, self.dt)
-        ts = time.perf_counter()
         self._strict_note = ""
         if self.hierarchy == "eq18":
+            ts = time.perf_counter()
             v, status = self._solve_eq18()
         else:
             prob.compute_bounds(kin, self.dt, self.v_prev)
             for i, val in self._imposed.items():
                 prob.lo[i] = prob.hi[i] = val
             prob.compute_inequalities(kin, self.dt)
+            ts = time.perf_counter()  # solve time: the QP(s) alone, not the rows
             v, status = self._solve_qp()
             if v is None and self.collision is not None and self.collision.relax():
                 # Deep in penetration several push-apart rows can conflict: relaxed to what
