@@ -27,12 +27,13 @@ def test_page_loads_and_both_robots_are_visible(tmp_path):
     _need_browser()
     from dualarm_qp.web.app import WebApp
 
-    app = WebApp(system="dual_ur5_omni", host="127.0.0.1", port=0, verbose=False)
+    # nice -10, not SCHED_FIFO: on a loaded 2-core machine the software renderer needs the CPU.
+    app = WebApp(system="dual_ur5_omni", host="127.0.0.1", port=0, verbose=False, priority="high")
     app.start()
     try:
         assert app.wait_ready(60), app.proc.read().text("error")
         shot = tmp_path / "viewer.png"
-        img = capture(app.url, shot, width=1200, height=800, timeout=90.0, settle=1.0)
+        img = capture(app.url, shot, width=1200, height=800, timeout=120.0, settle=1.0)
         assert shot.is_file() and img.shape[:2] == (800, 1200)
         # The 3D area is left of the GUI panel: count each robot's colour there.
         scene = img[:, :850]

@@ -85,16 +85,18 @@ def capture(
                 page.wait_for_selector("canvas", timeout=timeout * 1000)
                 t_end = time.monotonic() + timeout
                 img = None
+                shot_ms = timeout * 1000
                 while time.monotonic() < t_end:
-                    time.sleep(1.0)
-                    img = iio.imread(page.screenshot(type="png"))
+                    time.sleep(2.0)
+                    # Software WebGL on a loaded machine can take a while to draw a frame.
+                    img = iio.imread(page.screenshot(type="png", timeout=shot_ms))
                     a, b = robot_pixels(img)
                     if a > 500 and b > 500:
                         break
                 # The "software WebGL rendering" toast covers the scene: hide it.
                 page.add_style_tag(content="#webgl-software-rendering {display: none !important}")
                 time.sleep(settle)  # let the status text and plots fill in
-                page.screenshot(path=str(path), type="png")
+                page.screenshot(path=str(path), type="png", timeout=shot_ms)
                 img = iio.imread(str(path))
             finally:
                 ctx.close()
