@@ -62,6 +62,7 @@ class Panel:
         self, server: viser.ViserServer, proc: ControlProcess, scene: Scene, entries, collision=None
     ):
         self.collision = collision  # a CollisionView, or None
+        self._has_collision = "collision" in inspect.signature(Controller).parameters
         self.server = server
         self.proc = proc
         self.scene = scene
@@ -510,7 +511,7 @@ class Panel:
                 d = float(f.min_distance[()])
                 dist = f"{d * 1e3:.0f} mm" if math.isfinite(d) else "none near"
                 lines.append(f"**Collision avoidance** on · closest {dist} · {rows} rows")
-            elif "collision" in inspect.signature(Controller).parameters:
+            elif self._has_collision:
                 lines.append("**Collision avoidance** off")
             if self.collision is not None and self.collision.summary:
                 lines.append(self.collision.summary)
