@@ -233,7 +233,8 @@ def run(
     vlo, vhi = system.velocity_limits()
     op = Operator(system, q, rng, dt)
     res = SoakResult(preset=preset, base=base, nv=system.nv, ticks=ticks, dt=dt, seed=seed)
-    tick_times = np.empty(ticks)
+    # Written now, so its pages count in the resident set before the warm-up snapshot.
+    tick_times = np.full(ticks, np.nan)
     statuses: dict[str, int] = {}
     t_wall = time.perf_counter()
     snap0 = snap_mid = None
