@@ -18,6 +18,10 @@ frame):
 
 In every case the controller must give finite velocities within the limits, and the task
 error must not blow up while the arm passes through or stays at the singularity.
+
+Collision avoidance is off in these runs (``collision=False``): they drive the tools toward
+each other and stretch one arm over the other on purpose, to reach the singularity; the
+collision limit has its own tests.
 """
 
 import math
@@ -124,7 +128,7 @@ def test_driving_arm_a_through_a_singularity(systems, joint, name):
     j = system.q_arm_a.start + joint
     q = with_joint(system.neutral(), j, 0.15)
     goal = with_joint(q, j, -0.15)
-    ctrl = dq.Controller(system, dt=1e-3)
+    ctrl = dq.Controller(system, dt=1e-3, collision=False)
     ctrl.set_reference_target(system.reference_pose(goal))
     ctrl.set_relative_target(system.relative_pose(goal))
     q, rec = run(system, ctrl, q, 1500)
@@ -146,7 +150,7 @@ def test_arm_stretched_straight_toward_an_unreachable_target_settles(systems):
     radial = T.translation - root
     radial[2] = 0.0
     radial /= np.linalg.norm(radial)
-    ctrl = dq.Controller(system, dt=1e-3)
+    ctrl = dq.Controller(system, dt=1e-3, collision=False)
     ctrl.set_reference_target(pin.SE3(T.rotation, T.translation + 0.6 * radial))
     q, rec = run(system, ctrl, q, 2000)
     assert rec["ok"].all()
@@ -169,7 +173,7 @@ def test_arm_b_stretched_by_the_relative_target(systems, preset):
     away = kin.b.p_we - kin.b.p_w1  # from B's root toward its tool, in the world
     away[2] = 0.0
     away /= np.linalg.norm(away)
-    ctrl = dq.Controller(system, dt=1e-3)
+    ctrl = dq.Controller(system, dt=1e-3, collision=False)
     ctrl.set_relative_target(pin.SE3(T.rotation, T.translation + kin.a.R_we.T @ (0.6 * away)))
     q, rec = run(system, ctrl, q, 2000)
     assert rec["ok"].all()
@@ -232,7 +236,7 @@ def test_collinear_arms_stay_bounded(collinear_preset, base, dx):
     singular direction) or 5 cm together (beyond both arms' reach unless the bases move)."""
     system = dq.load_system(collinear_preset, base=base)
     q = system.neutral()
-    ctrl = dq.Controller(system, dt=1e-3)
+    ctrl = dq.Controller(system, dt=1e-3, collision=False)
     ctrl.set_relative_target(along_line(system, q, dx))
     q, rec = run(system, ctrl, q, 1500)
     assert rec["ok"].all()
@@ -252,7 +256,7 @@ def test_collinear_arms_approach_the_singularity_from_bent_elbows(collinear_pres
     q = system.neutral()
     for sl in (system.q_arm_a, system.q_arm_b):
         q[sl.start + 2] = 0.3
-    ctrl = dq.Controller(system, dt=1e-3)
+    ctrl = dq.Controller(system, dt=1e-3, collision=False)
     ctrl.set_relative_target(along_line(system, q, -0.01))
     q, rec = run(system, ctrl, q, 1500)
     assert rec["ok"].all()
@@ -268,7 +272,7 @@ def test_collinear_arms_approach_the_singularity_from_bent_elbows(collinear_pres
 def test_collinear_arms_do_not_chatter_at_100_hz(collinear_preset):
     system = dq.load_system(collinear_preset, base="fixed")
     q = system.neutral()
-    ctrl = dq.Controller(system, dt=1e-2)
+    ctrl = dq.Controller(system, dt=1e-2, collision=False)
     ctrl.set_relative_target(along_line(system, q, -0.05))
     q, rec = run(system, ctrl, q, 300)
     assert rec["chatter"].max() < 0.5
