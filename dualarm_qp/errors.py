@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 
@@ -22,7 +24,9 @@ class ConfigError(DualArmError):
 def check_vector(name: str, x: object, size: int) -> np.ndarray:
     """Return ``x`` as a float vector of ``size`` finite entries, or raise naming ``name``."""
     if type(x) is np.ndarray and x.dtype == np.float64 and x.shape == (size,):
-        if np.isfinite(x).all():  # the fast path of every control tick
+        # The fast path of every control tick: NaN and inf propagate into the sum (a finite
+        # vector whose sum overflows falls through to the full check below).
+        if math.isfinite(x.sum()) or np.isfinite(x).all():
             return x
     try:
         arr = np.asarray(x, dtype=float)

@@ -131,8 +131,8 @@ class DaqpSolver(QPSolver):
             self._bu[n + ni :] = e
             self._bl[n + ni :] = e
         # Infinite bounds confuse the active set; DAQP's own convention is +-1e30.
-        np.clip(self._bu, -1e30, 1e30, out=self._bu)
-        np.clip(self._bl, -1e30, 1e30, out=self._bl)
+        np.minimum(self._bu, 1e30, out=self._bu)
+        np.maximum(self._bl, -1e30, out=self._bl)
         x, _, flag, _ = self._daqp.solve(
             H, g, self._A, self._bu, self._bl, self._sense, primal_tol=1e-8, eps_prox=0
         )

@@ -68,23 +68,24 @@ class JointPositionLimit(Limit):
     def bind(self, system) -> None:
         super().bind(system)
         qlo, qhi = system.position_limits()
-        q_idx = np.r_[np.arange(system.nq)[system.q_arm_a], np.arange(system.nq)[system.q_arm_b]]
-        self._q_idx = q_idx
-        self._v_idx = np.r_[
-            np.arange(system.nv)[system.v_arm_a], np.arange(system.nv)[system.v_arm_b]
+        # One (q slice, v slice) per arm: contiguous views, no gathers on the hot path.
+        self._arms = [
+            (qs, vs, qlo[qs].copy(), qhi[qs].copy(), np.zeros(qs.stop - qs.start))
+            for qs, vs in ((system.q_arm_a, system.v_arm_a), (system.q_arm_b, system.v_arm_b))
         ]
-        self._qlo, self._qhi = qlo[q_idx], qhi[q_idx]
-        self._buf = np.zeros(len(q_idx))
 
     def bounds(self, kin, dt, v_prev):
-        q = kin.q[self._q_idx]
-        buf = self._buf
-        np.subtract(self._qlo, q, out=buf)  # <= 0 inside the limit
-        buf *= np.where(buf > 0, 1.0, self.gain) / dt
-        self.lo[self._v_idx] = buf
-        np.subtract(self._qhi, q, out=buf)  # >= 0 inside the limit
-        buf *= np.where(buf < 0, 1.0, self.gain) / dt
-        self.hi[self._v_idx] = buf
+        g, k = self.gain, 1.0 / dt
+        for qs, vs, qlo, qhi, d in self._arms:
+            q = kin.q[qs]
+            # d = q_lo - q is <= 0 inside: max(g d, d) is g d inside, the whole d outside.
+            np.subtract(qlo, q, out=d)
+            np.maximum(d * g, d, out=self.lo[vs])
+            # d = q_hi - q is >= 0 inside: min(g d, d) is g d inside, the whole d outside.
+            np.subtract(qhi, q, out=d)
+            np.minimum(d * g, d, out=self.hi[vs])
+            self.lo[vs] *= k
+            self.hi[vs] *= k
         return self.lo, self.hi
 
 

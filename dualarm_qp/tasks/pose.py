@@ -25,12 +25,28 @@ from .base import Task
 
 
 def _check_pose(name: str, T) -> pin.SE3:
+    """A copy of ``T`` if it is a finite, proper rigid transform; else a clear error.
+
+    Scalar arithmetic on the 12 numbers: this runs for every target of every tick, and numpy's
+    per-call overhead would cost more than the checks.
+    """
     if not isinstance(T, pin.SE3):
         raise DualArmError(f"argument '{name}' must be a pinocchio.SE3, got {type(T).__name__}")
-    if not (np.all(np.isfinite(T.rotation)) and np.all(np.isfinite(T.translation))):
+    a, b, c, d, e, f, g, h, i = T.rotation.ravel().tolist()
+    x, y, z = T.translation.tolist()
+    if not math.isfinite(a + b + c + d + e + f + g + h + i + x + y + z):
         raise DualArmError(f"argument '{name}' has non-finite entries (NaN or inf)")
-    R = T.rotation
-    if np.abs(R.T @ R - np.eye(3)).max() > 1e-6 or np.linalg.det(R) < 0:
+    # R^T R = I, column by column, and det R = +1 (no reflection).
+    err = max(
+        abs(a * a + d * d + g * g - 1),
+        abs(b * b + e * e + h * h - 1),
+        abs(c * c + f * f + i * i - 1),
+        abs(a * b + d * e + g * h),
+        abs(a * c + d * f + g * i),
+        abs(b * c + e * f + h * i),
+    )
+    det = a * (e * i - f * h) - b * (d * i - f * g) + c * (d * h - e * g)
+    if err > 1e-6 or det < 0:
         raise DualArmError(f"argument '{name}' has a rotation that is not orthonormal")
     return pin.SE3(T)
 
@@ -67,9 +83,19 @@ class PoseTarget:
         """Move ``current`` toward ``goal``; True while it lags (feed-forward is then off)."""
         if self.settled:
             return False
-        d = pin.log6(self.current.actInv(self.goal)).vector
-        lin, ang = np.linalg.norm(d[:3]), np.linalg.norm(d[3:])
         vmax, wmax = self.max_speed
+        # A goal within half of one tick's budget (the common case when a trajectory streams
+        # targets) is taken at once, without the log6 below. The angle comes from the trace.
+        dp = self.goal.translation - self.current.translation
+        cos_angle = (float(np.vdot(self.current.rotation, self.goal.rotation)) - 1.0) * 0.5
+        if float(dp @ dp) <= (0.5 * vmax * dt) ** 2 and cos_angle >= math.cos(
+            min(math.pi, 0.5 * wmax * dt)
+        ):
+            self.current = pin.SE3(self.goal)
+            self.settled = True
+            return False
+        d = pin.log6(self.current.actInv(self.goal)).vector
+        lin, ang = math.sqrt(d[:3] @ d[:3]), math.sqrt(d[3:] @ d[3:])
         scale = min(1.0, vmax * dt / lin if lin > 0 else 1.0, wmax * dt / ang if ang > 0 else 1.0)
         if scale >= 1.0:
             self.current = pin.SE3(self.goal)
