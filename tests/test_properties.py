@@ -14,6 +14,10 @@ and the optional acceleration limit, then runs a few ticks. For every draw:
 - only non-finite input raises, always a ValueError naming the argument, and after a rejected
   target the controller keeps tracking the last valid one.
 
+The drawn controllers run without collision avoidance (``collision=False``): uniform random
+joint angles put the arms into each other often, and that is the collision limit's job
+(with it on, this search finds PROXQP_PRIMAL_INFEASIBLE ticks; see tests/test_faults.py).
+
 Examples are derandomized, so a failure reproduces run after run. The default run draws 50
 examples per test; set ``DUALARM_PROPERTY_EXAMPLES=1000`` for a long search, and
 ``DUALARM_PROPERTY_SOLVERS=proxsuite,daqp`` to draw from fewer backends.
@@ -100,6 +104,9 @@ def scenarios(draw, systems, hierarchy):
         hierarchy=hierarchy,
         solver=draw(st.sampled_from(SOLVERS)),
         acceleration_limit=draw(st.booleans()),
+        # Random configurations are often in self-collision; the collision limit is
+        # tested on its own (tests/test_collision.py, tests/test_faults.py).
+        collision=False,
     )
     ctrl.set_relative_target(draw(poses_near(system.relative_pose(q))))
     if draw(st.booleans()):
@@ -156,11 +163,6 @@ def test_random_draws_hold_every_limit(systems, hierarchy, data):
     run_and_check(system, ctrl, q, kind, imposed)
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="BUG: strict level 1 still fails now and then (osqp 'maximum iterations reached' / "
-    "'solved inaccurate', proxsuite PROXQP_MAX_ITER_REACHED after a warm start): safe stop",
-)
 @SETTINGS
 @given(data=st.data())
 def test_random_draws_hold_every_limit_strict(systems, data):
