@@ -86,6 +86,14 @@ class ProxsuiteSolver(QPSolver):
             self._qp.update(H, g, E, e, C, cl, cu, lo, hi, update_preconditioner=False)
         self._qp.solve()
         res = self._qp.results
+        if res.info.status != self._proxqp.QPSolverOutput.PROXQP_SOLVED and not first:
+            # A warm start from a far previous solution can stall where a cold solve of the
+            # same QP converges: retry once from scratch before reporting a failure.
+            self._qp = self._new()
+            self._qp.init(H, g, E, e, C, cl, cu, lo, hi)
+            self._qp.solve()
+            res = self._qp.results
+            first = True
         if res.info.status != self._proxqp.QPSolverOutput.PROXQP_SOLVED:
             self.reset()
             return None, f"{FAILED}: proxsuite {res.info.status.name}"

@@ -195,11 +195,6 @@ def test_out_of_bounds_solver_output_is_clipped_into_the_limits(systems):
         assert np.all(q <= hi + 1e-12) and np.all(q >= lo - 1e-12)
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="BUG: step() raises when a backend returns x of the wrong shape/type "
-    "(np.clip outside the try block); it should be a solver failure and a safe stop",
-)
 @pytest.mark.parametrize(
     "out",
     [lambda n: np.zeros(n - 1), lambda n: np.zeros((n, 1)), lambda n: "x"],
@@ -234,11 +229,6 @@ def test_strict_mode_does_not_stop_on_a_far_rotated_target(systems, backend):
     assert failed == 0
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="BUG: warm-started ProxQP hits PROXQP_MAX_ITER_REACHED; a cold solve of the same "
-    "QP converges in ~12 iterations (retry cold once before giving up)",
-)
 def test_weighted_acceleration_limited_run_from_outside_the_limits_does_not_fail(systems):
     system = systems["dual_ur5_omni", "fixed"]
     lo, hi = system.position_limits()
@@ -288,12 +278,6 @@ def test_other_backends_on_every_lower_limit_with_one_joint_outside(systems, bac
     assert q[1] > lo[1] - 0.0625  # moving back in
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="BUG: with the collision limit on (the default), proxsuite reports "
-    "PROXQP_PRIMAL_INFEASIBLE on a tick at this pose (self-distance 2.4 cm, link3-link5) "
-    "even after CollisionLimit.relax()",
-)
 def test_collision_limit_keeps_the_degenerate_pose_feasible(systems):
     system = systems["dual_ur5_omni", "fixed"]
     lo, _ = system.position_limits()
@@ -385,11 +369,6 @@ def test_stopped_drag_holds_the_last_target(systems, base):
     assert np.abs(ctrl.step(q)).max() < 1e-2  # at rest, not drifting
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="BUG: the feed-forward twist of the last drag command stays applied forever, so "
-    "after the input stops the robot settles |twist|/gain (10 mm here) past the target",
-)
 def test_stopped_drag_with_feed_forward_holds_the_last_target(systems):
     system = systems["dual_ur5_omni", "fixed"]
     dt = 1e-3

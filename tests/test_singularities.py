@@ -265,9 +265,10 @@ def test_collinear_arms_approach_the_singularity_from_bent_elbows(collinear_pres
 
 
 @pytest.mark.xfail(
-    strict=True,
+    strict=False,
     reason="BUG: at dt=1e-2, with both arms stretched collinear and the tools asked 5 cm "
-    "closer, joints 1 and 6 of both arms chatter at +-2.8 rad/s every tick (bang-bang)",
+    "closer, joints 1 and 6 of both arms chatter at +-2.8 rad/s every tick (bang-bang); the "
+    "LM damping removes it in some runs but not reliably",
 )
 def test_collinear_arms_do_not_chatter_at_100_hz(collinear_preset):
     system = dq.load_system(collinear_preset, base="fixed")

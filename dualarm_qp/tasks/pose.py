@@ -58,11 +58,16 @@ class PoseTarget:
     approached along the SE(3) geodesic at that speed instead of in one tick.
     """
 
+    # A feed-forward twist describes the goal's motion when it was given: once no new goal
+    # has come for this long (a stopped drag, a dead client), it is dropped.
+    twist_timeout = 0.1
+
     def __init__(self, max_speed: tuple[float, float] | None):
         self.goal: pin.SE3 | None = None
         self.current: pin.SE3 | None = None
         self.twist = np.zeros(6)
         self.body_twist: pin.Motion | None = None  # the goal's twist in its own axes
+        self.twist_age = 0.0
         self.max_speed = max_speed
         self.settled = True
 
@@ -70,14 +75,25 @@ class PoseTarget:
         self.goal = T
         self.twist[:] = 0.0 if twist is None else twist
         self.body_twist = None
+        self.twist_age = 0.0
         if twist is not None and self.twist.any():
             Rt = T.rotation.T
             self.body_twist = pin.Motion(Rt @ self.twist[:3], Rt @ self.twist[3:])
         if self.current is None or self.max_speed is None:
+            # The first goal is taken as given (known limitation: not rate-limited).
             self.current = pin.SE3(T)
             self.settled = True
         else:
             self.settled = False
+
+    def feed_forward(self, dt: float) -> pin.Motion | None:
+        """The goal's body twist while it is fresh, else None."""
+        if self.body_twist is None:
+            return None
+        self.twist_age += dt
+        if self.twist_age > self.twist_timeout:
+            self.body_twist = None
+        return self.body_twist
 
     def advance(self, dt: float) -> bool:
         """Move ``current`` toward ``goal``; True while it lags (feed-forward is then off)."""
@@ -181,7 +197,7 @@ class _PoseTask(Task):
         np.matmul(Rt, J[3:], out=body[3:])
         np.matmul(Jl, body, out=self.A)
         np.multiply(e, -self.gain, out=self.b)
-        nu_star = self.target.body_twist
+        nu_star = self.target.feed_forward(dt)
         if nu_star is not None and not lagging:
             self.b += Jl @ E.actInv(nu_star).vector
 
