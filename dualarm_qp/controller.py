@@ -121,6 +121,10 @@ class Controller:
             :class:`~dualarm_qp.limits.CollisionLimit` with the preset's ``[collision]``
             settings, or the one you pass). ``False`` turns avoidance off, for comparison.
         solve_timeout: seconds; a solve slower than this is discarded for a safe stop.
+
+    When a named backend fails on a tick, the tick is solved again with DAQP (an exact
+    active-set method) before the controller gives up and commands a safe stop. A solver
+    factory you pass is used as it is, without that fallback.
     """
 
     def __init__(
@@ -187,6 +191,8 @@ class Controller:
         )
         self._solver_arg = solver
         self._solvers: dict[tuple[int, int, int], QPSolver] = {}
+        self._fallback_solvers: dict[tuple[int, int, int], QPSolver] = {}
+        self._fallback = False  # True while a failed tick is retried with DAQP
         nv = system.nv
         self.v = np.zeros(nv)
         self.v_prev = np.zeros(nv)
@@ -300,6 +306,18 @@ class Controller:
                     s.reset()
                 v, status = self._solve_qp()
                 self._strict_note = "collision rows relaxed to stay feasible"
+            named = isinstance(self._solver_arg, str) and self._solver_arg != "daqp"
+            if v is None and named and not status.startswith("timeout"):
+                # An iterative backend that stalls on a degenerate QP (every bound active, a
+                # singular pose): this tick, DAQP's exact active set gets a second try.
+                first = status
+                self._fallback = True
+                try:
+                    v, status = self._solve_qp()
+                finally:
+                    self._fallback = False
+                if v is not None:
+                    self._strict_note = f"{first}; solved by the daqp fallback"
         solve_time = time.perf_counter() - ts
         if v is not None and self.solve_timeout is not None and solve_time > self.solve_timeout:
             took, budget = solve_time * 1e3, self.solve_timeout * 1e3
@@ -323,6 +341,11 @@ class Controller:
     # -- solvers -----------------------------------------------------------------------------
     def _solver(self, n_eq: int, n_in: int) -> QPSolver:
         key = (self.system.nv, n_eq, n_in)
+        if self._fallback:
+            s = self._fallback_solvers.get(key)
+            if s is None:
+                s = self._fallback_solvers[key] = make_solver("daqp", *key)
+            return s
         s = self._solvers.get(key)
         if s is None:
             arg = self._solver_arg

@@ -243,11 +243,6 @@ def test_weighted_acceleration_limited_run_from_outside_the_limits_does_not_fail
         q = system.integrate(q, v, 1e-2)
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="BUG: OSQP stops at 'maximum iterations reached' / 'solved inaccurate' on this "
-    "degenerate box (every bound active at a singular pose); proxsuite and daqp solve it",
-)
 def test_osqp_on_every_lower_limit_with_one_joint_outside(systems):
     """Found by the 1000-example property search: every arm joint on its lower limit (-2 pi,
     the stretched, wrist-singular UR5 pose), A's joint 2 0.0625 rad beyond it, hold still."""

@@ -359,7 +359,7 @@ def test_loop_plays_a_shipped_scenario(loop):
 
 
 # -- processes: the CLI and a killed viewer (before the shared app starts, for CPU) ------------
-def test_cli_moves_off_a_busy_port_prints_the_real_url_and_stops_on_ctrl_c():
+def test_cli_moves_off_a_busy_port_prints_the_real_url_and_stops_on_ctrl_c(tmp_path):
     busy = socket.socket()
     busy.bind(("127.0.0.1", 0))
     busy.listen(1)
@@ -380,6 +380,9 @@ def test_cli_moves_off_a_busy_port_prints_the_real_url_and_stops_on_ctrl_c():
         stdout=subprocess.PIPE,
         stderr=subprocess.STDOUT,
         text=True,
+        # Not the repository root: `-m` puts the cwd first on sys.path, and the source tree's
+        # dualarm_qp/ has no web/ (it is installed into the package from the top-level web/).
+        cwd=tmp_path,
     )
     try:
         url = None
