@@ -348,13 +348,10 @@ class Scenario:
             runs[var.name] = self._run_variant(var, q0, rel, ref, progress)
         return ScenarioResult(self, runs)
 
-    def _run_variant(self, var, q0, rel, ref, progress) -> RunResult:
-        system, dt, n = self.system, self.dt, self.ticks
-        ctrl = var.controller.build(system, dt, with_reference=ref is not None)
-        nv, nq = system.nv, system.nq
-        vlo, vhi = system.velocity_limits()
-        names = system.velocity_names
-        spin_windows = [
+    def velocity_windows(self) -> list[VelocityWindow]:
+        """Every imposed velocity of the run: the base drives, then the joint spins (rev/s)."""
+        names = self.system.velocity_names
+        spins = [
             VelocityWindow(
                 s.start,
                 s.end,
@@ -366,7 +363,15 @@ class Scenario:
             )
             for s in self.spins
         ]
-        windows = self.base_windows + spin_windows
+        return list(self.base_windows) + spins
+
+    def _run_variant(self, var, q0, rel, ref, progress) -> RunResult:
+        system, dt, n = self.system, self.dt, self.ticks
+        ctrl = var.controller.build(system, dt, with_reference=ref is not None)
+        nv, nq = system.nv, system.nq
+        vlo, vhi = system.velocity_limits()
+        names = system.velocity_names
+        windows = self.velocity_windows()
         ref_mask = np.asarray(var.controller.reference.axis_weights[3:]) > 0
         log = _empty_log(n, nq, nv, names, vlo, vhi)
         kin = ctrl.kin

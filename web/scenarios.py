@@ -11,11 +11,8 @@ takes over again where the robot is.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 from pathlib import Path
-
-import numpy as np
 
 
 @dataclass
@@ -119,7 +116,6 @@ class ScenarioPlayer:
         return cls(sc, var)
 
     def start(self, loop) -> None:
-        from dualarm_qp.trajectory import VelocityWindow
 
         sc = self.scenario
         q0, self.rel, self.ref = sc.start_configuration()
@@ -127,20 +123,7 @@ class ScenarioPlayer:
             sc.system, loop.dt, with_reference=self.ref is not None
         )
         loop.adopt(sc.system, ctrl, q0)
-        names = sc.system.velocity_names
-        spins = [
-            VelocityWindow(
-                s.start,
-                s.end,
-                (names.index(s.joint),),
-                np.array([2.0 * math.pi * s.rev_s]),
-                s.ramp_in,
-                s.ramp_out,
-                kind="spin",
-            )
-            for s in sc.spins
-        ]
-        self.windows = list(sc.base_windows) + spins
+        self.windows = sc.velocity_windows()
         self.imposed_now = {}
         self.time = 0.0
         self.done = False
