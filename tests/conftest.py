@@ -1,7 +1,10 @@
+import shutil
+
 import numpy as np
 import pytest
 
 import dualarm_qp as dq
+from dualarm_qp.resources import robots_dir
 from dualarm_qp.robot import BASE_TYPES as BASES
 
 PRESETS = tuple(dq.list_presets())
@@ -16,3 +19,11 @@ def systems():
 @pytest.fixture
 def rng():
     return np.random.default_rng(1234)
+
+
+@pytest.fixture
+def preset_dir(tmp_path):
+    """A folder holding copies of the shipped URDFs, to write test presets next to."""
+    for f in robots_dir().glob("*.urdf"):
+        shutil.copy(f, tmp_path)
+    return tmp_path

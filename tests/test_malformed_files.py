@@ -6,7 +6,6 @@ truncated URDF) with every other key's wrong type, non-finite numbers, empty and
 files, and URDFs the controller cannot drive.
 """
 
-import shutil
 from pathlib import Path
 
 import pytest
@@ -18,13 +17,6 @@ SRC = (robots_dir() / "dual_ur5_omni.toml").read_text()
 Q_NEUTRAL_A = "q_neutral = [2.877212, -1.543935, 1.593301, -0.049365, 1.306415, -1.570796]"
 MOUNT = "mount = { xyz = [0.0, 0.0, 0.35], rpy = [0.0, 0.0, 0.0] }"
 BASE_VELOCITY = "base_velocity = { linear = 0.5, angular = 1.0 }"
-
-
-@pytest.fixture
-def preset_dir(tmp_path):
-    for f in robots_dir().glob("*.urdf"):
-        shutil.copy(f, tmp_path)
-    return tmp_path
 
 
 def write(preset_dir: Path, text: str) -> Path:

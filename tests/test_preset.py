@@ -1,19 +1,11 @@
 """Bad presets and URDFs give one clear ValueError that names the file and the key."""
 
-import shutil
 from pathlib import Path
 
 import pytest
 
 import dualarm_qp as dq
 from dualarm_qp.resources import robots_dir
-
-
-@pytest.fixture
-def preset_dir(tmp_path):
-    for f in robots_dir().glob("*.urdf"):
-        shutil.copy(f, tmp_path)
-    return tmp_path
 
 
 def write(preset_dir: Path, text: str) -> Path:

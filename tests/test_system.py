@@ -5,6 +5,7 @@ import pinocchio as pin
 import pytest
 
 import dualarm_qp as dq
+from dualarm_qp.bench import _prefixed  # names both robots' joints apart in one tree
 from dualarm_qp.robot import BASE_TYPES as BASES
 from dualarm_qp.verify import (
     finite_difference_reference_jacobian,
@@ -113,17 +114,6 @@ def test_section_3_1_claim_JR_JR0T_is_not_zero(systems, rng):
 
 
 # -- an independent cross-check: both robots in one Pinocchio tree ------------------------
-
-
-def _prefixed(model, prefix):
-    m = pin.Model(model)
-    for i in range(1, m.njoints):
-        m.names[i] = prefix + m.names[i]
-    for i in range(m.nframes):
-        f = m.frames[i]
-        f.name = prefix + f.name
-        m.frames[i] = f
-    return m
 
 
 def combined_model(system):
