@@ -194,7 +194,3 @@ def load_system(preset: str | Path = DEFAULT_PRESET, base: str | None = None) ->
     system = DualArmSystem(ra, rb, name=str(cfg.get("name", path.stem)), source=path)
     system.config = cfg  # the raw table, for optional sections such as [collision]
     return system
-
-
-def yaw_of(R: np.ndarray) -> float:
-    return math.atan2(R[1, 0], R[0, 0])

@@ -8,9 +8,8 @@ Conventions (used everywhere in the package):
 - ``X(r) = [[I, -S(r)], [0, I]]`` moves a twist's reference point: if ``[v; w]`` is the
   velocity of a point o, ``X(r) [v; w]`` is the velocity of the point ``o + r`` (same axes).
 
-The pure functions build the paper's matrices for reading and testing. The ``*_into``
-functions apply the same products to Jacobian blocks in place, without forming the 6x6
-matrices, for the control tick.
+The pure functions build the paper's matrices for reading and testing;
+``shift_rotate_matrix`` forms ``X(r) Omega(R)`` in one Pinocchio call for the control tick.
 """
 
 from __future__ import annotations
@@ -21,7 +20,6 @@ import pinocchio as pin
 _ZERO3 = np.zeros(3)
 
 __all__ = [
-    "rotate_shift_into",
     "rotation_pair",
     "shift_rotate_matrix",
     "skew",
@@ -65,27 +63,3 @@ def shift_rotate_matrix(R: np.ndarray, r: np.ndarray | None = None) -> np.ndarra
     ``iPsij iOmegak = shift_rotate_matrix(iRk, ipj)``.
     """
     return pin.SE3(R, -r if r is not None else _ZERO3).toActionMatrix()
-
-
-def rotate_shift_into(
-    out: np.ndarray, R: np.ndarray, r: np.ndarray | None, J: np.ndarray, sign: float = 1.0
-) -> np.ndarray:
-    """``out = sign * X(r) Omega(R) J`` for a 6 x n Jacobian block, without 6x6 products.
-
-    ``Omega(R) J`` rotates both halves; ``X(r)`` then adds ``-r x w`` to the linear half.
-    ``r=None`` means no shift (``X(0) = I``). ``out`` may be a view into a larger matrix.
-    """
-    lin = out[:3]
-    ang = out[3:]
-    np.matmul(R, J[3:], out=ang)
-    np.matmul(R, J[:3], out=lin)
-    if r is not None:
-        # -S(r) w = w x r, column by column: the lever-arm term of eq. (1).
-        x, y, z = r
-        wx, wy, wz = ang[0], ang[1], ang[2]
-        lin[0] += wy * z - wz * y
-        lin[1] += wz * x - wx * z
-        lin[2] += wx * y - wy * x
-    if sign != 1.0:
-        out *= sign
-    return out

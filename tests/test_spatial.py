@@ -1,6 +1,13 @@
 import numpy as np
+import pinocchio as pin
 
-from dualarm_qp.spatial import rotate_shift_into, rotation_pair, skew, twist_shift, wrench_transform
+from dualarm_qp.spatial import (
+    rotation_pair,
+    shift_rotate_matrix,
+    skew,
+    twist_shift,
+    wrench_transform,
+)
 
 
 def test_skew_is_cross_product(rng):
@@ -19,12 +26,8 @@ def test_wrench_transform_shifts_point_velocity(rng):
     assert twist_shift is wrench_transform
 
 
-def test_rotate_shift_into_matches_matrix_products(rng):
-    R = np.linalg.qr(rng.normal(size=(3, 3)))[0]
+def test_shift_rotate_matrix_is_the_product_of_the_paper_matrices(rng):
+    R = pin.exp3(rng.normal(size=3))
     r = rng.normal(size=3)
-    J = rng.normal(size=(6, 7))
-    out = np.empty((6, 7))
-    rotate_shift_into(out, R, r, J, -1.0)
-    assert np.allclose(out, -wrench_transform(r) @ rotation_pair(R) @ J)
-    rotate_shift_into(out, R, None, J)
-    assert np.allclose(out, rotation_pair(R) @ J)
+    assert np.allclose(shift_rotate_matrix(R, r), wrench_transform(r) @ rotation_pair(R))
+    assert np.allclose(shift_rotate_matrix(R), rotation_pair(R))

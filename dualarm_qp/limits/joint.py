@@ -8,24 +8,35 @@ from ..errors import DualArmError
 from .base import Limit
 
 
-class JointVelocityLimit(Limit):
-    """``|v_i| <= vmax_i`` for every arm joint, from the URDFs."""
+class _VelocityBox(Limit):
+    """A constant box: the system's velocity limits on the components this limit owns."""
 
-    name = "joint_velocity"
     priority = 0
     constant = True
+
+    def slices(self, system) -> tuple[slice, ...]:
+        raise NotImplementedError
 
     def bind(self, system) -> None:
         super().bind(system)
         lo, hi = system.velocity_limits()
-        for sl in (system.v_arm_a, system.v_arm_b):
+        for sl in self.slices(system):
             self.lo[sl], self.hi[sl] = lo[sl], hi[sl]
 
     def bounds(self, kin, dt, v_prev):
         return self.lo, self.hi
 
 
-class BaseVelocityLimit(Limit):
+class JointVelocityLimit(_VelocityBox):
+    """``|v_i| <= vmax_i`` for every arm joint, from the URDFs."""
+
+    name = "joint_velocity"
+
+    def slices(self, system):
+        return system.v_arm_a, system.v_arm_b
+
+
+class BaseVelocityLimit(_VelocityBox):
     """Base speed limits from the preset: linear (m/s) and angular (rad/s).
 
     ``omni``: ``|vx|, |vy| <= linear``, ``|w| <= angular``. ``diff_drive``: ``|v_forward| <=
@@ -34,17 +45,9 @@ class BaseVelocityLimit(Limit):
     """
 
     name = "base_velocity"
-    priority = 0
-    constant = True
 
-    def bind(self, system) -> None:
-        super().bind(system)
-        lo, hi = system.velocity_limits()
-        for sl in (system.v_base_a, system.v_base_b):
-            self.lo[sl], self.hi[sl] = lo[sl], hi[sl]
-
-    def bounds(self, kin, dt, v_prev):
-        return self.lo, self.hi
+    def slices(self, system):
+        return system.v_base_a, system.v_base_b
 
 
 class JointPositionLimit(Limit):
