@@ -62,10 +62,6 @@ class StepInfo:
     solver_ok: bool = True
     relative_task_met: bool = True
     relative_residual: float = 0.0  # max |A1 v - b1| over the relative task's rows
-    relative_position_error: float = 0.0  # m, |2p3 - 2p3*|
-    relative_rotation_error: float = 0.0  # rad
-    reference_position_error: float = 0.0  # m
-    reference_rotation_error: float = 0.0  # rad
     solve_time: float = 0.0  # s, QP solve(s) only
     tick_time: float = 0.0  # s, the whole step
     velocity_names: list = field(default_factory=list)
@@ -79,6 +75,29 @@ class StepInfo:
     box_valid: bool = False
     min_distance: float = math.inf  # m, closest collision pair the broad phase kept
     collision: object = field(default=None, repr=False)  # the CollisionLimit, if any
+    # The pose tasks: their errors are read from them on demand (they change only in a step).
+    relative_task: object = field(default=None, repr=False)
+    reference_task: object = field(default=None, repr=False)
+
+    @property
+    def relative_position_error(self) -> float:
+        """m, ``|2p3 - 2p3*|`` against the tracked target of the last step."""
+        return self.relative_task.error_norms()[0] if self.relative_task is not None else 0.0
+
+    @property
+    def relative_rotation_error(self) -> float:
+        """rad, ``|log3(2R3*^T 2R3)|``."""
+        return self.relative_task.error_norms()[1] if self.relative_task is not None else 0.0
+
+    @property
+    def reference_position_error(self) -> float:
+        """m, ``|0p2 - 0p2*|``."""
+        return self.reference_task.error_norms()[0] if self.reference_task is not None else 0.0
+
+    @property
+    def reference_rotation_error(self) -> float:
+        """rad."""
+        return self.reference_task.error_norms()[1] if self.reference_task is not None else 0.0
 
     @property
     def collision_pairs(self) -> list[tuple[str, str]]:
@@ -208,6 +227,8 @@ class Controller:
             hi=self.problem.hi,
             free=np.ones(nv, dtype=bool),
             collision=self.collision,
+            relative_task=self.relative_task,
+            reference_task=self.reference_task,
         )
         self._l1 = self.problem.levels.get(1)
         self._l2 = self.problem.levels.get(2)
@@ -322,7 +343,7 @@ class Controller:
         if v is not None and self.solve_timeout is not None and solve_time > self.solve_timeout:
             took, budget = solve_time * 1e3, self.solve_timeout * 1e3
             v, status = None, f"timeout: solve took {took:.2f} ms > {budget:.2f} ms"
-        if v is None or not np.isfinite(v).all():
+        if v is None or not math.isfinite(sum(v.tolist())):
             self._safe_stop()
             kind = "solver_timeout" if status.startswith("timeout") else "solver_failed"
             info.failures += 1
@@ -459,21 +480,20 @@ class Controller:
             np.clip(self.v, self._vlo, self._vhi, out=self.v)
 
     def _finish(self, info: StepInfo, status, message, t0, solve_time, solved) -> None:
-        rel, ref = self.relative_task, self.reference_task
-        if rel is not None:
-            info.relative_position_error, info.relative_rotation_error = rel.error_norms()
-        if ref is not None:
-            info.reference_position_error, info.reference_rotation_error = ref.error_norms()
+        rel = self.relative_task
         info.solver_ok = status not in ("solver_failed", "solver_timeout")
         info.solve_time = solve_time
         if solved and rel is not None and rel.active and self._l1 is not None:
             p = self.problem
             sl = self._rel_rows
-            res = p.M[sl] @ self.v
-            res -= p.r[sl]
-            res *= p.s[sl] > 0  # rows weighted zero are not part of the task
-            info.relative_residual = float(np.abs(res).max())
-            bmax = float(np.abs(p.r[sl]).max())
+            # Six rows: Python scalars beat numpy's per-call overhead here.
+            b = p.r[sl].tolist()
+            res = p.M[sl].dot(self.v).tolist()
+            w = p.s[sl].tolist()
+            info.relative_residual = max(
+                (abs(x - y) for x, y, s in zip(res, b, w, strict=True) if s > 0), default=0.0
+            )
+            bmax = max(abs(y) for y in b)
             # Met when the residual would leave less than 0.1 mm of steady-state error
             # (residual / K), or is within 1% of what the task asks.
             info.relative_task_met = info.relative_residual <= max(rel.gain * 1e-4, 1e-2 * bmax)

@@ -25,8 +25,9 @@ def check_vector(name: str, x: object, size: int) -> np.ndarray:
     """Return ``x`` as a float vector of ``size`` finite entries, or raise naming ``name``."""
     if type(x) is np.ndarray and x.dtype == np.float64 and x.shape == (size,):
         # The fast path of every control tick: NaN and inf propagate into the sum (a finite
-        # vector whose sum overflows falls through to the full check below).
-        if math.isfinite(x.sum()) or np.isfinite(x).all():
+        # vector whose sum overflows falls through to the full check below). A Python sum
+        # over the list costs less than numpy's reduction on a few dozen entries.
+        if math.isfinite(sum(x.tolist())) or np.isfinite(x).all():
             return x
     try:
         arr = np.asarray(x, dtype=float)

@@ -26,7 +26,7 @@ class Problem:
         self.s = np.zeros(m)
         self.sM = np.zeros((m, nv))
         self.sr = np.zeros(m)
-        self.s_version: dict[int, int] = {}
+        self._versions: list[int] = []
         self.task_rows: list[slice] = []
         row = 0
         for t, n in zip(self.tasks, sizes, strict=True):
@@ -46,9 +46,9 @@ class Problem:
         self.C = np.zeros((self.n_in, nv))
         self.cl = np.zeros(self.n_in)
         self.cu = np.zeros(self.n_in)
-        self.lo = np.zeros(nv)
-        self.hi = np.zeros(nv)
-        self._tmp = np.zeros(nv)
+        self.box = np.zeros((2, nv))
+        self.lo, self.hi = self.box  # views: rows of the box
+        self._tmp = np.zeros((2, nv))
         self.H = np.zeros((nv, nv))
         self.g = np.zeros(nv)
         for lim in self.limits:
@@ -62,10 +62,11 @@ class Problem:
 
     def refresh_weights(self) -> None:
         """Copy each task's row weights into ``s`` when a task's weights have changed."""
-        for t, sl in zip(self.tasks, self.task_rows, strict=True):
-            if self.s_version.get(id(t)) != t.weight_version:
+        versions = [t.weight_version for t in self.tasks]
+        if versions != self._versions:
+            for t, sl in zip(self.tasks, self.task_rows, strict=True):
                 self.s[sl] = t.sqrt_weight
-                self.s_version[id(t)] = t.weight_version
+            self._versions = versions
         np.multiply(self.M, self.s[:, None], out=self.sM)
         np.multiply(self.r, self.s, out=self.sr)
 
@@ -90,46 +91,43 @@ class Problem:
         return total
 
     @staticmethod
-    def _intersect(lo, hi, box_lo, box_hi, tmp) -> None:
-        """Clip the new box into the running one: never empty, the earlier box wins."""
-        # Raw ufuncs: np.clip's Python wrapper costs more than the arithmetic here.
-        np.maximum(box_lo, lo, out=tmp)
-        np.minimum(tmp, hi, out=tmp)
-        np.maximum(box_hi, lo, out=lo)
-        np.minimum(lo, hi, out=hi)
-        lo[:] = tmp
+    def _intersect(cur: np.ndarray, new, tmp: np.ndarray, out: np.ndarray) -> None:
+        """Clip the new box (2, nv) into the running one: never empty, the earlier box wins."""
+        # Both rows in two raw ufunc calls: np.clip's wrapper costs more than the arithmetic.
+        np.maximum(new, cur[0], out=tmp)
+        np.minimum(tmp, cur[1], out=out)
 
     def _merge_constant_boxes(self, nv: int) -> list:
-        """Runs of consecutive constant limits become one precomputed (lo, hi) stage."""
+        """Runs of consecutive constant limits become one precomputed (2, nv) box stage."""
         stages: list = []
         for lim in self.limits:
             if lim.constant:
-                box = lim.bounds(None, 1.0, None)
-                if stages and isinstance(stages[-1], tuple):
-                    self._intersect(*stages[-1], box[0], box[1], np.empty(nv))
+                box = np.array(lim.bounds(None, 1.0, None), dtype=float)
+                if stages and isinstance(stages[-1], np.ndarray):
+                    self._intersect(stages[-1], box, np.empty((2, nv)), stages[-1])
                 else:
-                    stages.append((np.array(box[0], float), np.array(box[1], float)))
+                    stages.append(box)
             else:
                 stages.append(lim)
         return stages
 
     def compute_bounds(self, kin, dt: float, v_prev: np.ndarray) -> None:
         """The box: every limit's bounds, intersected in priority order."""
-        lo, hi, tmp = self.lo, self.hi, self._tmp
-        first = True
+        box, tmp = self.box, self._tmp
+        cur = None  # the running box; the first stage's own array until something is clipped
         for stage in self._stages:
-            box = stage if isinstance(stage, tuple) else stage.bounds(kin, dt, v_prev)
-            if box is None:
+            new = stage if isinstance(stage, np.ndarray) else stage.bounds(kin, dt, v_prev)
+            if new is None:
                 continue
-            if first:  # nothing to intersect with yet
-                lo[:] = box[0]
-                hi[:] = box[1]
-                first = False
-            else:
-                self._intersect(lo, hi, box[0], box[1], tmp)
-        if first:
-            lo[:] = -np.inf
-            hi[:] = np.inf
+            if cur is None:
+                cur = new
+                continue
+            self._intersect(cur, new, tmp, box)
+            cur = box
+        if cur is None:
+            box[0], box[1] = -np.inf, np.inf
+        elif cur is not box:
+            box[:] = cur
 
     def compute_inequalities(self, kin, dt: float) -> None:
         """Fill the inequality rows; after the box, which rows may need to stay feasible in."""

@@ -25,7 +25,6 @@ from __future__ import annotations
 
 import math
 import xml.etree.ElementTree as ET
-from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -137,18 +136,53 @@ def make_base(kind: str, placement, linear: float = 0.5, angular: float = 1.0) -
     return classes[kind](placement, linear, angular)
 
 
-@dataclass
 class RobotState:
-    """One robot's kinematics at one configuration; arrays are reused tick after tick."""
+    """One robot's kinematics at one configuration, refreshed in place by :meth:`Robot.update`.
 
-    R_w1: np.ndarray = field(default_factory=lambda: np.eye(3))  # arm root {1} in world
-    p_w1: np.ndarray = field(default_factory=lambda: np.zeros(3))
-    R_1e: np.ndarray = field(default_factory=lambda: np.eye(3))  # end-effector in {1}
-    p_1e: np.ndarray = field(default_factory=lambda: np.zeros(3))
-    R_we: np.ndarray = field(default_factory=lambda: np.eye(3))  # end-effector in world
-    p_we: np.ndarray = field(default_factory=lambda: np.zeros(3))
-    J_arm: np.ndarray | None = None  # 6 x nv_arm, in {1} (JA)
-    J_base: np.ndarray | None = None  # 6 x nv_base, world (JbA)
+    Poses are Pinocchio ``SE3`` (``T_w1``: arm root {1} in the world, ``T_1e``: end-effector in
+    {1}, ``T_we``: end-effector in the world); the ``R_*``/``p_*`` properties return copies of
+    their parts. ``W`` is the robot's whole-body Jacobian at its end-effector point, world axes:
+    ``v_robot -> [0p_e_dot; 0w_e]`` (``[X(0p_e - 0p1) Jb, 0Omega1 JA]``, the per-robot half of
+    eq. 13). ``J_arm`` is ``JA`` (Pinocchio ``LOCAL_WORLD_ALIGNED`` in {1}) and ``J_base`` is
+    ``Jb``: base velocity -> twist ``[0p1_dot; 0w1]`` of {1}, world axes.
+    """
+
+    __slots__ = ("J_arm", "T_w1", "T_we", "W", "_robot", "arm_view", "xy", "yaw")
+
+    def __init__(self, robot: Robot, W: np.ndarray | None = None):
+        self._robot = robot
+        self.T_w1 = pin.SE3.Identity()
+        self.T_we = pin.SE3.Identity()
+        self.J_arm = np.zeros((6, robot.nv_arm))
+        self.W = np.zeros((6, robot.nv)) if W is None else W
+        # The arm block's rows as (linear, angular) x 3, so one batched product rotates both.
+        self.arm_view = self.W[:, robot.base.nv :].reshape(2, 3, robot.nv_arm)
+        if not np.shares_memory(self.arm_view, self.W):
+            raise ValueError("argument 'W' must be a view whose rows can be split in place")
+        self.yaw = 0.0
+        self.xy = (0.0, 0.0)
+
+    @property
+    def T_1e(self) -> pin.SE3:
+        """The end-effector in the arm root {1}: ``1T2``."""
+        return self.T_w1.actInv(self.T_we)
+
+    R_w1 = property(lambda self: self.T_w1.rotation, doc="arm root {1} in the world")
+    p_w1 = property(lambda self: self.T_w1.translation)
+    R_1e = property(lambda self: self.T_1e.rotation, doc="end-effector in {1}")
+    p_1e = property(lambda self: self.T_1e.translation)
+    R_we = property(lambda self: self.T_we.rotation, doc="end-effector in the world")
+    p_we = property(lambda self: self.T_we.translation)
+
+    @property
+    def J_base(self) -> np.ndarray:
+        """``Jb`` (6 x nv_base): base velocity -> twist of the arm root {1}, world axes."""
+        base = self._robot.base
+        out = np.zeros((6, base.nv))
+        if base.nv:
+            p = self.T_w1.translation
+            base.jacobian_into(out, self.yaw, (p[0] - self.xy[0], p[1] - self.xy[1]))
+        return out
 
 
 class Robot:
@@ -181,11 +215,9 @@ class Robot:
         self.ee_id = self.model.getFrameId(ee_frame)
         self.base = base
         self.mount = mount
+        self._xyzquat = np.array([0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0])
         self.mount_R = mount.rotation.copy()
         self.mount_p = mount.translation.copy()
-        self._R_wb = np.eye(3)
-        self._mount_xyz = tuple(float(v) for v in self.mount_p)
-        self._mount_turns = not np.allclose(self.mount_R, np.eye(3), atol=0.0)
         self._placement = tuple(float(v) for v in base.placement)
         self.nq_arm = self.model.nq
         self.nv_arm = self.model.nv
@@ -206,46 +238,40 @@ class Robot:
             )
 
     # -- kinematics ------------------------------------------------------------------------
-    def new_state(
-        self, J_arm: np.ndarray | None = None, J_base: np.ndarray | None = None
-    ) -> RobotState:
-        """A state to fill; ``J_arm``/``J_base`` may be views into a larger matrix."""
-        return RobotState(
-            J_arm=np.zeros((6, self.nv_arm)) if J_arm is None else J_arm,
-            J_base=np.zeros((6, self.base.nv)) if J_base is None else J_base,
-        )
+    def new_state(self, W: np.ndarray | None = None) -> RobotState:
+        """A state to fill; ``W`` may be a (6, nv) view into a larger matrix."""
+        st = RobotState(self, W)
+        st.xy, st.yaw = self._placement[:2], self._placement[2]
+        if self.base.nq == 0:
+            st.T_w1 = self._base_to_world(*self._placement)
+        return st
+
+    def _base_to_world(self, x: float, y: float, yaw: float) -> pin.SE3:
+        """``0T1``: the arm root in the world, for a base at ``(x, y, yaw)``."""
+        # A yaw-only quaternion written in place: cheaper than building a rotation matrix.
+        xyzquat = self._xyzquat
+        xyzquat[0], xyzquat[1] = x, y
+        xyzquat[5], xyzquat[6] = math.sin(0.5 * yaw), math.cos(0.5 * yaw)
+        return pin.XYZQUATToSE3(xyzquat) * self.mount
 
     def update(self, q_robot: np.ndarray, st: RobotState) -> RobotState:
         """Fill ``st`` from this robot's slice ``[base, arm]`` of q. One Pinocchio pass."""
         nb = self.base.nq
-        q_arm = q_robot[nb:]
         model, data = self.model, self.data
-        pin.computeJointJacobians(model, data, q_arm)
-        oMf = pin.updateFramePlacement(model, data, self.ee_id)
-        st.R_1e[:] = oMf.rotation
-        st.p_1e[:] = oMf.translation
-        st.J_arm[:] = pin.getFrameJacobian(model, data, self.ee_id, pin.LOCAL_WORLD_ALIGNED)
+        pin.computeJointJacobians(model, data, q_robot[nb:])
+        T_1e = pin.updateFramePlacement(model, data, self.ee_id)  # a view into data: used once
+        J = st.J_arm = pin.getFrameJacobian(model, data, self.ee_id, pin.LOCAL_WORLD_ALIGNED)
         if nb:
-            x, y, yaw = q_robot[0], q_robot[1], q_robot[2]
-        else:
-            x, y, yaw = self._placement
-        c, s = math.cos(yaw), math.sin(yaw)
-        R_wb = self._R_wb
-        R_wb[0, 0], R_wb[0, 1], R_wb[1, 0], R_wb[1, 1] = c, -s, s, c
-        mx, my, mz = self._mount_xyz  # the mount offset, turned with the base (scalars: cheap)
-        mount_world = (c * mx - s * my, s * mx + c * my, mz)
-        if self._mount_turns:
-            np.matmul(R_wb, self.mount_R, out=st.R_w1)
-        else:
-            st.R_w1[:] = R_wb
-        st.p_w1[0] = x + mount_world[0]
-        st.p_w1[1] = y + mount_world[1]
-        st.p_w1[2] = mz
-        np.matmul(st.R_w1, st.R_1e, out=st.R_we)
-        np.matmul(st.R_w1, st.p_1e, out=st.p_we)
-        st.p_we += st.p_w1
+            x, y, yaw = q_robot[:3].tolist()
+            st.xy, st.yaw = (x, y), yaw
+            st.T_w1 = self._base_to_world(x, y, yaw)
+        T_we = st.T_we = st.T_w1 * T_1e
+        # Arm columns of W: 0Omega1 JA, both 3-row halves in one batched product.
+        np.matmul(st.T_w1.rotation, J.reshape(2, 3, -1), out=st.arm_view)
         if self.base.nv:
-            self.base.jacobian_into(st.J_base, yaw, mount_world)
+            # Base columns at the end-effector point: the base's lever arm is p_e - (x, y).
+            p = T_we.translation
+            self.base.jacobian_into(st.W, st.yaw, (p[0] - st.xy[0], p[1] - st.xy[1]))
         return st
 
     def integrate(self, q_robot: np.ndarray, v_robot: np.ndarray, dt: float) -> np.ndarray:

@@ -130,17 +130,17 @@ class DaqpSolver(QPSolver):
 
     def solve(self, H, g, lo, hi, E=None, e=None, C=None, cl=None, cu=None):
         n, ni = self.n, self.n_in
-        self._bu[:n], self._bl[:n] = hi, lo
+        # Infinite bounds confuse the active set; DAQP's own convention is +-1e30.
+        np.minimum(hi, 1e30, out=self._bu[:n])
+        np.maximum(lo, -1e30, out=self._bl[:n])
         if ni:
             self._A[:ni] = C
-            self._bu[n : n + ni], self._bl[n : n + ni] = cu, cl
+            np.minimum(cu, 1e30, out=self._bu[n : n + ni])
+            np.maximum(cl, -1e30, out=self._bl[n : n + ni])
         if self.n_eq:
             self._A[ni:] = E
             self._bu[n + ni :] = e
             self._bl[n + ni :] = e
-        # Infinite bounds confuse the active set; DAQP's own convention is +-1e30.
-        np.minimum(self._bu, 1e30, out=self._bu)
-        np.maximum(self._bl, -1e30, out=self._bl)
         x, _, flag, _ = self._daqp.solve(
             H, g, self._A, self._bu, self._bl, self._sense, primal_tol=1e-8, eps_prox=0
         )

@@ -26,7 +26,7 @@ from .robot import Robot, RobotState
 from .spatial import shift_rotate_matrix
 
 FORMS = ("exact", "paper", "no_wrench")
-_EYE3 = np.eye(3)
+_ZERO3 = np.zeros(3)
 
 
 class Kinematics:
@@ -35,10 +35,12 @@ class Kinematics:
     Attributes after :meth:`DualArmSystem.update`:
         q: the configuration.
         a, b: each robot's :class:`~dualarm_qp.robot.RobotState`.
-        R02, p02: A's end-effector {2} in the world. R03, p03: B's tool {3} in the world.
-        R23, p23: B's tool in A's end-effector frame.
-        J_ref: (6, nv) reference Jacobian, v -> [d/dt 0p2; 0w2].
-        JR: (6, nv) relative Jacobian in the form the owner asked for.
+        W: (12, nv) the two robots' whole-body Jacobians at their end points, world axes:
+            rows 0-5 map v to A's end-effector twist ``[0p2_dot; 0w2]`` (A's columns only),
+            rows 6-11 to B's tool twist ``[0p3_dot; 0w3]`` (B's columns only).
+        T23: B's tool {3} in A's end-effector frame {2} (``pin.SE3``); R23, p23 its parts.
+        J_ref: (6, nv) reference Jacobian, v -> [d/dt 0p2; 0w2]: a view of ``W[0:6]``.
+        JR: (6, nv) relative Jacobian in the owner's form, composed on first use each tick.
     """
 
     def __init__(self, system: DualArmSystem, form: str = "exact"):
@@ -47,46 +49,44 @@ class Kinematics:
         self.system = system
         self.form = form
         self.q = np.zeros(system.nq)
-        # The four individual Jacobians [JbA, JA, JbB, JB], block-diagonal in one (24, nv)
-        # matrix: each robot writes its own blocks, and every composed Jacobian is then one
-        # product (6, 24) @ (24, nv) with the equation's 6x6 operators side by side.
-        nv = system.nv
-        self.blocks = np.zeros((24, nv))
-        self.a: RobotState = system.robot_a.new_state(
-            self.blocks[6:12, system.v_arm_a], self.blocks[0:6, system.v_base_a]
-        )
-        self.b: RobotState = system.robot_b.new_state(
-            self.blocks[18:24, system.v_arm_b], self.blocks[12:18, system.v_base_b]
-        )
-        self.relative_operators = np.zeros((6, 24))
-        self.reference_operators = np.zeros((6, 24))
-        self.R23 = np.eye(3)
-        self.p23 = np.zeros(3)
-        self.R24 = np.eye(3)
-        self.J_ref = np.zeros((6, system.nv))
-        self.JR = np.zeros((6, system.nv))
+        nv, nva = system.nv, system.robot_a.nv
+        self.W = np.zeros((12, nv))
+        self.a: RobotState = system.robot_a.new_state(self.W[0:6, :nva])
+        self.b: RobotState = system.robot_b.new_state(self.W[6:12, nva:])
+        self.T23 = pin.SE3.Identity()
+        self.relative_operators = np.zeros((6, 12))
+        self.tick = 0  # bumped by every update: lazily composed quantities key on it
+        self._JR = np.zeros((6, nv))
+        self._jr_tick = -1
+
+    R23 = property(lambda self: self.T23.rotation)
+    p23 = property(lambda self: self.T23.translation)
+    R02 = property(lambda self: self.a.T_we.rotation)
+    p02 = property(lambda self: self.a.T_we.translation)
+    R03 = property(lambda self: self.b.T_we.rotation)
+    p03 = property(lambda self: self.b.T_we.translation)
 
     @property
-    def R02(self) -> np.ndarray:
-        return self.a.R_we
+    def R24(self) -> np.ndarray:
+        """Robot B's arm root {4} in A's end-effector frame {2}."""
+        return self.a.T_we.rotation.T @ self.b.T_w1.rotation
 
     @property
-    def p02(self) -> np.ndarray:
-        return self.a.p_we
+    def J_ref(self) -> np.ndarray:
+        return self.W[0:6]
 
     @property
-    def R03(self) -> np.ndarray:
-        return self.b.R_we
-
-    @property
-    def p03(self) -> np.ndarray:
-        return self.b.p_we
+    def JR(self) -> np.ndarray:
+        if self._jr_tick != self.tick:
+            relative_jacobian_into(self.system, self, self.form, self._JR)
+            self._jr_tick = self.tick
+        return self._JR
 
     def relative_pose(self) -> pin.SE3:
-        return pin.SE3(self.R23.copy(), self.p23.copy())
+        return pin.SE3(self.T23)
 
     def reference_pose(self) -> pin.SE3:
-        return pin.SE3(self.a.R_we.copy(), self.a.p_we.copy())
+        return pin.SE3(self.a.T_we)
 
 
 class DualArmSystem:
@@ -190,12 +190,8 @@ class DualArmSystem:
         kin.q[:] = q
         a = self.robot_a.update(q[self.q_slice_a], kin.a)
         b = self.robot_b.update(q[self.q_slice_b], kin.b)
-        R20 = a.R_we.T
-        np.matmul(R20, b.R_we, out=kin.R23)
-        np.matmul(R20, b.p_we - a.p_we, out=kin.p23)
-        np.matmul(R20, b.R_w1, out=kin.R24)
-        relative_jacobian_into(self, kin, kin.form, kin.JR)
-        reference_jacobian_into(kin, kin.J_ref)
+        kin.T23 = a.T_we.actInv(b.T_we)
+        kin.tick += 1
         return kin
 
     def _kin(self, q: object, form: str = "exact") -> Kinematics:
@@ -216,8 +212,7 @@ class DualArmSystem:
 
     def tool_pose(self, q: np.ndarray) -> pin.SE3:
         """``0T3``: B's tool {3} in the world."""
-        k = self._kin(q)
-        return pin.SE3(k.R03.copy(), k.p03.copy())
+        return pin.SE3(self._kin(q).b.T_we)
 
     def relative_jacobian(self, q: np.ndarray, form: str = "exact") -> np.ndarray:
         """(6, nv) map v -> [d/dt 2p3; 2w3].
@@ -264,7 +259,30 @@ class DualArmSystem:
 def relative_jacobian_into(
     system: DualArmSystem, kin: Kinematics, form: str, out: np.ndarray
 ) -> np.ndarray:
-    """Compose the relative Jacobian from the individual Jacobians in ``kin``.
+    """The relative Jacobian (eq. 2 / eq. 13) in ``form``, written into ``out`` (6, nv).
+
+    ``exact`` is computed from the two whole-body Jacobians ``W`` (one product): B's tool twist
+    minus A's end-effector twist carried to the tool point, rotated into {2},
+
+        JR = [ -Ad(2R0, -2p3) W_A,  Ad(2R0, 0) W_B ] = 2Omega0 [ -X(0p3 - 0p2) W_A,  W_B ]
+
+    with ``W_A = [X(0p2 - 0p1) JbA, 0Omega1 JA]`` and ``W_B = [X(0p3 - 0p4) JbB, 0Omega4 JB]``.
+    Multiplied out, this is EQUATIONS.md's corrected eq. (13), which
+    :func:`composed_relative_jacobian` builds block by block (the two agree to rounding, a
+    test checks it, and both match finite differences). The other forms are composed.
+    """
+    if form != "exact":
+        out[:] = composed_relative_jacobian(system, kin, form)
+        return out
+    R20 = kin.a.T_we.rotation.T
+    ops = kin.relative_operators
+    np.negative(pin.SE3(R20, -kin.T23.translation).action, out=ops[:, 0:6])
+    ops[:, 6:12] = pin.SE3(R20, _ZERO3).action
+    return np.matmul(ops, kin.W, out=out)
+
+
+def composed_relative_jacobian(system: DualArmSystem, kin: Kinematics, form: str) -> np.ndarray:
+    """The relative Jacobian composed from the four individual Jacobians, as the paper writes it.
 
     Columns over ``[qbA, qA, qbB, qB]``, with ``X(r) = [[I, -S(r)], [0, I]]`` and
     ``2Psi3 = X(2p3)``:
@@ -281,10 +299,9 @@ def relative_jacobian_into(
       mobile bases each robot's Jacobian is its whole-body one at its own end point::
 
         [ -X(-2p1) 2Omega0 JbA, -2Omega1 JA, X(2p3 - 2p4) 2Omega0 JbB, 2Omega4 JB ]
-
-    The four operators are written side by side into ``kin.relative_operators`` (6 x 24) and
-    applied to the block-diagonal stack of the individual Jacobians in one product.
     """
+    if form not in FORMS:
+        raise DualArmError(f"argument 'form' must be one of {FORMS}, got '{form}'")
     a, b = kin.a, kin.b
     R20 = a.R_we.T
     R21 = a.R_1e.T
@@ -297,23 +314,9 @@ def relative_jacobian_into(
         lever_a, lever_arm_a, lever_b = p23, p23, p23
     else:  # each robot's own full Jacobian at its own end point, no Psi on A's side
         lever_a, lever_arm_a, lever_b = -p21, None, p23 - p24
-    ops = kin.relative_operators
-    if system.robot_a.base.nv:
-        np.negative(shift_rotate_matrix(R20, lever_a), out=ops[:, 0:6])
-    np.negative(shift_rotate_matrix(R21, lever_arm_a), out=ops[:, 6:12])
-    if system.robot_b.base.nv:
-        ops[:, 12:18] = shift_rotate_matrix(R20, lever_b)
-    ops[:, 18:24] = shift_rotate_matrix(kin.R24)
-    return np.matmul(ops, kin.blocks, out=out)
-
-
-def reference_jacobian_into(kin: Kinematics, out: np.ndarray) -> np.ndarray:
-    """A's end-effector twist in the world: ``[X(0p2 - 0p1) JbA, 0Omega1 JA, 0, 0]``.
-
-    For fixed bases this is ``[JA 0]`` rotated into the world, the secondary task of eq. (18).
-    """
-    a = kin.a
-    ops = kin.reference_operators
-    ops[:, 0:6] = shift_rotate_matrix(_EYE3, a.p_we - a.p_w1)
-    ops[:, 6:12] = shift_rotate_matrix(a.R_w1)
-    return np.matmul(ops, kin.blocks, out=out)
+    JR = np.zeros((6, system.nv))
+    JR[:, system.v_base_a] = -shift_rotate_matrix(R20, lever_a) @ a.J_base
+    JR[:, system.v_arm_a] = -shift_rotate_matrix(R21, lever_arm_a) @ a.J_arm
+    JR[:, system.v_base_b] = shift_rotate_matrix(R20, lever_b) @ b.J_base
+    JR[:, system.v_arm_b] = shift_rotate_matrix(kin.R24) @ b.J_arm
+    return JR

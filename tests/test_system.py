@@ -7,6 +7,7 @@ import pytest
 import dualarm_qp as dq
 from dualarm_qp.bench import _prefixed  # names both robots' joints apart in one tree
 from dualarm_qp.robot import BASE_TYPES as BASES
+from dualarm_qp.system import composed_relative_jacobian
 from dualarm_qp.verify import (
     finite_difference_reference_jacobian,
     finite_difference_relative_jacobian,
@@ -34,6 +35,17 @@ def test_exact_form_matches_finite_differences(systems, rng, preset, base):
         J = system.relative_jacobian(q, form="exact")
         assert J.shape == (6, system.nv)
         assert np.abs(J - J_fd).max() < 1e-6
+
+
+@pytest.mark.parametrize(("preset", "base"), CASES)
+def test_fast_exact_form_equals_the_block_by_block_composition(systems, rng, preset, base):
+    """The tick's one-product JR (from the whole-body Jacobians W) is eq. 13 multiplied out."""
+    system = systems[preset, base]
+    kin = system.new_kinematics("exact")
+    for _ in range(10):
+        system.update(system.random_configuration(rng), kin)
+        composed = composed_relative_jacobian(system, kin, "exact")
+        assert np.abs(kin.JR - composed).max() < 1e-12
 
 
 @pytest.mark.parametrize(("preset", "base"), CASES)

@@ -22,11 +22,15 @@ class Limit:
 
     def bind(self, system) -> None:
         self.system = system
-        self.lo = np.full(system.nv, -np.inf)
-        self.hi = np.full(system.nv, np.inf)
+        # Rows lo and hi of one (2, nv) array: the QP intersects both rows in one ufunc call.
+        self.box = np.empty((2, system.nv))
+        self.box[0], self.box[1] = -np.inf, np.inf
+        self.lo, self.hi = self.box
 
-    def bounds(self, kin, dt: float, v_prev: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
-        """Return ``(lo, hi)`` (views of preallocated arrays), or None for no box."""
+    def bounds(self, kin, dt: float, v_prev: np.ndarray) -> np.ndarray | None:
+        """Return the box ``[lo; hi]`` (2, nv), usually ``self.box``, or None for no box.
+
+        ``lo, hi = limit.bounds(...)`` unpacks it."""
         return None
 
     def inequalities(self, kin, dt: float, C: np.ndarray, cl: np.ndarray, cu: np.ndarray) -> None:

@@ -24,7 +24,7 @@ class _VelocityBox(Limit):
             self.lo[sl], self.hi[sl] = lo[sl], hi[sl]
 
     def bounds(self, kin, dt, v_prev):
-        return self.lo, self.hi
+        return self.box
 
 
 class JointVelocityLimit(_VelocityBox):
@@ -70,26 +70,34 @@ class JointPositionLimit(Limit):
 
     def bind(self, system) -> None:
         super().bind(system)
-        qlo, qhi = system.position_limits()
-        # One (q slice, v slice) per arm: contiguous views, no gathers on the hot path.
-        self._arms = [
-            (qs, vs, qlo[qs].copy(), qhi[qs].copy(), np.zeros(qs.stop - qs.start))
-            for qs, vs in ((system.q_arm_a, system.v_arm_a), (system.q_arm_b, system.v_arm_b))
-        ]
+        nq = system.nq
+        self._q_box = np.vstack(system.position_limits())  # (2, nq); bases are unbounded
+        self._d = np.zeros((2, nq))
+        self._t = np.zeros((2, nq))
+        # The q entry behind each v entry (a base's v entries take an unbounded base q entry);
+        # with bases whose q and v have the same size the layouts agree and no gather is needed.
+        v_of_q = np.zeros(system.nv, dtype=int)
+        for qs, vs in ((system.q_arm_a, system.v_arm_a), (system.q_arm_b, system.v_arm_b)):
+            v_of_q[vs] = np.arange(qs.start, qs.stop)
+        for qs, vs in ((system.q_base_a, system.v_base_a), (system.q_base_b, system.v_base_b)):
+            v_of_q[vs] = qs.start
+        self._gather = None if np.array_equal(v_of_q, np.arange(nq)) else v_of_q
 
     def bounds(self, kin, dt, v_prev):
-        g, k = self.gain, 1.0 / dt
-        for qs, vs, qlo, qhi, d in self._arms:
-            q = kin.q[qs]
-            # d = q_lo - q is <= 0 inside: max(g d, d) is g d inside, the whole d outside.
-            np.subtract(qlo, q, out=d)
-            np.maximum(d * g, d, out=self.lo[vs])
-            # d = q_hi - q is >= 0 inside: min(g d, d) is g d inside, the whole d outside.
-            np.subtract(qhi, q, out=d)
-            np.minimum(d * g, d, out=self.hi[vs])
-            self.lo[vs] *= k
-            self.hi[vs] *= k
-        return self.lo, self.hi
+        k = 1.0 / dt
+        d, t = self._d, self._t
+        # d = [q_lo - q; q_hi - q] / dt: <= 0 and >= 0 inside the limits.
+        np.subtract(self._q_box, kin.q, out=d)
+        d *= k
+        np.multiply(d, self.gain, out=t)
+        out = self.box if self._gather is None else d
+        # Inside, the gain scales the step (g d); outside, the whole violation d is corrected:
+        # max(g d, d) on the lower side, min(g d, d) on the upper.
+        np.maximum(t[0], d[0], out=out[0])
+        np.minimum(t[1], d[1], out=out[1])
+        if self._gather is not None:
+            np.take(d, self._gather, axis=1, out=self.box)
+        return self.box
 
 
 class AccelerationLimit(Limit):
@@ -122,4 +130,4 @@ class AccelerationLimit(Limit):
         step = self.a_max * dt
         np.subtract(v_prev, step, out=self.lo)
         np.add(v_prev, step, out=self.hi)
-        return self.lo, self.hi
+        return self.box

@@ -23,6 +23,8 @@ import pinocchio as pin
 from ..errors import DualArmError, check_vector
 from .base import Task
 
+_ZERO3 = np.zeros(3)
+
 
 def _check_pose(name: str, T) -> pin.SE3:
     """A copy of ``T`` if it is a finite, proper rigid transform; else a clear error.
@@ -36,17 +38,16 @@ def _check_pose(name: str, T) -> pin.SE3:
     x, y, z = T.translation.tolist()
     if not math.isfinite(a + b + c + d + e + f + g + h + i + x + y + z):
         raise DualArmError(f"argument '{name}' has non-finite entries (NaN or inf)")
-    # R^T R = I, column by column, and det R = +1 (no reflection).
+    # Rows r1, r2 orthonormal and r3 = r1 x r2: then R^T R = I and det R = +1 (no reflection).
     err = max(
-        abs(a * a + d * d + g * g - 1),
-        abs(b * b + e * e + h * h - 1),
-        abs(c * c + f * f + i * i - 1),
-        abs(a * b + d * e + g * h),
-        abs(a * c + d * f + g * i),
-        abs(b * c + e * f + h * i),
+        abs(a * a + b * b + c * c - 1),
+        abs(d * d + e * e + f * f - 1),
+        abs(a * d + b * e + c * f),
+        abs(b * f - c * e - g),
+        abs(c * d - a * f - h),
+        abs(a * e - b * d - i),
     )
-    det = a * (e * i - f * h) - b * (d * i - f * g) + c * (d * h - e * g)
-    if err > 1e-6 or det < 0:
+    if err > 1e-6:
         raise DualArmError(f"argument '{name}' has a rotation that is not orthonormal")
     return pin.SE3(T)
 
@@ -65,26 +66,36 @@ class PoseTarget:
     def __init__(self, max_speed: tuple[float, float] | None):
         self.goal: pin.SE3 | None = None
         self.current: pin.SE3 | None = None
-        self.twist = np.zeros(6)
         self.body_twist: pin.Motion | None = None  # the goal's twist in its own axes
         self.twist_age = 0.0
         self.max_speed = max_speed
         self.settled = True
+        self._rotation = pin.SE3.Identity()
 
     def set(self, T: pin.SE3, twist) -> None:
         self.goal = T
-        self.twist[:] = 0.0 if twist is None else twist
-        self.body_twist = None
         self.twist_age = 0.0
-        if twist is not None and self.twist.any():
-            Rt = T.rotation.T
-            self.body_twist = pin.Motion(Rt @ self.twist[:3], Rt @ self.twist[3:])
+        if twist is None:
+            self.body_twist = None
+        else:
+            # The goal's body twist: both halves turned into the goal's own axes, R^T [v; w]
+            # (the action of the pure rotation; pin.Motion copies the caller's array).
+            rot = self._rotation
+            rot.rotation = T.rotation
+            self.body_twist = rot.actInv(pin.Motion(twist))
         if self.current is None or self.max_speed is None:
             # The first goal is taken as given (known limitation: not rate-limited).
-            self.current = pin.SE3(T)
+            self.current = T
             self.settled = True
         else:
             self.settled = False
+
+    @property
+    def twist(self) -> np.ndarray:
+        """The goal's feed-forward twist as given (parent-frame axes), zeros if none."""
+        if self.body_twist is None:
+            return np.zeros(6)
+        return self.goal.rotation.dot(self.body_twist.vector.reshape(2, 3).T).T.ravel()
 
     def feed_forward(self, dt: float) -> pin.Motion | None:
         """The goal's body twist while it is fresh, else None."""
@@ -100,21 +111,12 @@ class PoseTarget:
         if self.settled:
             return False
         vmax, wmax = self.max_speed
-        # A goal within half of one tick's budget (the common case when a trajectory streams
-        # targets) is taken at once, without the log6 below. The angle comes from the trace.
-        dp = self.goal.translation - self.current.translation
-        cos_angle = (float(np.vdot(self.current.rotation, self.goal.rotation)) - 1.0) * 0.5
-        if float(dp @ dp) <= (0.5 * vmax * dt) ** 2 and cos_angle >= math.cos(
-            min(math.pi, 0.5 * wmax * dt)
-        ):
-            self.current = pin.SE3(self.goal)
-            self.settled = True
-            return False
         d = pin.log6(self.current.actInv(self.goal)).vector
-        lin, ang = math.sqrt(d[:3] @ d[:3]), math.sqrt(d[3:] @ d[3:])
+        x, y, z, a, b, c = d.tolist()
+        lin, ang = math.sqrt(x * x + y * y + z * z), math.sqrt(a * a + b * b + c * c)
         scale = min(1.0, vmax * dt / lin if lin > 0 else 1.0, wmax * dt / ang if ang > 0 else 1.0)
         if scale >= 1.0:
-            self.current = pin.SE3(self.goal)
+            self.current = self.goal  # goals are private copies: sharing one is safe
             self.settled = True
             return False
         self.current = self.current * pin.exp6(scale * d)
@@ -136,13 +138,10 @@ class _PoseTask(Task):
         self.axis_weights = np.broadcast_to(np.asarray(axis_weights, float), (6,)).copy()
         self.target = PoseTarget(max_target_speed)
         self.error = np.zeros(6)
-        self.position_error = 0.0
-        self.rotation_error = 0.0
-        self._body = None
+        self._E: pin.SE3 | None = None
 
     def bind(self, system) -> int:
         self.nrows = 6
-        self._body = np.zeros((6, system.nv))
         return 6
 
     def row_weights(self, weight):
@@ -162,21 +161,22 @@ class _PoseTask(Task):
         self.target.set(T, twist)
         self.active = True
 
-    def _pose_and_jacobian(self, kin):
+    def _pose(self, kin) -> pin.SE3:
+        """The pose this task controls, from the tick's kinematics."""
+        raise NotImplementedError
+
+    def _body_map(self, kin) -> tuple[np.ndarray, np.ndarray]:
+        """``(Op, J)`` with ``Op @ J`` the (6, nv) map from v to the pose's body twist."""
         raise NotImplementedError
 
     def compute(self, kin, dt: float) -> None:
-        R, p, J = self._pose_and_jacobian(kin)
-        if self.target.current is None:  # no target yet: hold where we are
-            self.target.set(pin.SE3(R.copy(), p.copy()), None)
-        lagging = self.target.advance(dt)
-        Tt = self.target.current
-        E = Tt.actInv(pin.SE3(R, p))
-        e = pin.log6(E).vector
-        self.error[:] = e
-        dp = p - Tt.translation
-        self.position_error = math.sqrt(dp @ dp)
-        self.rotation_error = math.sqrt(e[3:] @ e[3:])
+        T = self._pose(kin)
+        tgt = self.target
+        if tgt.current is None:  # no target yet: hold where we are
+            tgt.set(pin.SE3(T), None)
+        lagging = tgt.advance(dt)
+        E = self._E = tgt.current.actInv(T)
+        e = self.error = pin.log6(E).vector
         if not self.active:
             self.A[:] = 0.0
             self.b[:] = 0.0
@@ -184,25 +184,39 @@ class _PoseTask(Task):
             return
         # Damping that grows with the error (Levenberg-Marquardt): negligible near the target,
         # it keeps a far or unreachable target from driving a stretched arm into chatter.
-        excess = float(e @ e) - self.lm_threshold**2
+        excess = float(e.dot(e)) - self.lm_threshold**2
         if excess > 0.0 and self.lm_damping:
-            w = self.sqrt_weight
-            self.lm = self.lm_damping * excess * float(w @ w) / 6.0
+            self.lm = self.lm_damping * excess * self._mean_weight
         else:
             self.lm = 0.0
         Jl = pin.Jlog6(E)
-        body = self._body
-        Rt = R.T
-        np.matmul(Rt, J[:3], out=body[:3])
-        np.matmul(Rt, J[3:], out=body[3:])
-        np.matmul(Jl, body, out=self.A)
+        Op, J = self._body_map(kin)
+        np.matmul(Jl.dot(Op), J, out=self.A)
         np.multiply(e, -self.gain, out=self.b)
-        nu_star = self.target.feed_forward(dt)
+        nu_star = tgt.feed_forward(dt)
         if nu_star is not None and not lagging:
-            self.b += Jl @ E.actInv(nu_star).vector
+            self.b += Jl.dot(E.actInv(nu_star).vector)
+
+    def set_weight(self, weight) -> None:
+        super().set_weight(weight)
+        w = self.sqrt_weight
+        self._mean_weight = float(w @ w) / 6.0
 
     def error_norms(self) -> tuple[float, float]:
-        return self.position_error, self.rotation_error
+        """``(|p - p*|, |log3(R*^T R)|)``: E's translation is ``R*^T (p - p*)``, same norm."""
+        if self._E is None:
+            return 0.0, 0.0
+        x, y, z = self._E.translation.tolist()
+        a, b, c = self.error[3:].tolist()
+        return math.sqrt(x * x + y * y + z * z), math.sqrt(a * a + b * b + c * c)
+
+    @property
+    def position_error(self) -> float:
+        return self.error_norms()[0]
+
+    @property
+    def rotation_error(self) -> float:
+        return self.error_norms()[1]
 
 
 class RelativePoseTask(_PoseTask):
@@ -243,6 +257,7 @@ class RelativePoseTask(_PoseTask):
         self.hard = hard
         self.slack_penalty = float(slack_penalty)
         self.form = form
+        self._op = np.zeros((6, 12))
         super().__init__(gain, weight, axis_weights, max_target_speed, lm_damping)
 
     def row_weights(self, weight):
@@ -252,8 +267,20 @@ class RelativePoseTask(_PoseTask):
         self.hard = bool(hard)
         self.set_weight(self._weight_arg)
 
-    def _pose_and_jacobian(self, kin):
-        return kin.R23, kin.p23, kin.JR
+    def _pose(self, kin) -> pin.SE3:
+        return kin.T23
+
+    def _body_map(self, kin):
+        # The body twist of {3} relative to {2}, in {3}: 3Omega2 JR.
+        if kin.form != "exact":
+            return pin.SE3(kin.T23.rotation.T, _ZERO3).action, kin.JR
+        # Exact: JR = 2Omega0 [-X(0p3 - 0p2) W_A, W_B] (system.relative_jacobian_into), so
+        # 3Omega2 JR = [-Ad(3R0, 3p2) W_A, Ad(3R0, 0) W_B] with 3p2 = (2T3^-1).translation.
+        R30 = kin.b.T_we.rotation.T
+        Op = self._op
+        np.negative(pin.SE3(R30, kin.T23.inverse().translation).action, out=Op[:, 0:6])
+        Op[:, 6:12] = pin.SE3(R30, _ZERO3).action
+        return Op, kin.W
 
 
 class FramePoseTask(_PoseTask):
@@ -276,5 +303,9 @@ class FramePoseTask(_PoseTask):
     ):
         super().__init__(gain, weight, axis_weights, max_target_speed, lm_damping)
 
-    def _pose_and_jacobian(self, kin):
-        return kin.a.R_we, kin.a.p_we, kin.J_ref
+    def _pose(self, kin) -> pin.SE3:
+        return kin.a.T_we
+
+    def _body_map(self, kin):
+        # A's end-effector body twist: 2Omega0 W_A.
+        return pin.SE3(kin.a.T_we.rotation.T, _ZERO3).action, kin.W[0:6]
