@@ -319,26 +319,16 @@ class Controller:
                 prob.lo[i] = prob.hi[i] = val
             prob.compute_inequalities(kin, self.dt)
             ts = time.perf_counter()  # solve time: the QP(s) alone, not the rows
-            v, status = self._solve_qp()
+            v, status = self._solve_with_fallback()
             if v is None and self.collision is not None and self.collision.relax():
                 # Deep in penetration several push-apart rows can conflict: relaxed to what
                 # the box's own point nearest zero meets, the QP is feasible for certain.
                 for s in self._solvers.values():
                     s.reset()
-                v, status = self._solve_qp()
-                self._strict_note = "collision rows relaxed to stay feasible"
-            named = isinstance(self._solver_arg, str) and self._solver_arg != "daqp"
-            if v is None and named and not status.startswith("timeout"):
-                # An iterative backend that stalls on a degenerate QP (every bound active, a
-                # singular pose): this tick, DAQP's exact active set gets a second try.
-                first = status
-                self._fallback = True
-                try:
-                    v, status = self._solve_qp()
-                finally:
-                    self._fallback = False
-                if v is not None:
-                    self._strict_note = f"{first}; solved by the daqp fallback"
+                v, status = self._solve_with_fallback()
+                self._strict_note = "; ".join(
+                    x for x in ("collision rows relaxed to stay feasible", self._strict_note) if x
+                )
         solve_time = time.perf_counter() - ts
         if v is not None and self.solve_timeout is not None and solve_time > self.solve_timeout:
             took, budget = solve_time * 1e3, self.solve_timeout * 1e3
@@ -374,6 +364,24 @@ class Controller:
             self._solvers[key] = s
         return s
 
+    def _solve_with_fallback(self):
+        """The QP(s) of this tick; a named iterative backend that fails gets a DAQP retry."""
+        v, status = self._solve_qp()
+        named = isinstance(self._solver_arg, str) and self._solver_arg != "daqp"
+        if v is None and named and not status.startswith("timeout"):
+            # An iterative backend that stalls on a degenerate QP (every bound active, a
+            # singular pose) or returns a wrong polished active set: DAQP's exact active set
+            # gets a second try, this tick.
+            first = status
+            self._fallback = True
+            try:
+                v, status = self._solve_qp()
+            finally:
+                self._fallback = False
+            if v is not None:
+                self._strict_note = f"{first}; solved by the daqp fallback"
+        return v, status
+
     def _ineq(self):
         p = self.problem
         return (p.C, p.cl, p.cu) if p.n_in else (None, None, None)
@@ -405,14 +413,28 @@ class Controller:
         """Weighted rows of one level, without the rows whose weight is zero."""
         p = self.problem
         keep = p.s[level_slice] > 0
+        if keep.all():  # the common case: views, no copies
+            return p.sM[level_slice], p.sr[level_slice]
         return p.sM[level_slice][keep], p.sr[level_slice][keep]
+
+    @staticmethod
+    def _least_norm(A: np.ndarray, b: np.ndarray) -> np.ndarray:
+        """``A^+ b`` for a wide ``A`` (eq. 18's secondary), by damped normal equations.
+
+        ``A^T (A A^T + lam I)^-1 b`` with ``lam = 1e-12 trace(A A^T)``: the pseudo-inverse to
+        rounding wherever ``A`` is not within 1e-6 of singular, and bounded (the damped
+        least-squares gain) where it is, at a third of the cost of an SVD.
+        """
+        G = A.dot(A.T)
+        G.flat[:: G.shape[0] + 1] += 1e-12 * G.trace() + 1e-300
+        return A.T.dot(np.linalg.solve(G, b))
 
     def _solve_strict(self):
         p = self.problem
         nv = self.system.nv
         C, cl, cu = self._ineq()
         eps = self.strict_epsilon
-        eq_A, eq_b = np.zeros((0, nv)), np.zeros(0)
+        eq_A = eq_b = None
         v = None
         best = None  # the solution of the last level that solved: feasible for every limit
         for level in (self._l1, self._l2, self._l3):
@@ -423,14 +445,13 @@ class Controller:
                 continue
             if level is self._l2 and self.secondary == "projected":
                 # eq. (18): the secondary's own least-norm solution, projected onto level 1.
-                target = np.linalg.lstsq(A, b, rcond=1e-10)[0]
-                H, g = self._eye, -target
+                H, g = self._eye, -self._least_norm(A, b)
             else:
-                H = A.T @ A + (eps + p.lm(level)) * self._eye
-                g = -(A.T @ b)
-            E = eq_A if eq_A.shape[0] else None
-            e = eq_b if eq_A.shape[0] else None
-            v, status = self._solver(eq_A.shape[0], p.n_in).solve(H, g, p.lo, p.hi, E, e, C, cl, cu)
+                H = A.T.dot(A)
+                H.flat[:: nv + 1] += eps + p.lm(level)
+                g = -A.T.dot(b)
+            n_eq = 0 if eq_A is None else eq_A.shape[0]
+            v, status = self._solver(n_eq, p.n_in).solve(H, g, p.lo, p.hi, eq_A, eq_b, C, cl, cu)
             if v is None:
                 if best is None:
                     return None, status
@@ -444,8 +465,8 @@ class Controller:
             best = v
             if level is self._l2 and self.secondary == "projected":
                 return v, OK  # unique: nothing is left for level 3
-            eq_A = np.vstack([eq_A, A])
-            eq_b = np.concatenate([eq_b, A @ v])
+            eq_A = A if eq_A is None else np.vstack([eq_A, A])
+            eq_b = A.dot(v) if eq_b is None else np.concatenate([eq_b, A.dot(v)])
         if best is None:  # no task has rows: stand still within the box
             best = np.minimum(np.maximum(np.zeros(nv), p.lo), p.hi)
         return best, OK

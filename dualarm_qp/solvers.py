@@ -210,7 +210,23 @@ class OsqpSolver(QPSolver):
         if "solved" not in status.lower() or "inaccurate" in status.lower():
             self.reset()
             return None, f"{FAILED}: osqp {status}"
+        if not self._kkt_holds(H, g, res.x, res.y):
+            # Polishing guesses the active set from the ADMM iterate; a wrong guess can give a
+            # feasible but suboptimal point that OSQP still calls solved (measured: 0.2 rad/s
+            # off, stationarity residual 2.5e-3, with ten collision rows active).
+            self.reset()
+            return None, f"{FAILED}: osqp answer fails the KKT check (wrong polished active set)"
         return res.x, OK
+
+    def _kkt_holds(self, H, g, x: np.ndarray, y: np.ndarray) -> bool:
+        """Stationarity ``Hx + g + A^T y = 0`` and the multipliers' signs at their bounds."""
+        if np.abs(H.dot(x) + g + self._A.T.dot(y)).max() > 1e-5:
+            return False
+        Ax = self._A.dot(x)
+        slack = 1e-6 * (1.0 + np.abs(Ax))
+        push_up = (y > 1e-6) & (Ax < self._u - slack)  # y > 0 only on an active upper bound
+        push_down = (y < -1e-6) & (Ax > self._l + slack)
+        return not (push_up.any() or push_down.any())
 
     def reset(self):
         self._prob = None

@@ -139,26 +139,32 @@ def test_unreachable_target_no_exception_limits_held_error_to_reachable_minimum(
     ctrl.set_reference_target(None)
     errs = []
     unmet = 0
-    for _ in range(600):
+    goal = ctrl.relative_task.target.goal
+    for _ in range(900):
         v = ctrl.step(q)
         q = system.integrate(q, v, dt)
         pos_ok, vel_ok = within_limits(system, q, v)
         assert pos_ok and vel_ok
-        errs.append(ctrl.last.relative_position_error)
+        if ctrl.relative_task.target.settled:  # the tracked target has reached the goal
+            errs.append(ctrl.last.relative_position_error)
         unmet += ctrl.last.status == "task_unmet"
+    assert ctrl.relative_task.target.current is goal  # walked there at 1 m/s, in ~3 s
     errs = np.array(errs)
-    assert unmet > 0  # step() said the task was not met
+    assert len(errs) > 500
     if base == "fixed":
-        # The error decreases and settles at its minimum. With collision rows on, a pair that
-        # reaches d_s is pushed back out, which may cost the task a few micrometres at once.
+        assert unmet > 0  # step() said the task was not met
+        # Once the tracked target stands at the goal, the error decreases and settles at its
+        # minimum. With collision rows on, a pair that reaches d_s is pushed back out, which
+        # may cost the task a few micrometres at once.
         assert np.all(np.diff(errs) < (2e-5 if collision else 1e-6))
-        assert errs[-1] < errs[0] - 0.3
+        assert errs[-1] < 3.0 - 0.3  # the arms stretched toward it
         assert abs(errs[-1] - errs[-50]) < 1e-3
         assert errs[-1] > 0.3  # and it really is unreachable
         assert np.abs(v).max() < 1e-3  # settled at the optimum: no chatter at the limits
     else:
-        # Mobile bases can drive apart: the error keeps falling at the base speed limit.
-        assert errs[-1] < errs[0] - 1.0
+        # Mobile bases drive 3 m apart (at 0.5 m/s each they keep up with the tracked target's
+        # 1 m/s): the goal is reachable after all.
+        assert errs[-1] < 1e-3
 
 
 def test_strict_mode_equals_eq18_when_no_limit_is_active(systems):

@@ -315,11 +315,6 @@ def test_jump_by_metres_and_pi_is_rate_limited_without_velocity_spike(systems, b
     assert ctrl.last.solver_ok
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="BUG: the first target given to a fresh controller is taken at once "
-    "(PoseTarget.set sees current=None), so a far first target is not rate-limited",
-)
 def test_first_target_is_rate_limited_too(systems):
     system = systems["dual_ur5_omni", "fixed"]
     dt = 1e-2

@@ -67,10 +67,13 @@ def test_boxes_intersect_in_priority_order_and_never_empty(systems):
 
 def test_controller_reports_active_limits_by_name(systems):
     system = systems["dual_ur5_omni", "omni"]
-    ctrl = dq.Controller(system, dt=1e-2)
+    # Undamped (no Levenberg-Marquardt) and not rate-limited: a 2 m jump asks for it all at once.
+    task = dq.tasks.RelativePoseTask(lm_damping=0.0, max_target_speed=None)
+    ctrl = dq.Controller(system, dt=1e-2, tasks=[task])
     q = system.neutral()
     T = system.relative_pose(q)
     ctrl.set_relative_target(pin.SE3(T.rotation, T.translation + np.array([0.0, 0.0, 2.0])))
     ctrl.step(q)
-    assert ctrl.last.active_limits  # a 2 m jump saturates something
-    assert all(n in system.velocity_names for n in ctrl.last.active_limits)
+    active = ctrl.last.active_limits
+    assert active  # a 2 m jump saturates something
+    assert all(n in system.velocity_names for n in active)

@@ -88,6 +88,21 @@ def test_regular_configurations_are_not(arms, arm):
         assert sigma(arms[arm], with_joint(q, 5, 0.0))[-1] > 1e-2
 
 
+def goal_errors(ctrl) -> tuple[float, float, float]:
+    """Errors of the last step's pose to the goals given (not to the rate-limited targets
+    the tasks track): reference position, relative position and relative rotation."""
+    kin = ctrl.kin
+    rel_goal = ctrl.relative_task.target.goal
+    ref_goal = ctrl.reference_task.target.goal if ctrl.reference_task.active else None
+    rel = rel_rot = ref = 0.0
+    if rel_goal is not None:
+        rel = float(np.linalg.norm(kin.p23 - rel_goal.translation))
+        rel_rot = float(np.linalg.norm(pin.log3(rel_goal.rotation.T @ kin.R23)))
+    if ref_goal is not None:
+        ref = float(np.linalg.norm(kin.a.p_we - ref_goal.translation))
+    return ref, rel, rel_rot
+
+
 def run(system, ctrl, q, ticks):
     """Step ``ticks`` times; check finiteness and limits each tick. Returns q and a record.
 
@@ -110,9 +125,10 @@ def run(system, ctrl, q, ticks):
             np.where(dv * dv_prev < 0, np.minimum(abs(dv), abs(dv_prev)), 0).max()
         )
         dv_prev = dv
-        rec["ref"].append(ctrl.last.reference_position_error)
-        rec["rel"].append(ctrl.last.relative_position_error)
-        rec["rel_rot"].append(ctrl.last.relative_rotation_error)
+        ref, rel, rel_rot = goal_errors(ctrl)
+        rec["ref"].append(ref)
+        rec["rel"].append(rel)
+        rec["rel_rot"].append(rel_rot)
         rec["ok"].append(ctrl.last.solver_ok)
         v_prev = v
         q = system.integrate(q, v, ctrl.dt)

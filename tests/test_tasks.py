@@ -101,7 +101,7 @@ def test_target_rate_limit_follows_the_geodesic():
     t = PoseTarget(max_speed=(0.5, 1.0))
     start = pin.SE3.Identity()
     goal = pin.SE3(pin.exp3(np.array([0, 0, 1.0])), np.array([1.0, 0, 0]))
-    t.set(start, None)
+    t.start_at(start)
     t.set(goal, None)
     steps = 0
     while t.advance(0.01):

@@ -83,12 +83,19 @@ class PoseTarget:
             rot = self._rotation
             rot.rotation = T.rotation
             self.body_twist = rot.actInv(pin.Motion(twist))
-        if self.current is None or self.max_speed is None:
-            # The first goal is taken as given (known limitation: not rate-limited).
+        if self.max_speed is None:
             self.current = T
             self.settled = True
         else:
+            # Rate-limited from where the tracked target is, or, for a first goal, from the
+            # measured pose: the task starts ``current`` there in its next compute.
             self.settled = False
+
+    def start_at(self, T: pin.SE3) -> None:
+        """Track from pose ``T``: toward the goal if there is one, else hold ``T``."""
+        self.current = T
+        if self.goal is None:
+            self.goal, self.settled = T, True
 
     @property
     def twist(self) -> np.ndarray:
@@ -108,7 +115,7 @@ class PoseTarget:
 
     def advance(self, dt: float) -> bool:
         """Move ``current`` toward ``goal``; True while it lags (feed-forward is then off)."""
-        if self.settled:
+        if self.settled or self.current is None:
             return False
         vmax, wmax = self.max_speed
         d = pin.log6(self.current.actInv(self.goal)).vector
@@ -172,8 +179,10 @@ class _PoseTask(Task):
     def compute(self, kin, dt: float) -> None:
         T = self._pose(kin)
         tgt = self.target
-        if tgt.current is None:  # no target yet: hold where we are
-            tgt.set(pin.SE3(T), None)
+        if tgt.current is None:
+            # The first tick tracks from the measured pose: toward a goal given before it at
+            # the rate limit, or, with no goal yet, holding here.
+            tgt.start_at(pin.SE3(T))
         lagging = tgt.advance(dt)
         E = self._E = tgt.current.actInv(T)
         e = self.error = pin.log6(E).vector
@@ -183,8 +192,14 @@ class _PoseTask(Task):
             self.lm = 0.0
             return
         # Damping that grows with the error (Levenberg-Marquardt): negligible near the target,
-        # it keeps a far or unreachable target from driving a stretched arm into chatter.
-        excess = float(e.dot(e)) - self.lm_threshold**2
+        # it keeps a far or unreachable target from driving a stretched arm into chatter. While
+        # the tracked target still walks toward a far goal, the goal's distance counts: the
+        # small lag alone would leave a singular arm undamped (bang-bang at its limits).
+        sq = float(e.dot(e))
+        if lagging:
+            e_goal = pin.log6(tgt.goal.actInv(T)).vector
+            sq = max(sq, float(e_goal.dot(e_goal)))
+        excess = sq - self.lm_threshold**2
         if excess > 0.0 and self.lm_damping:
             self.lm = self.lm_damping * excess * self._mean_weight
         else:
