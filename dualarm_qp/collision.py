@@ -298,7 +298,6 @@ class CollisionModel:
                 for k in _ancestors(model, gi.joint):
                     a = v_arm[gi.robot].start + model.idx_vs[k]
                     self.vmask[g, a : a + model.nvs[k]] = 1.0
-        self._own = [r.model.createData() for r in robots]
         self.J = np.zeros((6, system.nv))  # world twist [v_O; w] of each robot, origin reference
 
         cand, self_pairs = select_pairs(self)
@@ -460,14 +459,13 @@ class CollisionModel:
         """
         system = self.system
         J = self.J
-        for st, robot, qs, va, vb, data in (
-            (kin.a, system.robot_a, system.q_arm_a, system.v_arm_a, system.v_base_a, self._own[0]),
-            (kin.b, system.robot_b, system.q_arm_b, system.v_arm_b, system.v_base_b, self._own[1]),
+        for st, robot, va, vb in (
+            (kin.a, system.robot_a, system.v_arm_a, system.v_base_a),
+            (kin.b, system.robot_b, system.v_arm_b, system.v_base_b),
         ):
-            Ja = pin.computeJointJacobians(robot.model, data, kin.q[qs])
-            np.matmul(pin.SE3(st.R_w1, st.p_w1).toActionMatrix(), Ja, out=J[:, va])
+            np.matmul(st.T_w1.action, st.J_joints, out=J[:, va])
             if robot.base.nv:
-                X = pin.SE3(_EYE3, st.p_w1).toActionMatrix()
+                X = pin.SE3(_EYE3, st.T_w1.translation).action
                 np.matmul(X, st.J_base, out=J[:, vb])
         return J
 

@@ -143,17 +143,19 @@ class RobotState:
     {1}, ``T_we``: end-effector in the world); the ``R_*``/``p_*`` properties return copies of
     their parts. ``W`` is the robot's whole-body Jacobian at its end-effector point, world axes:
     ``v_robot -> [0p_e_dot; 0w_e]`` (``[X(0p_e - 0p1) Jb, 0Omega1 JA]``, the per-robot half of
-    eq. 13). ``J_arm`` is ``JA`` (Pinocchio ``LOCAL_WORLD_ALIGNED`` in {1}) and ``J_base`` is
-    ``Jb``: base velocity -> twist ``[0p1_dot; 0w1]`` of {1}, world axes.
+    eq. 13). ``J_arm`` is ``JA`` (Pinocchio ``LOCAL_WORLD_ALIGNED`` in {1}), ``J_joints`` every
+    joint's column in {1} with {1}'s origin as reference (Pinocchio ``WORLD`` of the arm model),
+    and ``J_base`` is ``Jb``: base velocity -> twist ``[0p1_dot; 0w1]`` of {1}, world axes.
     """
 
-    __slots__ = ("J_arm", "T_w1", "T_we", "W", "_robot", "arm_view", "xy", "yaw")
+    __slots__ = ("J_arm", "J_joints", "T_w1", "T_we", "W", "_robot", "arm_view", "xy", "yaw")
 
     def __init__(self, robot: Robot, W: np.ndarray | None = None):
         self._robot = robot
         self.T_w1 = pin.SE3.Identity()
         self.T_we = pin.SE3.Identity()
         self.J_arm = np.zeros((6, robot.nv_arm))
+        self.J_joints = np.zeros((6, robot.nv_arm))
         self.W = np.zeros((6, robot.nv)) if W is None else W
         # The arm block's rows as (linear, angular) x 3, so one batched product rotates both.
         self.arm_view = self.W[:, robot.base.nv :].reshape(2, 3, robot.nv_arm)
@@ -258,7 +260,9 @@ class Robot:
         """Fill ``st`` from this robot's slice ``[base, arm]`` of q. One Pinocchio pass."""
         nb = self.base.nq
         model, data = self.model, self.data
-        pin.computeJointJacobians(model, data, q_robot[nb:])
+        # Every joint's Jacobian (Pinocchio WORLD frame of the arm model, i.e. {1} with its
+        # origin as reference); a copy, which the collision rows reuse.
+        st.J_joints = pin.computeJointJacobians(model, data, q_robot[nb:])
         T_1e = pin.updateFramePlacement(model, data, self.ee_id)  # a view into data: used once
         J = st.J_arm = pin.getFrameJacobian(model, data, self.ee_id, pin.LOCAL_WORLD_ALIGNED)
         if nb:
