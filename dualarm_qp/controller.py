@@ -209,8 +209,8 @@ class Controller:
             (lim for lim in self.limits if isinstance(lim, AccelerationLimit)), None
         )
         self._solver_arg = solver
-        self._solvers: dict[tuple[int, int, int], QPSolver] = {}
-        self._fallback_solvers: dict[tuple[int, int, int], QPSolver] = {}
+        self._solvers: dict[tuple, QPSolver] = {}
+        self._fallback_solvers: dict[tuple, QPSolver] = {}
         self._fallback = False  # True while a failed tick is retried with DAQP
         nv = system.nv
         self.v = np.zeros(nv)
@@ -350,18 +350,15 @@ class Controller:
         return self.v.copy()
 
     # -- solvers -----------------------------------------------------------------------------
-    def _solver(self, n_eq: int, n_in: int) -> QPSolver:
+    def _solver(self, n_eq: int, n_in: int, tag: str = "") -> QPSolver:
+        """The backend for one QP shape; ``tag`` keeps a second warm start for the same shape."""
         key = (self.system.nv, n_eq, n_in)
-        if self._fallback:
-            s = self._fallback_solvers.get(key)
-            if s is None:
-                s = self._fallback_solvers[key] = make_solver("daqp", *key)
-            return s
-        s = self._solvers.get(key)
+        pool = self._fallback_solvers if self._fallback else self._solvers
+        s = pool.get((*key, tag))
         if s is None:
-            arg = self._solver_arg
+            arg = "daqp" if self._fallback else self._solver_arg
             s = make_solver(arg, *key) if isinstance(arg, str) else arg(*key)
-            self._solvers[key] = s
+            pool[(*key, tag)] = s
         return s
 
     def _solve_with_fallback(self):
@@ -434,6 +431,10 @@ class Controller:
         nv = self.system.nv
         C, cl, cu = self._ineq()
         eps = self.strict_epsilon
+        if self.secondary == "projected" and self._l1 is not None and self._l2 is not None:
+            v = self._strict_projected_in_one(C, cl, cu)
+            if v is not None:
+                return v, OK
         eq_A = eq_b = None
         v = None
         best = None  # the solution of the last level that solved: feasible for every limit
@@ -470,6 +471,29 @@ class Controller:
         if best is None:  # no task has rows: stand still within the box
             best = np.minimum(np.maximum(np.zeros(nv), p.lo), p.hi)
         return best, OK
+
+    def _strict_projected_in_one(self, C, cl, cu):
+        """The common case of the projected hierarchy in one QP, or None to solve level by level.
+
+        When level 1 can be met exactly within the limits (its rows undamped), its optimum
+        satisfies ``A1 v = b1``, so level 2 may keep ``A1 v = b1`` directly instead of
+        ``A1 v = A1 v1``: the same solution, without solving level 1 first. If the limits do not
+        allow it, this QP is infeasible and the levels are solved one by one.
+        """
+        p = self.problem
+        if p.lm(self._l1) != 0.0:
+            return None
+        A1, b1 = self._rows(self._l1)
+        A2, b2 = self._rows(self._l2)
+        if A1.shape[0] == 0 or A2.shape[0] == 0:
+            return None
+        # Its own warm start: a failed attempt must not cost the level-by-level solves theirs.
+        solver = self._solver(A1.shape[0], p.n_in, tag="one")
+        target = self._least_norm(A2, b2)
+        v, _ = solver.solve(self._eye, -target, p.lo, p.hi, A1, b1, C, cl, cu)
+        if v is None:
+            return None
+        return np.minimum(np.maximum(v, p.lo), p.hi)
 
     def _solve_eq18(self):
         """``v = A1^+ b1 + (I - A1^+ A1) A2^+ b2`` over the components not imposed (eq. 18)."""
