@@ -167,6 +167,42 @@ def test_unreachable_target_no_exception_limits_held_error_to_reachable_minimum(
         assert errs[-1] < 1e-3
 
 
+@pytest.mark.parametrize("solver", ["proxsuite", "daqp"])
+def test_strict_in_one_qp_equals_level_by_level(systems, solver, monkeypatch):
+    """The one-QP shortcut of the projected hierarchy gives the level-by-level answer, with
+    limits active or not; where level 1 cannot be met, it is not taken."""
+    system = systems["dual_ur5_omni", "omni"]
+    rng = np.random.default_rng(5)
+    q = system.neutral()
+    taken = 0
+    for k in range(12):
+        # Small offsets (no limit active) up to large ones (velocity limits active, or not met).
+        scale = 0.002 * 4 ** (k % 6)
+        T = offset(system.relative_pose(q), rng.uniform(-scale, scale, 3))
+        R = offset(system.reference_pose(q), rng.uniform(-scale, scale, 3))
+        vs = []
+        for shortcut in (True, False):
+            ctrl = dq.Controller(system, hierarchy="strict", solver=solver, collision=False)
+            ctrl.relative_task.target.max_speed = None  # the QP of the offset itself
+            ctrl.reference_task.target.max_speed = None
+            hits = []
+            one = ctrl._strict_projected_in_one
+
+            def spy(*args, one=one, hits=hits, shortcut=shortcut):
+                hits.append(one(*args) if shortcut else None)
+                return hits[-1]
+
+            monkeypatch.setattr(ctrl, "_strict_projected_in_one", spy)
+            ctrl.set_relative_target(T)
+            ctrl.set_reference_target(R)
+            vs.append(ctrl.step(q))
+            assert ctrl.last.solver_ok, ctrl.last.message
+            if shortcut:
+                taken += hits[-1] is not None
+        assert np.abs(vs[0] - vs[1]).max() < 1e-6, k
+    assert 0 < taken < 12  # both paths were exercised
+
+
 def test_strict_mode_equals_eq18_when_no_limit_is_active(systems):
     for base in ("fixed", "omni", "diff_drive"):
         system = systems["dual_ur5_omni", base]
