@@ -391,13 +391,16 @@ class Controller:
                 v, status = self._solve_strict()
         except Exception as exc:  # a backend that raises is a failed solve, not a crash
             return None, f"failed: {type(exc).__name__}: {exc}"
-        if v is not None:  # a backend's malformed answer is a failure too, not a crash
+        if v is None:
+            return v, status
+        # A backend's malformed answer is a failure too, not a crash.
+        if not (type(v) is np.ndarray and v.dtype == np.float64):
             try:
                 v = np.asarray(v, dtype=float)
             except (TypeError, ValueError):
                 return None, f"failed: solver returned {type(v).__name__}, not a vector"
-            if v.shape != (self.system.nv,):
-                return None, f"failed: solver returned shape {v.shape}, not ({self.system.nv},)"
+        if v.shape != (self.system.nv,):
+            return None, f"failed: solver returned shape {v.shape}, not ({self.system.nv},)"
         return v, status
 
     def _solve_weighted(self):

@@ -84,6 +84,8 @@ class Problem:
 
     def lm(self, rows: slice | None = None) -> float:
         """Sum of the Levenberg-Marquardt damping of the tasks whose rows lie in ``rows``."""
+        if rows is None:
+            return sum(t.lm for t in self.tasks)
         total = 0.0
         for t, sl in zip(self.tasks, self.task_rows, strict=True):
             if rows is None or (sl.start >= rows.start and sl.stop <= rows.stop):

@@ -65,8 +65,12 @@ class Base:
     def body_displacement(self, vb: np.ndarray, dt: float) -> tuple[float, float, float]:
         return 0.0, 0.0, 0.0
 
-    def jacobian_into(self, out: np.ndarray, yaw: float, mount_world: np.ndarray) -> None:
-        """Write ``Jb`` (6 x nv): base velocity -> twist of the arm root in the world."""
+    def jacobian_into(self, out: np.ndarray, c: float, s: float, lever) -> None:
+        """Write the base's columns (6 x nv) at a point carried by the base, ``lever`` (x, y)
+        from the base's turning axis, world axes; ``c, s`` are the cosine and sine of its yaw.
+
+        At the arm root {1} (``lever`` = the mount, turned) this is ``Jb``: base velocity ->
+        twist of {1} in the world."""
 
 
 def _planar_step(qb: np.ndarray, dx: float, dy: float, dyaw: float) -> np.ndarray:
@@ -99,13 +103,12 @@ class OmniBase(Base):
     def integrate(self, qb, vb, dt):
         return _planar_step(qb, *self.body_displacement(vb, dt))
 
-    def jacobian_into(self, out, yaw, mount_world):
+    def jacobian_into(self, out, c, s, lever):
         # Only these entries are ever non-zero; the rest stay as allocated (zeros).
-        c, s = math.cos(yaw), math.sin(yaw)
         out[0, 0], out[1, 0] = c, s
         out[0, 1], out[1, 1] = -s, c
-        # Turning the base moves the arm root on its lever arm: z x m.
-        out[0, 2], out[1, 2], out[5, 2] = -mount_world[1], mount_world[0], 1.0
+        # Turning the base moves the point on its lever arm: z x lever.
+        out[0, 2], out[1, 2], out[5, 2] = -lever[1], lever[0], 1.0
 
 
 class DiffDriveBase(Base):
@@ -123,10 +126,9 @@ class DiffDriveBase(Base):
     def integrate(self, qb, vb, dt):
         return _planar_step(qb, *self.body_displacement(vb, dt))
 
-    def jacobian_into(self, out, yaw, mount_world):
-        c, s = math.cos(yaw), math.sin(yaw)
+    def jacobian_into(self, out, c, s, lever):
         out[0, 0], out[1, 0] = c, s
-        out[0, 1], out[1, 1], out[5, 1] = -mount_world[1], mount_world[0], 1.0
+        out[0, 1], out[1, 1], out[5, 1] = -lever[1], lever[0], 1.0
 
 
 def make_base(kind: str, placement, linear: float = 0.5, angular: float = 1.0) -> Base:
@@ -183,7 +185,8 @@ class RobotState:
         out = np.zeros((6, base.nv))
         if base.nv:
             p = self.T_w1.translation
-            base.jacobian_into(out, self.yaw, (p[0] - self.xy[0], p[1] - self.xy[1]))
+            lever = (p[0] - self.xy[0], p[1] - self.xy[1])
+            base.jacobian_into(out, math.cos(self.yaw), math.sin(self.yaw), lever)
         return out
 
 
@@ -250,10 +253,13 @@ class Robot:
 
     def _base_to_world(self, x: float, y: float, yaw: float) -> pin.SE3:
         """``0T1``: the arm root in the world, for a base at ``(x, y, yaw)``."""
-        # A yaw-only quaternion written in place: cheaper than building a rotation matrix.
+        return self._yaw_to_world(x, y, math.sin(0.5 * yaw), math.cos(0.5 * yaw))
+
+    def _yaw_to_world(self, x: float, y: float, sh: float, ch: float) -> pin.SE3:
+        # A yaw-only quaternion (sin, cos of half the yaw) written in place: cheaper than
+        # building a rotation matrix.
         xyzquat = self._xyzquat
-        xyzquat[0], xyzquat[1] = x, y
-        xyzquat[5], xyzquat[6] = math.sin(0.5 * yaw), math.cos(0.5 * yaw)
+        xyzquat[0], xyzquat[1], xyzquat[5], xyzquat[6] = x, y, sh, ch
         return pin.XYZQUATToSE3(xyzquat) * self.mount
 
     def update(self, q_robot: np.ndarray, st: RobotState) -> RobotState:
@@ -268,14 +274,16 @@ class Robot:
         if nb:
             x, y, yaw = q_robot[:3].tolist()
             st.xy, st.yaw = (x, y), yaw
-            st.T_w1 = self._base_to_world(x, y, yaw)
+            sh, ch = math.sin(0.5 * yaw), math.cos(0.5 * yaw)
+            st.T_w1 = self._yaw_to_world(x, y, sh, ch)
         T_we = st.T_we = st.T_w1 * T_1e
         # Arm columns of W: 0Omega1 JA, both 3-row halves in one batched product.
         np.matmul(st.T_w1.rotation, J.reshape(2, 3, -1), out=st.arm_view)
         if self.base.nv:
             # Base columns at the end-effector point: the base's lever arm is p_e - (x, y).
-            p = T_we.translation
-            self.base.jacobian_into(st.W, st.yaw, (p[0] - st.xy[0], p[1] - st.xy[1]))
+            px, py, _ = T_we.translation.tolist()
+            c, s = 1.0 - 2.0 * sh * sh, 2.0 * sh * ch  # cos and sin of the yaw
+            self.base.jacobian_into(st.W, c, s, (px - x, py - y))
         return st
 
     def integrate(self, q_robot: np.ndarray, v_robot: np.ndarray, dt: float) -> np.ndarray:

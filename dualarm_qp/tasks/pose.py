@@ -34,8 +34,8 @@ def _check_pose(name: str, T) -> pin.SE3:
     """
     if not isinstance(T, pin.SE3):
         raise DualArmError(f"argument '{name}' must be a pinocchio.SE3, got {type(T).__name__}")
-    a, b, c, d, e, f, g, h, i = T.rotation.ravel().tolist()
-    x, y, z = T.translation.tolist()
+    # One call for all twelve numbers: [[R, p], [0, 1]] row by row.
+    a, b, c, x, d, e, f, y, g, h, i, z = T.homogeneous.ravel().tolist()[:12]
     if not math.isfinite(a + b + c + d + e + f + g + h + i + x + y + z):
         raise DualArmError(f"argument '{name}' has non-finite entries (NaN or inf)")
     # Rows r1, r2 orthonormal and r3 = r1 x r2: then R^T R = I and det R = +1 (no reflection).
