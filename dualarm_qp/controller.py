@@ -53,6 +53,11 @@ from .tasks import (
 HIERARCHIES = ("weighted", "strict", "eq18")
 
 
+def _error(task, k: int) -> float:
+    """Part k of a pose task's (position, rotation) error, 0 without the task."""
+    return task.error_norms()[k] if task is not None else 0.0
+
+
 @dataclass
 class StepInfo:
     """What the last ``step()`` did. Updated in place every tick."""
@@ -79,25 +84,16 @@ class StepInfo:
     relative_task: object = field(default=None, repr=False)
     reference_task: object = field(default=None, repr=False)
 
-    @property
-    def relative_position_error(self) -> float:
-        """m, ``|2p3 - 2p3*|`` against the tracked target of the last step."""
-        return self.relative_task.error_norms()[0] if self.relative_task is not None else 0.0
-
-    @property
-    def relative_rotation_error(self) -> float:
-        """rad, ``|log3(2R3*^T 2R3)|``."""
-        return self.relative_task.error_norms()[1] if self.relative_task is not None else 0.0
-
-    @property
-    def reference_position_error(self) -> float:
-        """m, ``|0p2 - 0p2*|``."""
-        return self.reference_task.error_norms()[0] if self.reference_task is not None else 0.0
-
-    @property
-    def reference_rotation_error(self) -> float:
-        """rad."""
-        return self.reference_task.error_norms()[1] if self.reference_task is not None else 0.0
+    relative_position_error = property(
+        lambda self: _error(self.relative_task, 0), doc="m, |2p3 - 2p3*| to the tracked target"
+    )
+    relative_rotation_error = property(
+        lambda self: _error(self.relative_task, 1), doc="rad, |log3(2R3*^T 2R3)|"
+    )
+    reference_position_error = property(
+        lambda self: _error(self.reference_task, 0), doc="m, |0p2 - 0p2*|"
+    )
+    reference_rotation_error = property(lambda self: _error(self.reference_task, 1), doc="rad")
 
     @property
     def collision_pairs(self) -> list[tuple[str, str]]:
