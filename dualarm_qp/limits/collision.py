@@ -130,8 +130,8 @@ class CollisionLimit(Limit):
         d = self.distances = cm.rows(kin, rows)
         np.multiply(d - self.config.d_s, -self._scale, out=low)
         # v0: the point of the box nearest to zero (zero unless a limit imposes motion).
-        if self.box is not None:
-            np.clip(0.0, self.box[0], self.box[1], out=self._v0)
+        if self.box is not None:  # raw ufuncs: np.clip's wrapper costs more on a scalar
+            np.minimum(np.maximum(0.0, self.box[0], out=self._v0), self.box[1], out=self._v0)
         if self._v0.any():
             v0_rate = rows @ self._v0
             cap = v0_rate - (1e-3 + 0.02 * np.abs(v0_rate))  # a margin the solvers resolve
