@@ -272,7 +272,6 @@ class RelativePoseTask(_PoseTask):
         self.hard = hard
         self.slack_penalty = float(slack_penalty)
         self.form = form
-        self._op = np.zeros((6, 12))
         super().__init__(gain, weight, axis_weights, max_target_speed, lm_damping)
 
     def row_weights(self, weight):
@@ -286,16 +285,8 @@ class RelativePoseTask(_PoseTask):
         return kin.T23
 
     def _body_map(self, kin):
-        # The body twist of {3} relative to {2}, in {3}: 3Omega2 JR.
-        if kin.form != "exact":
-            return pin.SE3(kin.T23.rotation.T, _ZERO3).action, kin.JR
-        # Exact: JR = 2Omega0 [-X(0p3 - 0p2) W_A, W_B] (system.relative_jacobian_into), so
-        # 3Omega2 JR = [-Ad(3R0, 3p2) W_A, Ad(3R0, 0) W_B] with 3p2 = (2T3^-1).translation.
-        R30 = kin.b.T_we.rotation.T
-        Op = self._op
-        np.negative(pin.SE3(R30, kin.T23.inverse().translation).action, out=Op[:, 0:6])
-        Op[:, 6:12] = pin.SE3(R30, _ZERO3).action
-        return Op, kin.W
+        # The body twist of {3} relative to {2}, in {3}: 3Omega2 JR, with the tick's shared JR.
+        return pin.SE3(kin.T23.rotation.T, _ZERO3).action, kin.JR
 
 
 class FramePoseTask(_PoseTask):
