@@ -30,6 +30,7 @@ import numpy as np
 import pinocchio as pin
 
 from .errors import DualArmError, check_vector
+from .jit import kernel
 from .limits import (
     AccelerationLimit,
     BaseVelocityLimit,
@@ -51,6 +52,32 @@ from .tasks import (
 )
 
 HIERARCHIES = ("weighted", "strict", "eq18")
+
+
+@kernel
+def clip_into(v: np.ndarray, lo: np.ndarray, hi: np.ndarray, out: np.ndarray) -> bool:
+    """``out = min(max(v, lo), hi)``; False if v has a non-finite entry."""
+    finite = True
+    for i in range(v.shape[0]):
+        x = v[i]
+        finite = finite and math.isfinite(x)
+        out[i] = min(max(x, lo[i]), hi[i])
+    return finite
+
+
+@kernel
+def residual(M: np.ndarray, r: np.ndarray, s: np.ndarray, v: np.ndarray) -> tuple[float, float]:
+    """``(max |M_i v - r_i| over the rows of non-zero weight, max |r_i|)``."""
+    res = 0.0
+    rmax = 0.0
+    for i in range(M.shape[0]):
+        rmax = max(rmax, abs(r[i]))
+        if s[i] > 0.0:
+            acc = -r[i]
+            for j in range(M.shape[1]):
+                acc += M[i, j] * v[j]
+            res = max(res, abs(acc))
+    return res, rmax
 
 
 def _error(task, k: int) -> float:
@@ -305,6 +332,8 @@ class Controller:
             return self.v.copy()
         prob = self.problem
         prob.compute_rows(kin, self.dt)
+        if self.hierarchy != "weighted":
+            prob.scale_rows()  # the levels work on the weighted rows themselves
         self._strict_note = ""
         if self.hierarchy == "eq18":
             ts = time.perf_counter()
@@ -329,7 +358,16 @@ class Controller:
         if v is not None and self.solve_timeout is not None and solve_time > self.solve_timeout:
             took, budget = solve_time * 1e3, self.solve_timeout * 1e3
             v, status = None, f"timeout: solve took {took:.2f} ms > {budget:.2f} ms"
-        if v is None or not math.isfinite(sum(v.tolist())):
+        if v is not None and self.hierarchy != "eq18":
+            # Solver tolerances can overshoot a bound by ~1e-9: clip so limits hold exactly.
+            if not clip_into(v, prob.lo, prob.hi, self.v):
+                v, status = None, "failed: the solver returned non-finite velocities"
+        elif v is not None:
+            if math.isfinite(sum(v.tolist())):
+                self.v[:] = v
+            else:
+                v, status = None, "failed: non-finite velocities"
+        if v is None:
             self._safe_stop()
             kind = "solver_timeout" if status.startswith("timeout") else "solver_failed"
             info.failures += 1
@@ -337,11 +375,6 @@ class Controller:
                 s.reset()
             self._finish(info, kind, f"{status}; safe stop commanded", t0, solve_time, solved=False)
             return self.v.copy()
-        if self.hierarchy != "eq18":
-            # Solver tolerances can overshoot a bound by ~1e-9: clip so limits hold exactly.
-            np.minimum(np.maximum(v, prob.lo, out=self.v), prob.hi, out=self.v)
-        else:
-            self.v[:] = v
         self._finish(info, "ok", self._strict_note, t0, solve_time, solved=True)
         return self.v.copy()
 
@@ -530,14 +563,7 @@ class Controller:
         if solved and rel is not None and rel.active and self._l1 is not None:
             p = self.problem
             sl = self._rel_rows
-            # Six rows: Python scalars beat numpy's per-call overhead here.
-            b = p.r[sl].tolist()
-            res = p.M[sl].dot(self.v).tolist()
-            w = p.s[sl].tolist()
-            info.relative_residual = max(
-                (abs(x - y) for x, y, s in zip(res, b, w, strict=True) if s > 0), default=0.0
-            )
-            bmax = max(abs(y) for y in b)
+            info.relative_residual, bmax = residual(p.M[sl], p.r[sl], p.s[sl], self.v)
             # Met when the residual would leave less than 0.1 mm of steady-state error
             # (residual / K), or is within 1% of what the task asks.
             info.relative_task_met = info.relative_residual <= max(rel.gain * 1e-4, 1e-2 * bmax)

@@ -12,6 +12,49 @@ from __future__ import annotations
 
 import numpy as np
 
+from .jit import kernel
+
+
+@kernel
+def weighted_cost(
+    M: np.ndarray, r: np.ndarray, s: np.ndarray, lm: float, H: np.ndarray, g: np.ndarray
+) -> None:
+    """``H = M^T diag(s^2) M + lm I`` and ``g = -M^T diag(s^2) r``, skipping zero entries.
+
+    Row by row, as outer products: the posture, base and damping rows have one non-zero each,
+    so the cost of the whole stack is about that of the two 6-row pose tasks.
+    """
+    m, n = M.shape
+    H[:, :] = 0.0
+    g[:] = 0.0
+    for k in range(m):
+        w = s[k] * s[k]
+        if w == 0.0:
+            continue
+        for i in range(n):
+            a = w * M[k, i]
+            if a == 0.0:
+                continue
+            g[i] -= a * r[k]
+            for j in range(i, n):
+                H[i, j] += a * M[k, j]
+    for i in range(n):
+        H[i, i] += lm
+        for j in range(i + 1, n):
+            H[j, i] = H[i, j]
+
+
+@kernel
+def intersect(cur: np.ndarray, new: np.ndarray, out: np.ndarray) -> None:
+    """Clip box ``new`` (2, nv) into ``cur``: ``out = min(max(new, cur_lo), cur_hi)`` row-wise.
+
+    Never empty, and the earlier box wins where they conflict. ``out`` may alias ``cur``.
+    """
+    for i in range(new.shape[1]):
+        lo, hi = cur[0, i], cur[1, i]
+        out[0, i] = min(max(new[0, i], lo), hi)
+        out[1, i] = min(max(new[1, i], lo), hi)
+
 
 class Problem:
     def __init__(self, system, tasks, limits):
@@ -48,7 +91,6 @@ class Problem:
         self.cu = np.zeros(self.n_in)
         self.box = np.zeros((2, nv))
         self.lo, self.hi = self.box  # views: rows of the box
-        self._tmp = np.zeros((2, nv))
         self.H = np.zeros((nv, nv))
         self.g = np.zeros(nv)
         for lim in self.limits:
@@ -67,19 +109,18 @@ class Problem:
             for t, sl in zip(self.tasks, self.task_rows, strict=True):
                 self.s[sl] = t.sqrt_weight
             self._versions = versions
+
+    def scale_rows(self) -> None:
+        """``sM = diag(s) M`` and ``sr = diag(s) r``, the weighted rows the strict levels use."""
         np.multiply(self.M, self.s[:, None], out=self.sM)
         np.multiply(self.r, self.s, out=self.sr)
 
     def cost(self, rows: slice | None = None) -> tuple[np.ndarray, np.ndarray]:
         """``(H, g)`` of the weighted least squares over ``rows`` (all rows by default)."""
-        sM = self.sM if rows is None else self.sM[rows]
-        sr = self.sr if rows is None else self.sr[rows]
-        np.matmul(sM.T, sM, out=self.H)
-        np.matmul(sM.T, sr, out=self.g)
-        np.negative(self.g, out=self.g)
-        lm = self.lm(rows)
-        if lm:
-            self.H.flat[:: self.H.shape[0] + 1] += lm
+        if rows is None:
+            weighted_cost(self.M, self.r, self.s, self.lm(), self.H, self.g)
+        else:
+            weighted_cost(self.M[rows], self.r[rows], self.s[rows], self.lm(rows), self.H, self.g)
         return self.H, self.g
 
     def lm(self, rows: slice | None = None) -> float:
@@ -92,13 +133,6 @@ class Problem:
                 total += t.lm
         return total
 
-    @staticmethod
-    def _intersect(cur: np.ndarray, new, tmp: np.ndarray, out: np.ndarray) -> None:
-        """Clip the new box (2, nv) into the running one: never empty, the earlier box wins."""
-        # Both rows in two raw ufunc calls: np.clip's wrapper costs more than the arithmetic.
-        np.maximum(new, cur[0], out=tmp)
-        np.minimum(tmp, cur[1], out=out)
-
     def _merge_constant_boxes(self, nv: int) -> list:
         """Runs of consecutive constant limits become one precomputed (2, nv) box stage."""
         stages: list = []
@@ -106,7 +140,7 @@ class Problem:
             if lim.constant:
                 box = np.array(lim.bounds(None, 1.0, None), dtype=float)
                 if stages and isinstance(stages[-1], np.ndarray):
-                    self._intersect(stages[-1], box, np.empty((2, nv)), stages[-1])
+                    intersect(stages[-1], box, stages[-1])
                 else:
                     stages.append(box)
             else:
@@ -115,7 +149,7 @@ class Problem:
 
     def compute_bounds(self, kin, dt: float, v_prev: np.ndarray) -> None:
         """The box: every limit's bounds, intersected in priority order."""
-        box, tmp = self.box, self._tmp
+        box = self.box
         cur = None  # the running box; the first stage's own array until something is clipped
         for stage in self._stages:
             new = stage if isinstance(stage, np.ndarray) else stage.bounds(kin, dt, v_prev)
@@ -124,7 +158,7 @@ class Problem:
             if cur is None:
                 cur = new
                 continue
-            self._intersect(cur, new, tmp, box)
+            intersect(cur, new, box)
             cur = box
         if cur is None:
             box[0], box[1] = -np.inf, np.inf

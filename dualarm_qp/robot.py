@@ -31,6 +31,8 @@ import numpy as np
 import pinocchio as pin
 
 from .errors import ConfigError
+from .jit import kernel
+from .lie import mul
 
 BASE_TYPES = ("fixed", "omni", "diff_drive")
 
@@ -39,6 +41,7 @@ class Base:
     """A planar base. Subclasses fix the velocity coordinates."""
 
     kind = "fixed"
+    code = 0  # the kind, for the compiled kernels
     nq = 0
     nv = 0
     velocity_names: tuple[str, ...] = ()
@@ -71,6 +74,57 @@ class Base:
 
         At the arm root {1} (``lever`` = the mount, turned) this is ``Jb``: base velocity ->
         twist of {1} in the world."""
+        base_columns(self.code, out, c, s, lever[0], lever[1])
+
+
+@kernel
+def base_columns(code: int, out: np.ndarray, c: float, s: float, lx: float, ly: float) -> None:
+    """A mobile base's columns of a point's world twist (see :meth:`Base.jacobian_into`).
+
+    Only these entries are ever non-zero; the rest stay as allocated (zeros). Turning the base
+    moves the point on its lever arm ``(lx, ly)``: ``z x lever``.
+    """
+    if code == 1:  # omni: (vx, vy) in the base frame, then w_yaw
+        out[0, 0], out[1, 0] = c, s
+        out[0, 1], out[1, 1] = -s, c
+        out[0, 2], out[1, 2], out[5, 2] = -ly, lx, 1.0
+    elif code == 2:  # diff_drive: v_forward, then w_yaw
+        out[0, 0], out[1, 0] = c, s
+        out[0, 1], out[1, 1], out[5, 1] = -ly, lx, 1.0
+
+
+@kernel
+def place(
+    code: int, x: float, y: float, yaw: float, mount: np.ndarray, H_1e: np.ndarray,
+    J_arm: np.ndarray, H_w1: np.ndarray, H_we: np.ndarray, W: np.ndarray,
+) -> None:  # fmt: skip
+    """One robot's world poses and whole-body Jacobian, from its arm's own kinematics.
+
+    ``0T1 = (x, y, yaw) * mount`` (mobile bases; a fixed base's ``H_w1`` is left as given),
+    ``0T2 = 0T1 1T2``, and ``W = [X(0p2 - (x, y)) Jb, 0Omega1 JA]``: the per-robot half of
+    eq. (13), end-effector point, world axes.
+    """
+    c, s = math.cos(yaw), math.sin(yaw)
+    if code != 0:
+        for j in range(4):
+            H_w1[0, j] = c * mount[0, j] - s * mount[1, j]
+            H_w1[1, j] = s * mount[0, j] + c * mount[1, j]
+            H_w1[2, j] = mount[2, j]
+            H_w1[3, j] = mount[3, j]
+        H_w1[0, 3] += x
+        H_w1[1, 3] += y
+    mul(H_w1, H_1e, H_we)
+    nb = W.shape[1] - J_arm.shape[1]
+    for k in range(J_arm.shape[1]):
+        for i in range(3):
+            W[i, nb + k] = (
+                H_w1[i, 0] * J_arm[0, k] + H_w1[i, 1] * J_arm[1, k] + H_w1[i, 2] * J_arm[2, k]
+            )
+            W[i + 3, nb + k] = (
+                H_w1[i, 0] * J_arm[3, k] + H_w1[i, 1] * J_arm[4, k] + H_w1[i, 2] * J_arm[5, k]
+            )
+    if code != 0:
+        base_columns(code, W, c, s, H_we[0, 3] - x, H_we[1, 3] - y)
 
 
 def _planar_step(qb: np.ndarray, dx: float, dy: float, dyaw: float) -> np.ndarray:
@@ -90,6 +144,7 @@ def _se2_exp(vx: float, vy: float, w: float, dt: float) -> tuple[float, float, f
 
 class OmniBase(Base):
     kind = "omni"
+    code = 1
     nq = 3
     nv = 3
     velocity_names = ("vx", "vy", "w_yaw")
@@ -103,16 +158,10 @@ class OmniBase(Base):
     def integrate(self, qb, vb, dt):
         return _planar_step(qb, *self.body_displacement(vb, dt))
 
-    def jacobian_into(self, out, c, s, lever):
-        # Only these entries are ever non-zero; the rest stay as allocated (zeros).
-        out[0, 0], out[1, 0] = c, s
-        out[0, 1], out[1, 1] = -s, c
-        # Turning the base moves the point on its lever arm: z x lever.
-        out[0, 2], out[1, 2], out[5, 2] = -lever[1], lever[0], 1.0
-
 
 class DiffDriveBase(Base):
     kind = "diff_drive"
+    code = 2
     nq = 3
     nv = 2
     velocity_names = ("v_forward", "w_yaw")
@@ -126,10 +175,6 @@ class DiffDriveBase(Base):
     def integrate(self, qb, vb, dt):
         return _planar_step(qb, *self.body_displacement(vb, dt))
 
-    def jacobian_into(self, out, c, s, lever):
-        out[0, 0], out[1, 0] = c, s
-        out[0, 1], out[1, 1], out[5, 1] = -lever[1], lever[0], 1.0
-
 
 def make_base(kind: str, placement, linear: float = 0.5, angular: float = 1.0) -> Base:
     classes = {"fixed": Base, "omni": OmniBase, "diff_drive": DiffDriveBase}
@@ -141,42 +186,42 @@ def make_base(kind: str, placement, linear: float = 0.5, angular: float = 1.0) -
 class RobotState:
     """One robot's kinematics at one configuration, refreshed in place by :meth:`Robot.update`.
 
-    Poses are Pinocchio ``SE3`` (``T_w1``: arm root {1} in the world, ``T_1e``: end-effector in
-    {1}, ``T_we``: end-effector in the world); the ``R_*``/``p_*`` properties return copies of
-    their parts. ``W`` is the robot's whole-body Jacobian at its end-effector point, world axes:
-    ``v_robot -> [0p_e_dot; 0w_e]`` (``[X(0p_e - 0p1) Jb, 0Omega1 JA]``, the per-robot half of
-    eq. 13). ``J_arm`` is ``JA`` (Pinocchio ``LOCAL_WORLD_ALIGNED`` in {1}), ``J_joints`` every
-    joint's column in {1} with {1}'s origin as reference (Pinocchio ``WORLD`` of the arm model),
-    and ``J_base`` is ``Jb``: base velocity -> twist ``[0p1_dot; 0w1]`` of {1}, world axes.
+    Poses are 4x4 homogeneous arrays, filled in place (``H_w1``: arm root {1} in the world,
+    ``H_we``: end-effector in the world); ``T_w1``, ``T_we`` and ``T_1e`` give them as Pinocchio
+    ``SE3`` copies, and the ``R_*``/``p_*`` properties copies of their parts. ``W`` is the
+    robot's whole-body Jacobian at its end-effector point, world axes: ``v_robot ->
+    [0p_e_dot; 0w_e]`` (``[X(0p_e - 0p1) Jb, 0Omega1 JA]``, the per-robot half of eq. 13).
+    ``J_arm`` is ``JA`` (Pinocchio ``LOCAL_WORLD_ALIGNED`` in {1}), ``J_joints`` every joint's
+    column in {1} with {1}'s origin as reference (Pinocchio ``WORLD`` of the arm model), and
+    ``J_base`` is ``Jb``: base velocity -> twist ``[0p1_dot; 0w1]`` of {1}, world axes.
     """
 
-    __slots__ = ("J_arm", "J_joints", "T_w1", "T_we", "W", "_robot", "arm_view", "xy", "yaw")
+    __slots__ = ("H_w1", "H_we", "J_arm", "J_joints", "W", "_robot", "xy", "yaw")
 
     def __init__(self, robot: Robot, W: np.ndarray | None = None):
         self._robot = robot
-        self.T_w1 = pin.SE3.Identity()
-        self.T_we = pin.SE3.Identity()
+        self.H_w1 = np.eye(4)
+        self.H_we = np.eye(4)
         self.J_arm = np.zeros((6, robot.nv_arm))
         self.J_joints = np.zeros((6, robot.nv_arm))
         self.W = np.zeros((6, robot.nv)) if W is None else W
-        # The arm block's rows as (linear, angular) x 3, so one batched product rotates both.
-        self.arm_view = self.W[:, robot.base.nv :].reshape(2, 3, robot.nv_arm)
-        if not np.shares_memory(self.arm_view, self.W):
-            raise ValueError("argument 'W' must be a view whose rows can be split in place")
         self.yaw = 0.0
         self.xy = (0.0, 0.0)
+
+    T_w1 = property(lambda self: pin.SE3(self.H_w1), doc="``0T1``: the arm root in the world")
+    T_we = property(lambda self: pin.SE3(self.H_we), doc="``0T2``: the end-effector in the world")
 
     @property
     def T_1e(self) -> pin.SE3:
         """The end-effector in the arm root {1}: ``1T2``."""
         return self.T_w1.actInv(self.T_we)
 
-    R_w1 = property(lambda self: self.T_w1.rotation, doc="arm root {1} in the world")
-    p_w1 = property(lambda self: self.T_w1.translation)
+    R_w1 = property(lambda self: self.H_w1[:3, :3].copy(), doc="arm root {1} in the world")
+    p_w1 = property(lambda self: self.H_w1[:3, 3].copy())
     R_1e = property(lambda self: self.T_1e.rotation, doc="end-effector in {1}")
     p_1e = property(lambda self: self.T_1e.translation)
-    R_we = property(lambda self: self.T_we.rotation, doc="end-effector in the world")
-    p_we = property(lambda self: self.T_we.translation)
+    R_we = property(lambda self: self.H_we[:3, :3].copy(), doc="end-effector in the world")
+    p_we = property(lambda self: self.H_we[:3, 3].copy())
 
     @property
     def J_base(self) -> np.ndarray:
@@ -184,8 +229,7 @@ class RobotState:
         base = self._robot.base
         out = np.zeros((6, base.nv))
         if base.nv:
-            p = self.T_w1.translation
-            lever = (p[0] - self.xy[0], p[1] - self.xy[1])
+            lever = (self.H_w1[0, 3] - self.xy[0], self.H_w1[1, 3] - self.xy[1])
             base.jacobian_into(out, math.cos(self.yaw), math.sin(self.yaw), lever)
         return out
 
@@ -220,7 +264,7 @@ class Robot:
         self.ee_id = self.model.getFrameId(ee_frame)
         self.base = base
         self.mount = mount
-        self._xyzquat = np.array([0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0])
+        self.mount_H = mount.homogeneous.copy()
         self.mount_R = mount.rotation.copy()
         self.mount_p = mount.translation.copy()
         self._placement = tuple(float(v) for v in base.placement)
@@ -246,21 +290,15 @@ class Robot:
     def new_state(self, W: np.ndarray | None = None) -> RobotState:
         """A state to fill; ``W`` may be a (6, nv) view into a larger matrix."""
         st = RobotState(self, W)
-        st.xy, st.yaw = self._placement[:2], self._placement[2]
-        if self.base.nq == 0:
-            st.T_w1 = self._base_to_world(*self._placement)
+        x, y, yaw = self._placement
+        st.xy, st.yaw = (x, y), yaw
+        # The arm root's pose for the placement: constant for a fixed base.
+        c, s = math.cos(yaw), math.sin(yaw)
+        R = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+        base_pose = pin.SE3(R, np.array([x, y, 0.0]))
+        st.H_w1[:] = (base_pose * self.mount).homogeneous
+        st.H_we[:] = st.H_w1
         return st
-
-    def _base_to_world(self, x: float, y: float, yaw: float) -> pin.SE3:
-        """``0T1``: the arm root in the world, for a base at ``(x, y, yaw)``."""
-        return self._yaw_to_world(x, y, math.sin(0.5 * yaw), math.cos(0.5 * yaw))
-
-    def _yaw_to_world(self, x: float, y: float, sh: float, ch: float) -> pin.SE3:
-        # A yaw-only quaternion (sin, cos of half the yaw) written in place: cheaper than
-        # building a rotation matrix.
-        xyzquat = self._xyzquat
-        xyzquat[0], xyzquat[1], xyzquat[5], xyzquat[6] = x, y, sh, ch
-        return pin.XYZQUATToSE3(xyzquat) * self.mount
 
     def update(self, q_robot: np.ndarray, st: RobotState) -> RobotState:
         """Fill ``st`` from this robot's slice ``[base, arm]`` of q. One Pinocchio pass."""
@@ -269,21 +307,14 @@ class Robot:
         # Every joint's Jacobian (Pinocchio WORLD frame of the arm model, i.e. {1} with its
         # origin as reference); a copy, which the collision rows reuse.
         st.J_joints = pin.computeJointJacobians(model, data, q_robot[nb:])
-        T_1e = pin.updateFramePlacement(model, data, self.ee_id)  # a view into data: used once
+        H_1e = pin.updateFramePlacement(model, data, self.ee_id).homogeneous
         J = st.J_arm = pin.getFrameJacobian(model, data, self.ee_id, pin.LOCAL_WORLD_ALIGNED)
         if nb:
             x, y, yaw = q_robot[:3].tolist()
             st.xy, st.yaw = (x, y), yaw
-            sh, ch = math.sin(0.5 * yaw), math.cos(0.5 * yaw)
-            st.T_w1 = self._yaw_to_world(x, y, sh, ch)
-        T_we = st.T_we = st.T_w1 * T_1e
-        # Arm columns of W: 0Omega1 JA, both 3-row halves in one batched product.
-        np.matmul(st.T_w1.rotation, J.reshape(2, 3, -1), out=st.arm_view)
-        if self.base.nv:
-            # Base columns at the end-effector point: the base's lever arm is p_e - (x, y).
-            px, py, _ = T_we.translation.tolist()
-            c, s = 1.0 - 2.0 * sh * sh, 2.0 * sh * ch  # cos and sin of the yaw
-            self.base.jacobian_into(st.W, c, s, (px - x, py - y))
+        else:
+            (x, y), yaw = st.xy, st.yaw
+        place(self.base.code, x, y, yaw, self.mount_H, H_1e, J, st.H_w1, st.H_we, st.W)
         return st
 
     def integrate(self, q_robot: np.ndarray, v_robot: np.ndarray, dt: float) -> np.ndarray:

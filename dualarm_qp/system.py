@@ -22,11 +22,12 @@ import numpy as np
 import pinocchio as pin
 
 from .errors import DualArmError, check_vector
+from .jit import kernel
+from .lie import inv_mul
 from .robot import Robot, RobotState
 from .spatial import shift_rotate_matrix
 
 FORMS = ("exact", "paper", "no_wrench")
-_ZERO3 = np.zeros(3)
 
 
 class Kinematics:
@@ -38,7 +39,8 @@ class Kinematics:
         W: (12, nv) the two robots' whole-body Jacobians at their end points, world axes:
             rows 0-5 map v to A's end-effector twist ``[0p2_dot; 0w2]`` (A's columns only),
             rows 6-11 to B's tool twist ``[0p3_dot; 0w3]`` (B's columns only).
-        T23: B's tool {3} in A's end-effector frame {2} (``pin.SE3``); R23, p23 its parts.
+        H23: B's tool {3} in A's end-effector frame {2}, 4x4 homogeneous; ``T23`` gives it as a
+            ``pin.SE3``, R23 and p23 its parts (copies).
         J_ref: (6, nv) reference Jacobian, v -> [d/dt 0p2; 0w2]: a view of ``W[0:6]``.
         JR: (6, nv) relative Jacobian in the owner's form, composed on first use each tick.
     """
@@ -53,23 +55,23 @@ class Kinematics:
         self.W = np.zeros((12, nv))
         self.a: RobotState = system.robot_a.new_state(self.W[0:6, :nva])
         self.b: RobotState = system.robot_b.new_state(self.W[6:12, nva:])
-        self.T23 = pin.SE3.Identity()
-        self.relative_operators = np.zeros((6, 12))
+        self.H23 = np.eye(4)
         self.tick = 0  # bumped by every update: lazily composed quantities key on it
         self._JR = np.zeros((6, nv))
         self._jr_tick = -1
 
-    R23 = property(lambda self: self.T23.rotation)
-    p23 = property(lambda self: self.T23.translation)
-    R02 = property(lambda self: self.a.T_we.rotation)
-    p02 = property(lambda self: self.a.T_we.translation)
-    R03 = property(lambda self: self.b.T_we.rotation)
-    p03 = property(lambda self: self.b.T_we.translation)
+    T23 = property(lambda self: pin.SE3(self.H23))
+    R23 = property(lambda self: self.H23[:3, :3].copy())
+    p23 = property(lambda self: self.H23[:3, 3].copy())
+    R02 = property(lambda self: self.a.R_we)
+    p02 = property(lambda self: self.a.p_we)
+    R03 = property(lambda self: self.b.R_we)
+    p03 = property(lambda self: self.b.p_we)
 
     @property
     def R24(self) -> np.ndarray:
         """Robot B's arm root {4} in A's end-effector frame {2}."""
-        return self.a.T_we.rotation.T @ self.b.T_w1.rotation
+        return self.a.H_we[:3, :3].T @ self.b.H_w1[:3, :3]
 
     @property
     def J_ref(self) -> np.ndarray:
@@ -83,10 +85,10 @@ class Kinematics:
         return self._JR
 
     def relative_pose(self) -> pin.SE3:
-        return pin.SE3(self.T23)
+        return pin.SE3(self.H23)
 
     def reference_pose(self) -> pin.SE3:
-        return pin.SE3(self.a.T_we)
+        return pin.SE3(self.a.H_we)
 
 
 class DualArmSystem:
@@ -190,7 +192,7 @@ class DualArmSystem:
         kin.q[:] = q
         a = self.robot_a.update(q[self.q_slice_a], kin.a)
         b = self.robot_b.update(q[self.q_slice_b], kin.b)
-        kin.T23 = a.T_we.actInv(b.T_we)
+        inv_mul(a.H_we, b.H_we, kin.H23)
         kin.tick += 1
         return kin
 
@@ -212,7 +214,7 @@ class DualArmSystem:
 
     def tool_pose(self, q: np.ndarray) -> pin.SE3:
         """``0T3``: B's tool {3} in the world."""
-        return pin.SE3(self._kin(q).b.T_we)
+        return self._kin(q).b.T_we
 
     def relative_jacobian(self, q: np.ndarray, form: str = "exact") -> np.ndarray:
         """(6, nv) map v -> [d/dt 2p3; 2w3].
@@ -274,11 +276,39 @@ def relative_jacobian_into(
     if form != "exact":
         out[:] = composed_relative_jacobian(system, kin, form)
         return out
-    R20 = kin.a.T_we.rotation.T
-    ops = kin.relative_operators
-    np.negative(pin.SE3(R20, -kin.T23.translation).action, out=ops[:, 0:6])
-    ops[:, 6:12] = pin.SE3(R20, _ZERO3).action
-    return np.matmul(ops, kin.W, out=out)
+    exact_relative_jacobian(kin.a.H_we, kin.H23, kin.W, out)
+    return out
+
+
+@kernel
+def exact_relative_jacobian(H02: np.ndarray, H23: np.ndarray, W: np.ndarray, out: np.ndarray):
+    """``JR = [-Ad(2R0, -2p3) W_A, Ad(2R0, 0) W_B]`` (corrected eq. 13) into ``out`` (6, nv).
+
+    ``Ad(R, p) [v; w] = [R v + p x R w; R w]``. ``W_A`` (rows 0-5 of W) is zero in B's
+    columns and ``W_B`` (rows 6-11) in A's, so every column takes both halves.
+    """
+    px, py, pz = H23[0, 3], H23[1, 3], H23[2, 3]
+    for k in range(W.shape[1]):
+        # 2R0 = 0R2^T: column i of 0R2 dotted with each twist half.
+        u0 = H02[0, 0] * W[0, k] + H02[1, 0] * W[1, k] + H02[2, 0] * W[2, k]
+        u1 = H02[0, 1] * W[0, k] + H02[1, 1] * W[1, k] + H02[2, 1] * W[2, k]
+        u2 = H02[0, 2] * W[0, k] + H02[1, 2] * W[1, k] + H02[2, 2] * W[2, k]
+        w0 = H02[0, 0] * W[3, k] + H02[1, 0] * W[4, k] + H02[2, 0] * W[5, k]
+        w1 = H02[0, 1] * W[3, k] + H02[1, 1] * W[4, k] + H02[2, 1] * W[5, k]
+        w2 = H02[0, 2] * W[3, k] + H02[1, 2] * W[4, k] + H02[2, 2] * W[5, k]
+        b0 = H02[0, 0] * W[6, k] + H02[1, 0] * W[7, k] + H02[2, 0] * W[8, k]
+        b1 = H02[0, 1] * W[6, k] + H02[1, 1] * W[7, k] + H02[2, 1] * W[8, k]
+        b2 = H02[0, 2] * W[6, k] + H02[1, 2] * W[7, k] + H02[2, 2] * W[8, k]
+        c0 = H02[0, 0] * W[9, k] + H02[1, 0] * W[10, k] + H02[2, 0] * W[11, k]
+        c1 = H02[0, 1] * W[9, k] + H02[1, 1] * W[10, k] + H02[2, 1] * W[11, k]
+        c2 = H02[0, 2] * W[9, k] + H02[1, 2] * W[10, k] + H02[2, 2] * W[11, k]
+        # -(u - p23 x w) + b, and -w + c
+        out[0, k] = b0 - u0 + (py * w2 - pz * w1)
+        out[1, k] = b1 - u1 + (pz * w0 - px * w2)
+        out[2, k] = b2 - u2 + (px * w1 - py * w0)
+        out[3, k] = c0 - w0
+        out[4, k] = c1 - w1
+        out[5, k] = c2 - w2
 
 
 def composed_relative_jacobian(system: DualArmSystem, kin: Kinematics, form: str) -> np.ndarray:

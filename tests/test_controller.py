@@ -148,7 +148,7 @@ def test_unreachable_target_no_exception_limits_held_error_to_reachable_minimum(
         if ctrl.relative_task.target.settled:  # the tracked target has reached the goal
             errs.append(ctrl.last.relative_position_error)
         unmet += ctrl.last.status == "task_unmet"
-    assert ctrl.relative_task.target.current is goal  # walked there at 1 m/s, in ~3 s
+    assert ctrl.relative_task.target.current.isApprox(goal, 0.0)  # walked there at 1 m/s, ~3 s
     errs = np.array(errs)
     assert len(errs) > 500
     if base == "fixed":

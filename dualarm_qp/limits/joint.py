@@ -5,7 +5,24 @@ from __future__ import annotations
 import numpy as np
 
 from ..errors import DualArmError
+from ..jit import kernel
 from .base import Limit
+
+
+@kernel
+def position_bounds(
+    q_box: np.ndarray, q: np.ndarray, gain: float, rate: float, q_of_v: np.ndarray, out: np.ndarray
+) -> None:
+    """``out`` (2, nv): for each v entry i, with ``j = q_of_v[i]`` and ``d = (q_box[:, j] -
+    q[j]) rate`` (<= 0 and >= 0 inside the limits), ``max(gain d_lo, d_lo)`` and
+    ``min(gain d_hi, d_hi)``: inside, the gain scales the step; outside, the whole violation is
+    corrected. Unbounded entries (the bases) give infinite bounds."""
+    for i in range(out.shape[1]):
+        j = q_of_v[i]
+        lo = (q_box[0, j] - q[j]) * rate
+        hi = (q_box[1, j] - q[j]) * rate
+        out[0, i] = max(gain * lo, lo)
+        out[1, i] = min(gain * hi, hi)
 
 
 class _VelocityBox(Limit):
@@ -70,33 +87,17 @@ class JointPositionLimit(Limit):
 
     def bind(self, system) -> None:
         super().bind(system)
-        nq = system.nq
         self._q_box = np.vstack(system.position_limits())  # (2, nq); bases are unbounded
-        self._d = np.zeros((2, nq))
-        self._t = np.zeros((2, nq))
-        # The q entry behind each v entry (a base's v entries take an unbounded base q entry);
-        # with bases whose q and v have the same size the layouts agree and no gather is needed.
-        v_of_q = np.zeros(system.nv, dtype=int)
+        # The q entry behind each v entry (a base's v entries take an unbounded base q entry).
+        q_of_v = np.zeros(system.nv, dtype=np.int64)
         for qs, vs in ((system.q_arm_a, system.v_arm_a), (system.q_arm_b, system.v_arm_b)):
-            v_of_q[vs] = np.arange(qs.start, qs.stop)
+            q_of_v[vs] = np.arange(qs.start, qs.stop)
         for qs, vs in ((system.q_base_a, system.v_base_a), (system.q_base_b, system.v_base_b)):
-            v_of_q[vs] = qs.start
-        self._gather = None if np.array_equal(v_of_q, np.arange(nq)) else v_of_q
+            q_of_v[vs] = qs.start
+        self._q_of_v = q_of_v
 
     def bounds(self, kin, dt, v_prev):
-        k = 1.0 / dt
-        d, t = self._d, self._t
-        # d = [q_lo - q; q_hi - q] / dt: <= 0 and >= 0 inside the limits.
-        np.subtract(self._q_box, kin.q, out=d)
-        d *= k
-        np.multiply(d, self.gain, out=t)
-        out = self.box if self._gather is None else d
-        # Inside, the gain scales the step (g d); outside, the whole violation d is corrected:
-        # max(g d, d) on the lower side, min(g d, d) on the upper.
-        np.maximum(t[0], d[0], out=out[0])
-        np.minimum(t[1], d[1], out=out[1])
-        if self._gather is not None:
-            np.take(d, self._gather, axis=1, out=self.box)
+        position_bounds(self._q_box, kin.q, self.gain, 1.0 / dt, self._q_of_v, self.box)
         return self.box
 
 

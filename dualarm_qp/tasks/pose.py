@@ -21,42 +21,158 @@ import numpy as np
 import pinocchio as pin
 
 from ..errors import DualArmError, check_vector
+from ..jit import kernel
+from ..lie import exp6, inv_mul, jlog6_from, log6, mul
 from .base import Task
 
-_ZERO3 = np.zeros(3)
 
+@kernel
+def rigid_error(H: np.ndarray) -> float:
+    """How far the rotation of the pose ``H`` is from a proper rotation, or -1 if ``H`` has
+    non-finite entries.
 
-def _check_pose(name: str, T) -> pin.SE3:
-    """A copy of ``T`` if it is a finite, proper rigid transform; else a clear error.
-
-    Scalar arithmetic on the 12 numbers: this runs for every target of every tick, and numpy's
-    per-call overhead would cost more than the checks.
+    Rows r1, r2 orthonormal and r3 = r1 x r2: then R^T R = I and det R = +1 (no reflection).
     """
-    if not isinstance(T, pin.SE3):
-        raise DualArmError(f"argument '{name}' must be a pinocchio.SE3, got {type(T).__name__}")
-    # One call for all twelve numbers: [[R, p], [0, 1]] row by row.
-    a, b, c, x, d, e, f, y, g, h, i, z = T.homogeneous.ravel().tolist()[:12]
-    if not math.isfinite(a + b + c + d + e + f + g + h + i + x + y + z):
-        raise DualArmError(f"argument '{name}' has non-finite entries (NaN or inf)")
-    # Rows r1, r2 orthonormal and r3 = r1 x r2: then R^T R = I and det R = +1 (no reflection).
-    err = max(
-        abs(a * a + b * b + c * c - 1),
-        abs(d * d + e * e + f * f - 1),
+    s = 0.0
+    for i in range(3):
+        for j in range(4):
+            s += H[i, j]
+    if not math.isfinite(s):
+        return -1.0
+    a, b, c = H[0, 0], H[0, 1], H[0, 2]
+    d, e, f = H[1, 0], H[1, 1], H[1, 2]
+    g, h, i = H[2, 0], H[2, 1], H[2, 2]
+    return max(
+        abs(a * a + b * b + c * c - 1.0),
+        abs(d * d + e * e + f * f - 1.0),
         abs(a * d + b * e + c * f),
         abs(b * f - c * e - g),
         abs(c * d - a * f - h),
         abs(a * e - b * d - i),
     )
+
+
+def _check_pose(name: str, T) -> np.ndarray:
+    """``T`` as a fresh 4x4 homogeneous array if it is a finite, proper rigid transform; else a
+    clear error. (This runs for every target of every tick.)"""
+    if not isinstance(T, pin.SE3):
+        raise DualArmError(f"argument '{name}' must be a pinocchio.SE3, got {type(T).__name__}")
+    H = T.homogeneous  # a copy
+    err = rigid_error(H)
+    if err < 0.0:
+        raise DualArmError(f"argument '{name}' has non-finite entries (NaN or inf)")
     if err > 1e-6:
         raise DualArmError(f"argument '{name}' has a rotation that is not orthonormal")
-    return pin.SE3(T)
+    return H
+
+
+@kernel
+def walk_target(cur: np.ndarray, goal: np.ndarray, step_lin: float, step_ang: float) -> bool:
+    """Move pose ``cur`` toward ``goal`` along the SE(3) geodesic, by at most ``step_lin`` (m)
+    and ``step_ang`` (rad); True when it has arrived (``cur`` is then ``goal``)."""
+    D = np.empty((4, 4))
+    d = np.empty(6)
+    inv_mul(cur, goal, D)
+    log6(D, d)
+    lin = math.sqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2])
+    ang = math.sqrt(d[3] * d[3] + d[4] * d[4] + d[5] * d[5])
+    scale = 1.0
+    if lin > 0.0:
+        scale = min(scale, step_lin / lin)
+    if ang > 0.0:
+        scale = min(scale, step_ang / ang)
+    if scale >= 1.0:
+        cur[:, :] = goal
+        return True
+    for i in range(6):
+        d[i] *= scale
+    exp6(d, D)
+    N = np.empty((4, 4))
+    mul(cur, D, N)
+    cur[:, :] = N
+    return False
+
+
+@kernel
+def pose_rows(
+    T: np.ndarray, cur: np.ndarray, goal: np.ndarray, walk: bool, step_lin: float,
+    step_ang: float, J: np.ndarray, twist: np.ndarray, use_twist: bool, active: bool,
+    gain: float, lm_gain: float, lm_threshold2: float,
+    E: np.ndarray, e: np.ndarray, Jl: np.ndarray, A: np.ndarray, b: np.ndarray,
+) -> tuple[bool, float]:  # fmt: skip
+    """One pose task's tick (see the module docstring): ``(arrived, lm)``.
+
+    Walks the tracked target ``cur`` toward ``goal`` when ``walk``; then ``E = cur^-1 T``,
+    ``e = log6(E)``, ``Jl = Jlog6(E)``, the rows ``A = Jl Omega(R^T) J`` (R: T's rotation) and
+    ``b = -K e + Jl Ad(E^-1) nu*`` with the goal's body twist ``nu* = Omega(R*^T) twist``
+    (while the target walks, the feed-forward is off). ``lm`` is the Levenberg-Marquardt
+    damping, ``lm_gain (|e|^2 - threshold^2)`` beyond the threshold, with the goal's error
+    counting while the target lags.
+    """
+    arrived = walk and walk_target(cur, goal, step_lin, step_ang)
+    lagging = walk and not arrived
+    inv_mul(cur, T, E)
+    log6(E, e)
+    sq = 0.0
+    for i in range(6):
+        sq += e[i] * e[i]
+    if lagging:
+        D = np.empty((4, 4))
+        d = np.empty(6)
+        inv_mul(goal, T, D)
+        log6(D, d)
+        sq = max(sq, d[0] ** 2 + d[1] ** 2 + d[2] ** 2 + d[3] ** 2 + d[4] ** 2 + d[5] ** 2)
+    if not active:
+        A[:, :] = 0.0
+        b[:] = 0.0
+        return arrived, 0.0
+    lm = lm_gain * (sq - lm_threshold2) if sq > lm_threshold2 else 0.0
+    jlog6_from(e, Jl)
+    # Op = Jl Omega(R^T): each 3-column half of Jl times R^T.
+    Op = np.empty((6, 6))
+    for i in range(6):
+        for j in range(3):
+            Op[i, j] = Jl[i, 0] * T[j, 0] + Jl[i, 1] * T[j, 1] + Jl[i, 2] * T[j, 2]
+            Op[i, j + 3] = Jl[i, 3] * T[j, 0] + Jl[i, 4] * T[j, 1] + Jl[i, 5] * T[j, 2]
+    n = J.shape[1]
+    for i in range(6):
+        for k in range(n):
+            acc = 0.0
+            for j in range(6):
+                acc += Op[i, j] * J[j, k]
+            A[i, k] = acc
+    for i in range(6):
+        b[i] = -gain * e[i]
+    if use_twist and not lagging:
+        # nu* = R*^T [v; w] (the goal's own axes), then Ad(E^-1) nu* = [RE^T (v - pE x w); RE^T w].
+        nv = np.empty(3)
+        nw = np.empty(3)
+        for i in range(3):
+            nv[i] = goal[0, i] * twist[0] + goal[1, i] * twist[1] + goal[2, i] * twist[2]
+            nw[i] = goal[0, i] * twist[3] + goal[1, i] * twist[4] + goal[2, i] * twist[5]
+        px, py, pz = E[0, 3], E[1, 3], E[2, 3]
+        t0 = nv[0] - (py * nw[2] - pz * nw[1])
+        t1 = nv[1] - (pz * nw[0] - px * nw[2])
+        t2 = nv[2] - (px * nw[1] - py * nw[0])
+        x = np.empty(6)
+        for i in range(3):
+            x[i] = E[0, i] * t0 + E[1, i] * t1 + E[2, i] * t2
+            x[i + 3] = E[0, i] * nw[0] + E[1, i] * nw[1] + E[2, i] * nw[2]
+        for i in range(6):
+            acc = 0.0
+            for j in range(6):
+                acc += Jl[i, j] * x[j]
+            b[i] += acc
+    return arrived, lm
 
 
 class PoseTarget:
     """A pose goal, and the target the task tracks, which moves to the goal at bounded speed.
 
     ``max_speed = (linear m/s, angular rad/s)`` or None. A goal that jumps by metres is
-    approached along the SE(3) geodesic at that speed instead of in one tick.
+    approached along the SE(3) geodesic at that speed instead of in one tick. ``goal`` and
+    ``current`` read and set ``pin.SE3`` poses; the tick works on their 4x4 arrays
+    ``goal_H``, ``cur_H``.
     """
 
     # A feed-forward twist describes the goal's motion when it was given: once no new goal
@@ -64,70 +180,89 @@ class PoseTarget:
     twist_timeout = 0.1
 
     def __init__(self, max_speed: tuple[float, float] | None):
-        self.goal: pin.SE3 | None = None
-        self.current: pin.SE3 | None = None
-        self.body_twist: pin.Motion | None = None  # the goal's twist in its own axes
+        self.goal_H = np.eye(4)
+        self.cur_H = np.eye(4)
+        self.has_goal = False
+        self.has_current = False
+        self._goal: pin.SE3 | None = None  # goal_H as an SE3, made when first asked for
+        self._twist = np.zeros(6)  # the goal's twist as given, parent-frame axes
+        self.has_twist = False
         self.twist_age = 0.0
         self.max_speed = max_speed
         self.settled = True
-        self._rotation = pin.SE3.Identity()
 
-    def set(self, T: pin.SE3, twist) -> None:
-        self.goal = T
-        self.twist_age = 0.0
-        if twist is None:
-            self.body_twist = None
+    @property
+    def goal(self) -> pin.SE3 | None:
+        if not self.has_goal:
+            return None
+        if self._goal is None:
+            self._goal = pin.SE3(self.goal_H)
+        return self._goal
+
+    @goal.setter
+    def goal(self, T: pin.SE3 | None) -> None:
+        self.has_goal = T is not None
+        self._goal = None
+        if T is not None:
+            self.goal_H = T.homogeneous
+
+    @property
+    def current(self) -> pin.SE3 | None:
+        return pin.SE3(self.cur_H) if self.has_current else None
+
+    @current.setter
+    def current(self, T: pin.SE3 | None) -> None:
+        self.has_current = T is not None
+        if T is not None:
+            self.cur_H[:] = T.homogeneous
+
+    def set(self, T: pin.SE3 | np.ndarray, twist) -> None:
+        """New goal ``T`` (an SE3, or a 4x4 array the target may keep) and its twist or None."""
+        if isinstance(T, np.ndarray):
+            self.goal_H, self._goal, self.has_goal = T, None, True
         else:
-            # The goal's body twist: both halves turned into the goal's own axes, R^T [v; w]
-            # (the action of the pure rotation; pin.Motion copies the caller's array).
-            rot = self._rotation
-            rot.rotation = T.rotation
-            self.body_twist = rot.actInv(pin.Motion(twist))
+            self.goal = T
+        self.twist_age = 0.0
+        self.has_twist = twist is not None
+        if twist is not None:
+            self._twist[:] = twist
         if self.max_speed is None:
-            self.current = T
-            self.settled = True
+            self.cur_H[:] = self.goal_H
+            self.has_current = self.settled = True
         else:
             # Rate-limited from where the tracked target is, or, for a first goal, from the
             # measured pose: the task starts ``current`` there in its next compute.
             self.settled = False
 
-    def start_at(self, T: pin.SE3) -> None:
+    def start_at(self, T: pin.SE3 | np.ndarray) -> None:
         """Track from pose ``T``: toward the goal if there is one, else hold ``T``."""
-        self.current = T
-        if self.goal is None:
-            self.goal, self.settled = T, True
+        self.cur_H[:] = T if isinstance(T, np.ndarray) else T.homogeneous
+        self.has_current = True
+        if not self.has_goal:
+            self.goal_H = self.cur_H.copy()
+            self._goal, self.has_goal, self.settled = None, True, True
 
     @property
     def twist(self) -> np.ndarray:
         """The goal's feed-forward twist as given (parent-frame axes), zeros if none."""
-        if self.body_twist is None:
-            return np.zeros(6)
-        return self.goal.rotation.dot(self.body_twist.vector.reshape(2, 3).T).T.ravel()
+        return self._twist.copy() if self.has_twist else np.zeros(6)
 
-    def feed_forward(self, dt: float) -> pin.Motion | None:
-        """The goal's body twist while it is fresh, else None."""
-        if self.body_twist is None:
-            return None
+    def feed_forward(self, dt: float) -> bool:
+        """Age the goal's twist by ``dt``; True while it is fresh enough to feed forward."""
+        if not self.has_twist:
+            return False
         self.twist_age += dt
         if self.twist_age > self.twist_timeout:
-            self.body_twist = None
-        return self.body_twist
+            self.has_twist = False
+        return self.has_twist
 
     def advance(self, dt: float) -> bool:
         """Move ``current`` toward ``goal``; True while it lags (feed-forward is then off)."""
-        if self.settled or self.current is None:
+        if self.settled or not self.has_current:
             return False
         vmax, wmax = self.max_speed
-        d = pin.log6(self.current.actInv(self.goal)).vector
-        x, y, z, a, b, c = d.tolist()
-        lin, ang = math.sqrt(x * x + y * y + z * z), math.sqrt(a * a + b * b + c * c)
-        scale = min(1.0, vmax * dt / lin if lin > 0 else 1.0, wmax * dt / ang if ang > 0 else 1.0)
-        if scale >= 1.0:
-            self.current = self.goal  # goals are private copies: sharing one is safe
-            self.settled = True
-            return False
-        self.current = self.current * pin.exp6(scale * d)
-        return True
+        self.settled = walk_target(self.cur_H, self.goal_H, vmax * dt, wmax * dt)
+        return not self.settled
 
 
 class _PoseTask(Task):
@@ -145,7 +280,9 @@ class _PoseTask(Task):
         self.axis_weights = np.broadcast_to(np.asarray(axis_weights, float), (6,)).copy()
         self.target = PoseTarget(max_target_speed)
         self.error = np.zeros(6)
-        self._E: pin.SE3 | None = None
+        self.E = np.eye(4)  # cur^-1 T of the last compute
+        self._computed = False
+        self._Jl = np.zeros((6, 6))
 
     def bind(self, system) -> int:
         self.nrows = 6
@@ -162,66 +299,56 @@ class _PoseTask(Task):
         if T is None:
             self.active = False
             return
-        T = _check_pose(name, T)
+        H = _check_pose(name, T)
         if twist is not None:
             twist = check_vector("twist", twist, 6)
-        self.target.set(T, twist)
+        self.target.set(H, twist)
         self.active = True
 
-    def _pose(self, kin) -> pin.SE3:
-        """The pose this task controls, from the tick's kinematics."""
+    def _pose(self, kin) -> np.ndarray:
+        """The 4x4 pose this task controls, from the tick's kinematics."""
         raise NotImplementedError
 
-    def _body_map(self, kin) -> tuple[np.ndarray, np.ndarray]:
-        """``(Op, J)`` with ``Op @ J`` the (6, nv) map from v to the pose's body twist."""
+    def _jacobian(self, kin) -> np.ndarray:
+        """(6, nv) map from v to the pose's twist ``[d/dt p; w]`` in its parent frame's axes."""
         raise NotImplementedError
 
     def compute(self, kin, dt: float) -> None:
         T = self._pose(kin)
         tgt = self.target
-        if tgt.current is None:
+        if not tgt.has_current:
             # The first tick tracks from the measured pose: toward a goal given before it at
             # the rate limit, or, with no goal yet, holding here.
-            tgt.start_at(pin.SE3(T))
-        lagging = tgt.advance(dt)
-        E = self._E = tgt.current.actInv(T)
-        e = self.error = pin.log6(E).vector
-        if not self.active:
-            self.A[:] = 0.0
-            self.b[:] = 0.0
-            self.lm = 0.0
-            return
-        # Damping that grows with the error (Levenberg-Marquardt): negligible near the target,
-        # it keeps a far or unreachable target from driving a stretched arm into chatter. While
-        # the tracked target still walks toward a far goal, the goal's distance counts: the
-        # small lag alone would leave a singular arm undamped (bang-bang at its limits).
-        sq = float(e.dot(e))
-        if lagging:
-            e_goal = pin.log6(tgt.goal.actInv(T)).vector
-            sq = max(sq, float(e_goal.dot(e_goal)))
-        excess = sq - self.lm_threshold**2
-        if excess > 0.0 and self.lm_damping:
-            self.lm = self.lm_damping * excess * self._mean_weight
-        else:
-            self.lm = 0.0
-        Jl = pin.Jlog6(E)
-        Op, J = self._body_map(kin)
-        np.matmul(Jl.dot(Op), J, out=self.A)
-        np.multiply(e, -self.gain, out=self.b)
-        nu_star = tgt.feed_forward(dt)
-        if nu_star is not None and not lagging:
-            self.b += Jl.dot(E.actInv(nu_star).vector)
+            tgt.start_at(T)
+        walk = not tgt.settled
+        step_lin = step_ang = 0.0
+        if walk:
+            vmax, wmax = tgt.max_speed
+            step_lin, step_ang = vmax * dt, wmax * dt
+        use_twist = self.active and tgt.feed_forward(dt)
+        arrived, self.lm = pose_rows(
+            T, tgt.cur_H, tgt.goal_H, walk, step_lin, step_ang, self._jacobian(kin),
+            tgt._twist, use_twist, self.active, self.gain, self._lm_gain,
+            self.lm_threshold**2, self.E, self.error, self._Jl, self.A, self.b,
+        )  # fmt: skip
+        if arrived:
+            tgt.settled = True
+        self._computed = True
 
     def set_weight(self, weight) -> None:
         super().set_weight(weight)
         w = self.sqrt_weight
-        self._mean_weight = float(w @ w) / 6.0
+        # Damping that grows with the error (Levenberg-Marquardt): negligible near the target,
+        # it keeps a far or unreachable target from driving a stretched arm into chatter. While
+        # the tracked target still walks toward a far goal, the goal's distance counts: the
+        # small lag alone would leave a singular arm undamped (bang-bang at its limits).
+        self._lm_gain = self.lm_damping * float(w @ w) / 6.0
 
     def error_norms(self) -> tuple[float, float]:
         """``(|p - p*|, |log3(R*^T R)|)``: E's translation is ``R*^T (p - p*)``, same norm."""
-        if self._E is None:
+        if not self._computed:
             return 0.0, 0.0
-        x, y, z = self._E.translation.tolist()
+        x, y, z = self.E[:3, 3].tolist()
         a, b, c = self.error[3:].tolist()
         return math.sqrt(x * x + y * y + z * z), math.sqrt(a * a + b * b + c * c)
 
@@ -281,12 +408,12 @@ class RelativePoseTask(_PoseTask):
         self.hard = bool(hard)
         self.set_weight(self._weight_arg)
 
-    def _pose(self, kin) -> pin.SE3:
-        return kin.T23
+    def _pose(self, kin) -> np.ndarray:
+        return kin.H23
 
-    def _body_map(self, kin):
-        # The body twist of {3} relative to {2}, in {3}: 3Omega2 JR, with the tick's shared JR.
-        return pin.SE3(kin.T23.rotation.T, _ZERO3).action, kin.JR
+    def _jacobian(self, kin) -> np.ndarray:
+        # The tick's shared JR: v -> [d/dt 2p3; 2w3], {2} axes (the rows take 3Omega2 JR).
+        return kin.JR
 
 
 class FramePoseTask(_PoseTask):
@@ -309,9 +436,9 @@ class FramePoseTask(_PoseTask):
     ):
         super().__init__(gain, weight, axis_weights, max_target_speed, lm_damping)
 
-    def _pose(self, kin) -> pin.SE3:
-        return kin.a.T_we
+    def _pose(self, kin) -> np.ndarray:
+        return kin.a.H_we
 
-    def _body_map(self, kin):
-        # A's end-effector body twist: 2Omega0 W_A.
-        return pin.SE3(kin.a.T_we.rotation.T, _ZERO3).action, kin.W[0:6]
+    def _jacobian(self, kin) -> np.ndarray:
+        # A's end-effector twist in the world, W_A (the rows take 2Omega0 W_A).
+        return kin.W[0:6]

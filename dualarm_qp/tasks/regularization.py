@@ -5,7 +5,16 @@ from __future__ import annotations
 import numpy as np
 
 from ..errors import DualArmError
+from ..jit import kernel
 from .base import Task
+
+
+@kernel
+def posture_rhs(q_ref: np.ndarray, q: np.ndarray, cols: np.ndarray, gain: float, b: np.ndarray):
+    """``b = gain (q_ref - q)`` over the q entries ``cols``."""
+    for i in range(cols.shape[0]):
+        j = cols[i]
+        b[i] = gain * (q_ref[j] - q[j])
 
 
 class PostureTask(Task):
@@ -48,8 +57,7 @@ class PostureTask(Task):
         self.q_ref = self.system.check_q(q_ref, "q_ref")
 
     def compute(self, kin, dt: float) -> None:
-        np.subtract(self.q_ref[self._q_cols], kin.q[self._q_cols], out=self.b)
-        self.b *= self.gain
+        posture_rhs(self.q_ref, kin.q, self._q_cols, self.gain, self.b)
         self.error = self.b
 
 
