@@ -154,7 +154,7 @@ class Controller:
         limits: list of :class:`~dualarm_qp.limits.Limit`; default: joint velocity, base
             velocity and joint position limits.
         hierarchy: ``"weighted"``, ``"strict"`` or ``"eq18"`` (see the module docstring).
-        solver: ``"proxsuite"`` (default), ``"osqp"``, ``"daqp"`` or any qpsolvers name, or a
+        solver: ``"daqp"`` (default), ``"proxsuite"``, ``"osqp"`` or any qpsolvers name, or a
             :class:`~dualarm_qp.solvers.QPSolver` factory ``f(n, n_eq, n_in)``.
         form: Jacobian form of the default relative task: ``exact``, ``paper`` or ``no_wrench``.
         secondary: ``"projected"`` (eq. 18) or ``"lexicographic"``, for ``hierarchy="strict"``.
@@ -164,9 +164,10 @@ class Controller:
             settings, or the one you pass). ``False`` turns avoidance off, for comparison.
         solve_timeout: seconds; a solve slower than this is discarded for a safe stop.
 
-    When a named backend fails on a tick, the tick is solved again with DAQP (an exact
-    active-set method) before the controller gives up and commands a safe stop. A solver
-    factory you pass is used as it is, without that fallback.
+    When a named backend fails on a tick, the tick is solved again with a second backend of
+    another kind (ProxSuite's augmented Lagrangian for DAQP, DAQP's exact active set for the
+    others) before the controller gives up and commands a safe stop. A solver factory you
+    pass is used as it is, without that fallback.
     """
 
     def __init__(
@@ -176,7 +177,7 @@ class Controller:
         tasks: list[Task] | None = None,
         limits: list[Limit] | None = None,
         hierarchy: str = "weighted",
-        solver="proxsuite",
+        solver="daqp",
         form: str = "exact",
         secondary: str = "projected",
         acceleration_limit: bool | AccelerationLimit = False,
@@ -234,7 +235,7 @@ class Controller:
         self._solver_arg = solver
         self._solvers: dict[tuple, QPSolver] = {}
         self._fallback_solvers: dict[tuple, QPSolver] = {}
-        self._fallback = False  # True while a failed tick is retried with DAQP
+        self._fallback = False  # True while a failed tick is retried with the fallback backend
         nv = system.nv
         self.v = np.zeros(nv)
         self.v_prev = np.zeros(nv)
@@ -385,19 +386,24 @@ class Controller:
         pool = self._fallback_solvers if self._fallback else self._solvers
         s = pool.get((*key, tag))
         if s is None:
-            arg = "daqp" if self._fallback else self._solver_arg
+            arg = self._fallback_name if self._fallback else self._solver_arg
             s = make_solver(arg, *key) if isinstance(arg, str) else arg(*key)
             pool[(*key, tag)] = s
         return s
 
+    @property
+    def _fallback_name(self) -> str:
+        return "proxsuite" if self._solver_arg == "daqp" else "daqp"
+
     def _solve_with_fallback(self):
-        """The QP(s) of this tick; a named iterative backend that fails gets a DAQP retry."""
+        """The QP(s) of this tick; a named backend that fails gets a retry with another kind."""
         v, status = self._solve_qp()
-        named = isinstance(self._solver_arg, str) and self._solver_arg != "daqp"
+        named = isinstance(self._solver_arg, str)
         if v is None and named and not status.startswith("timeout"):
             # An iterative backend that stalls on a degenerate QP (every bound active, a
-            # singular pose) or returns a wrong polished active set: DAQP's exact active set
-            # gets a second try, this tick.
+            # singular pose) or returns a wrong polished active set gets DAQP's exact active
+            # set; DAQP, whose active set can cycle on linearly dependent rows, gets ProxSuite's
+            # augmented Lagrangian, which does not mind them. Both this tick.
             first = status
             self._fallback = True
             try:
@@ -405,7 +411,7 @@ class Controller:
             finally:
                 self._fallback = False
             if v is not None:
-                self._strict_note = f"{first}; solved by the daqp fallback"
+                self._strict_note = f"{first}; solved by the {self._fallback_name} fallback"
         return v, status
 
     def _ineq(self):

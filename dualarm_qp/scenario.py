@@ -23,7 +23,7 @@ naming the file, the key and what was expected. The format (every key optional u
 
     [controller]                    # Controller options, see dualarm_qp.controller
     hierarchy = "weighted"          # weighted | strict | eq18
-    solver = "proxsuite"
+    solver = "daqp"                 # daqp | proxsuite | osqp | any qpsolvers name
     form = "exact"                  # exact | paper | no_wrench
     secondary = "projected"         # projected | lexicographic (strict only)
     acceleration_limit = false
@@ -138,7 +138,7 @@ class TaskOptions:
 @dataclass
 class ControllerOptions:
     hierarchy: str = "weighted"
-    solver: str = "proxsuite"
+    solver: str = "daqp"
     form: str = "exact"
     secondary: str = "projected"
     acceleration_limit: bool = False
@@ -976,7 +976,7 @@ def _task(r: _Reader | None, gain: float, relative: bool, dt: float) -> TaskOpti
 def _controller(file: Path, table: dict, prefix: str, system, dt) -> ControllerOptions:
     r = _Reader(file, table, prefix)
     hierarchy = r.string("hierarchy", "weighted", choices=HIERARCHIES)
-    solver = r.string("solver", "proxsuite")
+    solver = r.string("solver", "daqp")
     if solver not in available_solvers():
         raise r.error("solver", f"expected one of {available_solvers()}, got {solver!r}")
     form = r.string("form", "exact", choices=FORMS)

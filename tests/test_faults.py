@@ -382,3 +382,34 @@ def test_reset_mid_drag_holds_the_current_pose(systems):
     for _ in range(100):
         q = system.integrate(q, ctrl.step(q), dt)
     assert np.linalg.norm(system.relative_pose(q).translation - here.translation) < 5e-3
+
+
+@pytest.mark.parametrize(("primary", "fallback"), [("daqp", "proxsuite"), ("proxsuite", "daqp")])
+def test_a_named_backend_that_fails_gets_the_other_kind_this_tick(
+    systems, monkeypatch, primary, fallback
+):
+    """A failed tick of a named backend is solved again by the fallback, with no safe stop."""
+    import dualarm_qp.controller as controller_module
+
+    system = systems["dual_ur5_omni", "omni"]
+    q = system.neutral()
+    target = moved(system.relative_pose(q), dp=(0.05, 0.0, 0.03))
+    reference = dq.Controller(system, solver=primary)
+    reference.set_relative_target(target)
+    v_ref = reference.step(q)
+
+    made = []
+
+    def make(name, n, n_eq=0, n_in=0):
+        made.append(name)
+        mode = ["fail" if name == primary else None]
+        return Faulty(n, n_eq, n_in, name, mode)
+
+    monkeypatch.setattr(controller_module, "make_solver", make)
+    ctrl = dq.Controller(system, solver=primary)
+    ctrl.set_relative_target(target)
+    v = ctrl.step(q)
+    assert ctrl.last.status == "ok" and ctrl.last.solver_ok
+    assert f"solved by the {fallback} fallback" in ctrl.last.message
+    assert made[-1] == fallback
+    assert np.abs(v - v_ref).max() < 1e-6

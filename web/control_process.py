@@ -89,7 +89,7 @@ class Settings:
 
     hierarchy: str = "weighted"
     form: str = "exact"
-    solver: str = "proxsuite"
+    solver: str = "daqp"
     base: str = "preset"
     acceleration_limit: bool = False
     collision: bool = True

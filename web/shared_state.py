@@ -34,7 +34,7 @@ STATUS_CODES = ("idle", "ok", "task_unmet", "solver_failed", "solver_timeout", "
 HIERARCHIES = ("weighted", "strict")
 FORMS = ("exact", "paper", "no_wrench")
 FORM_LABELS = ("exact", "paper (eq. 13)", "no Psi (JR0)")
-SOLVERS = ("proxsuite", "osqp", "daqp")
+SOLVERS = ("daqp", "proxsuite", "osqp")
 BASE_CHOICES = ("preset", "omni", "diff_drive", "fixed")  # the GUI's base-type dropdown
 BASE_KINDS = ("fixed", "omni", "diff_drive")  # what a robot's base is (state.base_kind)
 
