@@ -6,8 +6,16 @@ The robot holds the preset's neutral pose under a relative target 5 cm away (so 
 task has work to do), and the influence distance ``d_i`` is set between the N-th and (N+1)-th
 smallest pair distance there, so exactly N pairs get a row. The QP always carries
 ``max_pairs = 20`` collision rows (unused ones trivial). Every configuration runs in the same
-process, interleaved round by round; medians of ``ctrl.last.tick_time`` and of the collision
-limit's own share (broad phase, distances, rows).
+process, and is timed two ways, each over ``--ticks`` ticks:
+
+- ``rounds``: in rounds of 300 ticks per controller, the controllers taking turns round by
+  round, as ``dualarm-qp bench`` runs its rows (a control loop runs one controller, tick
+  after tick);
+- ``per tick``: the controllers taking turns tick by tick, so every tick starts with the
+  other four controllers' data in the caches (a pessimistic, cold-cache figure).
+
+Medians of ``ctrl.last.tick_time`` and of the collision limit's own share (broad phase,
+distances, rows), in the rounds protocol.
 """
 
 from __future__ import annotations
@@ -80,22 +88,34 @@ def main(argv: list[str] | None = None) -> int:
         for lim in c.limits:
             if isinstance(lim, CollisionLimit):
                 lim.inequalities = _timed(lim.inequalities, row_times[name])
-    for _ in range(args.ticks):
+    cold: dict[str, list[float]] = {k: [] for k in ctrls}
+    share: dict[str, list[float]] = {k: [] for k in ctrls}
+    per_round = 300
+    # The two protocols alternate block by block, so a change in the machine's speed (a
+    # shared VM's) hits both alike.
+    for _ in range(max(1, args.ticks // per_round)):
         for name, c in ctrls.items():
-            c.step(q)
-            times[name].append(c.last.tick_time)
+            n = len(row_times[name])
+            for _ in range(per_round):
+                c.step(q)
+                times[name].append(c.last.tick_time)
+            share[name] += row_times[name][n:]
+        for _ in range(per_round):
+            for name, c in ctrls.items():
+                c.step(q)
+                cold[name].append(c.last.tick_time)
     for name, c in ctrls.items():
         lims = [lim for lim in c.limits if isinstance(lim, CollisionLimit)]
         active[name] = len(lims[0].active_pairs) if lims else 0
-    base_med = statistics.median(times["no collision"])
-    print(f"{system.name} ({args.base}), weighted, proxsuite, {args.ticks} ticks, median tick:")
+    solver = next(iter(ctrls.values()))._solver_arg
+    print(f"{system.name} ({args.base}), weighted, {solver}, {args.ticks} ticks, median tick:")
+    print(f"  {'':>13}   {'rounds':>10}   {'per tick':>10}   {'collision rows':>14}   active rows")
     for name, t in times.items():
-        med = statistics.median(t)
-        ratio = med / base_med
-        rows = statistics.median(row_times[name]) * 1e6 if row_times[name] else 0.0
+        med, med_cold = statistics.median(t), statistics.median(cold[name])
+        rows = statistics.median(share[name]) * 1e6 if share[name] else 0.0
         print(
-            f"  {name:>13}: {med * 1e6:7.1f} us  (x{ratio:.2f})  collision rows {rows:5.1f} us"
-            f"  active rows: {active[name]}"
+            f"  {name:>13}: {med * 1e6:7.1f} us   {med_cold * 1e6:7.1f} us   {rows:11.1f} us"
+            f"   {active[name]}"
         )
     return 0
 

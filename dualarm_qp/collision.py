@@ -48,11 +48,98 @@ import numpy as np
 import pinocchio as pin
 
 from .errors import ConfigError, DualArmError
+from .jit import kernel
+from .robot import base_columns
 
 PREFIXES = ("A", "B")
-_EYE3 = np.eye(3)
-_YZX, _ZXY = np.array([1, 2, 0]), np.array([2, 0, 1])
 CONFIG_KEYS = {"d_s", "d_i", "xi", "max_pairs", "self_collision", "allowed_pairs"}
+
+
+# -- per-tick kernels ----------------------------------------------------------------------------
+@kernel
+def scene_configuration(
+    q: np.ndarray, src: np.ndarray, dst: np.ndarray, yaw_src: np.ndarray, yaw_dst: np.ndarray,
+    out: np.ndarray,
+) -> None:  # fmt: skip
+    """The scene model's configuration from the system's q: ``out[dst] = q[src]``, and each
+    planar base joint's (cos, sin) of its yaw."""
+    for i in range(src.shape[0]):
+        out[dst[i]] = q[src[i]]
+    for i in range(yaw_src.shape[0]):
+        yaw = q[yaw_src[i]]
+        out[yaw_dst[i]] = math.cos(yaw)
+        out[yaw_dst[i] + 1] = math.sin(yaw)
+
+
+@kernel
+def closest_under(ds: np.ndarray, d_i: float, max_pairs: int) -> np.ndarray:
+    """Indices into ``ds`` of the (at most ``max_pairs``) distances below ``d_i``, closest
+    first."""
+    order = np.argsort(ds, kind="mergesort")
+    n = 0
+    while n < order.shape[0] and n < max_pairs and ds[order[n]] < d_i:
+        n += 1
+    return order[:n]
+
+
+@kernel
+def sphere_candidates(
+    centers: np.ndarray, i1: np.ndarray, i2: np.ndarray, reach2: np.ndarray, out: np.ndarray
+) -> int:
+    """Broad phase: the pairs k whose bounding-sphere centres are closer than ``sqrt(reach2[k])``
+    (``(d_i + r1 + r2)^2``) into ``out[:n]``, in pair order; returns n."""
+    n = 0
+    for k in range(i1.shape[0]):
+        a, b = i1[k], i2[k]
+        dx = centers[a, 0] - centers[b, 0]
+        dy = centers[a, 1] - centers[b, 1]
+        dz = centers[a, 2] - centers[b, 2]
+        if dx * dx + dy * dy + dz * dz < reach2[k]:
+            out[n] = k
+            n += 1
+    return n
+
+
+@kernel
+def robot_world_jacobian(
+    code: int, H_w1: np.ndarray, x: float, y: float, yaw: float, J_joints: np.ndarray,
+    out: np.ndarray,
+) -> None:  # fmt: skip
+    """One robot's columns of the world twist ``[v_O; w]`` (world-origin reference) into
+    ``out`` (6, nv_robot): ``Ad(0T1) Ja`` for the arm, and for a mobile base its columns at the
+    world origin, i.e. with the lever ``O - (x, y)``."""
+    nb = out.shape[1] - J_joints.shape[1]
+    px, py, pz = H_w1[0, 3], H_w1[1, 3], H_w1[2, 3]
+    for k in range(J_joints.shape[1]):
+        u0 = H_w1[0, 0] * J_joints[0, k] + H_w1[0, 1] * J_joints[1, k] + H_w1[0, 2] * J_joints[2, k]
+        u1 = H_w1[1, 0] * J_joints[0, k] + H_w1[1, 1] * J_joints[1, k] + H_w1[1, 2] * J_joints[2, k]
+        u2 = H_w1[2, 0] * J_joints[0, k] + H_w1[2, 1] * J_joints[1, k] + H_w1[2, 2] * J_joints[2, k]
+        w0 = H_w1[0, 0] * J_joints[3, k] + H_w1[0, 1] * J_joints[4, k] + H_w1[0, 2] * J_joints[5, k]
+        w1 = H_w1[1, 0] * J_joints[3, k] + H_w1[1, 1] * J_joints[4, k] + H_w1[1, 2] * J_joints[5, k]
+        w2 = H_w1[2, 0] * J_joints[3, k] + H_w1[2, 1] * J_joints[4, k] + H_w1[2, 2] * J_joints[5, k]
+        out[0, nb + k] = u0 + py * w2 - pz * w1
+        out[1, nb + k] = u1 + pz * w0 - px * w2
+        out[2, nb + k] = u2 + px * w1 - py * w0
+        out[3, nb + k], out[4, nb + k], out[5, nb + k] = w0, w1, w2
+    if code != 0:
+        base_columns(code, out, math.cos(yaw), math.sin(yaw), -x, -y)
+
+
+@kernel
+def damper_rows(
+    normals: np.ndarray, points: np.ndarray, J: np.ndarray, mask_diff: np.ndarray,
+    active: np.ndarray, out: np.ndarray,
+) -> None:  # fmt: skip
+    """``out[r] = ([n; p x n]^T J) * mask_diff[active[r]]`` for each active pair r: its
+    ``d_dot`` row (see :meth:`CollisionModel.rows`)."""
+    for r in range(active.shape[0]):
+        n0, n1, n2 = normals[r, 0], normals[r, 1], normals[r, 2]
+        p0, p1, p2 = points[r, 0], points[r, 1], points[r, 2]
+        m0, m1, m2 = p1 * n2 - p2 * n1, p2 * n0 - p0 * n2, p0 * n1 - p1 * n0
+        pair = active[r]
+        for c in range(J.shape[1]):
+            val = n0 * J[0, c] + n1 * J[1, c] + n2 * J[2, c] + m0 * J[3, c] + m1 * J[4, c]
+            out[r, c] = (val + m2 * J[5, c]) * mask_diff[pair, c]
 
 
 # -- configuration -------------------------------------------------------------------------------
@@ -285,6 +372,7 @@ class CollisionModel:
                 dst.append(self.scene.idx_qs[jid])
         self._src, self._dst = np.array(src, int), np.array(dst, int)
         self._yaw = list(zip(yaw_src, yaw_dst, strict=True))
+        self._yaw_src, self._yaw_dst = np.array(yaw_src, int), np.array(yaw_dst, int)
 
         # Velocity masks: the columns of v that move each geometry (its robot's base, and the
         # arm joints from the root up to the geometry's joint).
@@ -299,6 +387,8 @@ class CollisionModel:
                     a = v_arm[gi.robot].start + model.idx_vs[k]
                     self.vmask[g, a : a + model.nvs[k]] = 1.0
         self.J = np.zeros((6, system.nv))  # world twist [v_O; w] of each robot, origin reference
+        self._cols_a = slice(0, system.robot_a.nv)
+        self._cols_b = slice(system.robot_a.nv, system.nv)
 
         cand, self_pairs = select_pairs(self)
         self._register(cand + self_pairs)
@@ -331,6 +421,7 @@ class CollisionModel:
         self._D[np.arange(len(pairs)), self.i1] = 1.0
         self._D[np.arange(len(pairs)), self.i2] = -1.0
         self._reach2 = (self.config.d_i + self.rsum) ** 2
+        self._cand = np.zeros(len(pairs), dtype=np.int64)
         self.mask_diff = self.vmask[self.i2] - self.vmask[self.i1]
         self.geom.removeAllCollisionPairs()
         for p in pairs:
@@ -349,11 +440,7 @@ class CollisionModel:
         """Place every geometry in the world at the system configuration ``q``; returns the
         bounding-sphere centres (n_geom, 3)."""
         qs = self.q_scene
-        qs[self._dst] = q[self._src]
-        for i, j in self._yaw:  # a planar joint takes (cos, sin) of the yaw
-            yaw = float(q[i])
-            qs[j] = math.cos(yaw)
-            qs[j + 1] = math.sin(yaw)
+        scene_configuration(q, self._src, self._dst, self._yaw_src, self._yaw_dst, qs)
         pin.updateGeometryPlacements(self.scene, self.scene_data, self.geom, self.geom_data, qs)
         centers = self._centers = np.array(self._t_views).reshape(self.n_geom, 3)
         for g, R in self._R_views.items():
@@ -367,8 +454,8 @@ class CollisionModel:
 
     def broad_phase(self) -> np.ndarray:
         """Pairs whose bounding spheres are closer than ``d_i`` (after :meth:`place`)."""
-        diff = self._D @ self._centers
-        return np.flatnonzero(np.einsum("ij,ij->i", diff, diff) < self._reach2)
+        n = sphere_candidates(self._centers, self.i1, self.i2, self._reach2, self._cand)
+        return self._cand[:n]
 
     def exact(self, k: int) -> float:
         """coal's distance of pair k (after :meth:`place`); witness points in the result."""
@@ -408,23 +495,19 @@ class CollisionModel:
             gd.activateCollisionPair(k)
         self._flagged = now
         pin.computeDistances(self.geom, gd)
-        ds = [results[k].min_distance for k in ks]
-        # Small lists: plain Python beats numpy's per-call overhead here.
-        best = min(ds)
-        self.min_distance = best
-        p = self.pairs[ks[ds.index(best)]]
+        ds = np.array([results[k].min_distance for k in ks])
+        sel = closest_under(ds, cfg.d_i, cfg.max_pairs)
+        # The closest pair among the candidates, whether or not it is under d_i.
+        best = int(sel[0]) if sel.size else int(ds.argmin())
+        self.min_distance = float(ds[best])
+        p = self.pairs[ks[best]]
         self.min_pair = (p.name1, p.name2)
-        d_i = cfg.d_i
-        hits = sorted([(d, k) for d, k in zip(ds, ks, strict=True) if d < d_i])[: cfg.max_pairs]
-        if not hits:
-            self.active = np.zeros(0, int)
-            self.active_distance = np.zeros(0)
-            return self.active
-        act = [k for _, k in hits]
-        self.active = np.array(act)
-        self.active_distance = np.array([d for d, _ in hits])
-        self.active_p1 = np.array([results[k].getNearestPoint1() for k in act])
-        self.active_normal = np.array([self._normals[k] for k in act])
+        self.active = act = cand[sel]
+        self.active_distance = ds[sel]
+        if sel.size:
+            act = act.tolist()
+            self.active_p1 = np.array([results[k].getNearestPoint1() for k in act])
+            self.active_normal = np.array([self._normals[k] for k in act])
         return self.active
 
     def closest(self, q: np.ndarray) -> tuple[float, tuple[str, str] | None]:
@@ -459,14 +542,12 @@ class CollisionModel:
         """
         system = self.system
         J = self.J
-        for st, robot, va, vb in (
-            (kin.a, system.robot_a, system.v_arm_a, system.v_base_a),
-            (kin.b, system.robot_b, system.v_arm_b, system.v_base_b),
+        for st, robot, cols in (
+            (kin.a, system.robot_a, self._cols_a),
+            (kin.b, system.robot_b, self._cols_b),
         ):
-            np.matmul(st.T_w1.action, st.J_joints, out=J[:, va])
-            if robot.base.nv:
-                X = pin.SE3(_EYE3, st.T_w1.translation).action
-                np.matmul(X, st.J_base, out=J[:, vb])
+            x, y = st.xy
+            robot_world_jacobian(robot.base.code, st.H_w1, x, y, st.yaw, st.J_joints, J[:, cols])
         return J
 
     def rows(self, kin, out: np.ndarray) -> np.ndarray:
@@ -477,17 +558,9 @@ class CollisionModel:
         columns; ``p2 x n = p1 x n`` because ``p2 - p1`` is parallel to ``n``, so one weight row
         serves both points and the difference is in the column masks alone.
         """
-        k = self.active.size
-        if k == 0:
-            return self.active_distance
-        n = self.active_normal
-        p = self.active_p1
-        W = np.empty((k, 6))
-        W[:, :3] = n
-        W[:, 3:] = p[:, _YZX] * n[:, _ZXY] - p[:, _ZXY] * n[:, _YZX]  # p x n, row by row
-        J = self.spatial_jacobian(kin)
-        np.matmul(W, J, out=out[:k])
-        out[:k] *= self.mask_diff[self.active]
+        if self.active.size:
+            J = self.spatial_jacobian(kin)
+            damper_rows(self.active_normal, self.active_p1, J, self.mask_diff, self.active, out)
         return self.active_distance
 
     # -- for viewers -----------------------------------------------------------------------------

@@ -28,9 +28,70 @@ import math
 import numpy as np
 
 from ..collision import CollisionConfig, CollisionModel, check_config_override, read_config
+from ..jit import kernel
 from .base import Limit
 
 _BIG = 1e6  # stands in for an infinite side of the box
+
+
+@kernel
+def damper_bounds(
+    rows: np.ndarray, d: np.ndarray, d_s: float, scale: float, lo: np.ndarray, hi: np.ndarray,
+    has_box: bool, slots: np.ndarray, C: np.ndarray, cl: np.ndarray, cu: np.ndarray,
+    cap: np.ndarray,
+) -> None:  # fmt: skip
+    """Fill ``cl <= C v <= cu``: row r of ``rows`` goes to ``slots[r]`` with the damper bound
+    ``-xi (d - d_s) / (d_i - d_s)`` (``scale = xi / (d_i - d_s)``), kept feasible within the box
+    (see the module docstring). Unused rows are ``-inf <= 0 v <= inf``. ``cap[r]``: the bound
+    that the box's point nearest zero, v0, satisfies with a margin."""
+    C[:, :] = 0.0
+    cl[:] = -np.inf
+    cu[:] = np.inf
+    n = rows.shape[1]
+    for r in range(rows.shape[0]):
+        low = (d[r] - d_s) * -scale
+        rate = 0.0  # the row's d_dot at v0
+        if has_box:
+            for c in range(n):
+                rate += rows[r, c] * min(max(0.0, lo[c]), hi[c])
+        cap[r] = rate - (1e-3 + 0.02 * abs(rate))  # a margin the solvers resolve
+        if 0.0 <= d[r] < d_s:
+            # A push-apart row just inside d_s undoes the tick's linearisation error: capped at
+            # what the box can reach on its own.
+            if has_box:
+                reach = 0.0
+                for c in range(n):
+                    b = rows[r, c]
+                    reach += max(b, 0.0) * min(hi[c], _BIG) + min(b, 0.0) * max(lo[c], -_BIG)
+                low = min(low, reach - 1e-3 - 0.05 * abs(reach))
+        else:
+            # Every other row is met by v0: the QP stays feasible whatever the others do.
+            low = min(low, cap[r])
+        s = slots[r]
+        for c in range(n):
+            C[s, c] = rows[r, c]
+        cl[s] = low
+
+
+@kernel
+def assign_slots(active: np.ndarray, slot_of: np.ndarray, slots: np.ndarray, taken: np.ndarray):
+    """The QP row of each active pair into ``slots``: a pair keeps last tick's row, new pairs
+    take the free rows in order. ``slot_of`` (per pair, -1 for none) is updated in place."""
+    taken[:] = False
+    for r in range(active.shape[0]):
+        s = slot_of[active[r]]
+        slots[r] = s
+        if s >= 0:
+            taken[s] = True
+    slot_of[:] = -1
+    free = 0
+    for r in range(active.shape[0]):
+        if slots[r] < 0:
+            while taken[free]:
+                free += 1
+            slots[r] = free
+            taken[free] = True
+        slot_of[active[r]] = slots[r]
 
 
 class CollisionLimit(Limit):
@@ -81,7 +142,7 @@ class CollisionLimit(Limit):
     @property
     def active_rows(self) -> np.ndarray:
         """The row (of this limit's ``n_in``) each active pair got, in ``active_pairs`` order."""
-        return self._slots if self._cl is not None else np.zeros(0, int)
+        return self._slots.copy() if self._cl is not None else np.zeros(0, int)
 
     @property
     def active_geometry(self) -> list[tuple[int, int]]:
@@ -104,8 +165,10 @@ class CollisionLimit(Limit):
         self.n_in = cfg.max_pairs
         self._v0 = np.zeros(system.nv)
         self._rows = np.zeros((self.n_in, system.nv))
-        self._low = np.zeros(self.n_in)
-        self._slot_of: dict[int, int] = {}
+        self._cap = np.zeros(self.n_in)
+        self._slot_of = np.full(len(self.model.pairs), -1, dtype=np.int64)
+        self._slot_buf = np.zeros(self.n_in, dtype=np.int64)
+        self._taken = np.zeros(self.n_in, dtype=bool)
         self._scale = cfg.xi / (cfg.d_i - cfg.d_s)
 
     def attach_box(self, lo: np.ndarray, hi: np.ndarray) -> None:
@@ -118,51 +181,27 @@ class CollisionLimit(Limit):
         k = act.size
         self.min_distance, self.min_pair = cm.min_distance, cm.min_pair
         self._active = act
-        C[:] = 0.0
-        cl[:] = -np.inf
-        cu[:] = np.inf
         if k == 0:
+            C[:] = 0.0
+            cl[:] = -np.inf
+            cu[:] = np.inf
             self.distances = cm.active_distance
-            self._slot_of = {}
+            self._slot_of[:] = -1
             self._cl = None
             return
-        rows, low = self._rows[:k], self._low[:k]
+        rows = self._rows[:k]
         d = self.distances = cm.rows(kin, rows)
-        np.multiply(d - self.config.d_s, -self._scale, out=low)
-        # v0: the point of the box nearest to zero (zero unless a limit imposes motion).
-        if self.box is not None:  # raw ufuncs: np.clip's wrapper costs more on a scalar
-            np.minimum(np.maximum(0.0, self.box[0], out=self._v0), self.box[1], out=self._v0)
-        if self._v0.any():
-            v0_rate = rows @ self._v0
-            cap = v0_rate - (1e-3 + 0.02 * np.abs(v0_rate))  # a margin the solvers resolve
-        else:
-            cap = -1e-3
-        # Rows that v0 satisfies keep the QP feasible whatever the others do: every row except
-        # the push-apart rows of pairs just inside d_s (0 <= d < d_s), which undo the tick's
-        # linearisation error; those are capped at what the box can reach on its own.
-        band = (d >= 0.0) & (d < self.config.d_s)
-        np.minimum(low, cap, out=low, where=~band)
-        if band.any() and self.box is not None:
-            lo, hi = self.box
-            b = rows[band]
-            reach = np.maximum(b, 0.0) @ np.minimum(hi, _BIG)
-            reach += np.minimum(b, 0.0) @ np.maximum(lo, -_BIG)
-            low[band] = np.minimum(low[band], reach - 1e-3 - 0.05 * np.abs(reach))
         # A pair keeps its row from tick to tick, so the solver's warm start (its dual values
         # per row) stays attached to the same pair; new pairs take the free rows.
-        slots = self._assign_slots(act.tolist())
-        C[slots] = rows
-        cl[slots] = low
+        slots = self._slot_buf[:k]
+        assign_slots(act, self._slot_of, slots, self._taken)
+        lo, hi = self.box if self.box is not None else (self._v0, self._v0)
+        cap = self._cap[:k]
+        damper_bounds(
+            rows, d, self.config.d_s, self._scale, lo, hi, self.box is not None, slots, C, cl,
+            cu, cap,
+        )  # fmt: skip
         self._cl, self._slots, self._v0_cap = cl, slots, cap
-
-    def _assign_slots(self, pairs: list[int]) -> np.ndarray:
-        prev = self._slot_of
-        slots = [prev.get(p, -1) for p in pairs]
-        taken = set(slots)
-        free = (s for s in range(self.n_in) if s not in taken)
-        slots = [s if s >= 0 else next(free) for s in slots]
-        self._slot_of = dict(zip(pairs, slots, strict=True))
-        return np.array(slots)
 
     def relax(self) -> bool:
         """Lower the push-apart rows of the last tick to what v0 satisfies, so the QP is
