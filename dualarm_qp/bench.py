@@ -18,7 +18,8 @@ Rows:
   (:class:`PinkRunner`; the mapping is written there);
 - ``floor ...``: Pinocchio kinematics and Jacobians of both arms only, and the QP solve only
   (the weighted controller's own QPs replayed into a warm-started dense proxsuite QP, and
-  into daqp).
+  into daqp); and a fixed piece of numpy work about as long as our tick, whose p99 / median
+  is the machine's own jitter (:class:`JitterFloor`).
 
 Timing is ``time.perf_counter_ns`` around each tick (and, for ours and pink, around the part
 after the targets are set: the "step"), after a warm-up; the rows are run in
@@ -413,6 +414,28 @@ class KinematicsFloor:
         self.k += 1
 
 
+class JitterFloor:
+    """The machine's own jitter: a fixed piece of numpy work (a few small matrix products,
+    about as long as our weighted tick), timed like a tick. Its p99 / median is what this
+    machine does to any computation of that length (interrupts, a shared VM's steal), so it
+    is the floor for ours."""
+
+    def __init__(self, products: int = 12):
+        self.name = "floor fixed work (machine jitter)"
+        self.kind = "floor"
+        self.k = 0
+        self.products = products
+        self._a = np.random.default_rng(0).random((40, 40))
+
+    def tick(self, tg) -> None:
+        a = self._a
+        for _ in range(self.products):
+            a.dot(a)
+
+    def advance(self) -> None:
+        self.k += 1
+
+
 class QPFloor:
     """The weighted controller's own QPs (recorded), replayed into one solver call per tick."""
 
@@ -574,6 +597,7 @@ def main_table(ticks: int, warmup: int = WARMUP, rounds: int = ROUNDS, progress=
         KinematicsFloor(system, runners[0].qps),
         QPFloor(runners[0].qps, "proxsuite"),
         QPFloor(runners[0].qps, "daqp"),
+        JitterFloor(),
     ]
     floor_times = measure(floors, wl, ticks, warmup, rounds)
     rows = []

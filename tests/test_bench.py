@@ -35,7 +35,7 @@ def test_json_has_every_row_and_the_issue_keys(quick_result):
         for s in bench.SOLVERS:
             assert f"ours {h} {s}" in names
     assert {n for n in names if n.startswith("pink")} == {"pink daqp", "pink proxqp"}
-    assert sum(n.startswith("floor") for n in names) == 3
+    assert sum(n.startswith("floor") for n in names) == 4  # kinematics, 2 QPs, jitter
     for r in out["rows"]:
         assert r["ticks"] == 8
         assert 0 < r["median_us"] <= r["p99_us"] <= r["max_us"]
@@ -51,7 +51,7 @@ def test_no_scaling_flag(capsys):
     out = json.loads(capsys.readouterr().out)
     assert out["scaling"] == [] and out["memory"] is None
     extra = int("collision" in inspect.signature(dq.Controller).parameters)  # the +collision row
-    assert len(out["rows"]) == 6 + 2 + 3 + extra
+    assert len(out["rows"]) == 6 + 2 + 4 + extra
     # pink's problem has no collision avoidance: every compared row runs without it.
     assert sum(r.get("collision", False) for r in out["rows"]) == extra
     assert not next(r for r in out["rows"] if r["name"] == out["speedup_row"])["collision"]
