@@ -49,6 +49,7 @@ import pinocchio as pin
 
 from .errors import ConfigError, DualArmError
 from .jit import kernel
+from .lie import rotate_column
 from .robot import base_columns
 
 PREFIXES = ("A", "B")
@@ -111,12 +112,8 @@ def robot_world_jacobian(
     nb = out.shape[1] - J_joints.shape[1]
     px, py, pz = H_w1[0, 3], H_w1[1, 3], H_w1[2, 3]
     for k in range(J_joints.shape[1]):
-        u0 = H_w1[0, 0] * J_joints[0, k] + H_w1[0, 1] * J_joints[1, k] + H_w1[0, 2] * J_joints[2, k]
-        u1 = H_w1[1, 0] * J_joints[0, k] + H_w1[1, 1] * J_joints[1, k] + H_w1[1, 2] * J_joints[2, k]
-        u2 = H_w1[2, 0] * J_joints[0, k] + H_w1[2, 1] * J_joints[1, k] + H_w1[2, 2] * J_joints[2, k]
-        w0 = H_w1[0, 0] * J_joints[3, k] + H_w1[0, 1] * J_joints[4, k] + H_w1[0, 2] * J_joints[5, k]
-        w1 = H_w1[1, 0] * J_joints[3, k] + H_w1[1, 1] * J_joints[4, k] + H_w1[1, 2] * J_joints[5, k]
-        w2 = H_w1[2, 0] * J_joints[3, k] + H_w1[2, 1] * J_joints[4, k] + H_w1[2, 2] * J_joints[5, k]
+        u0, u1, u2 = rotate_column(H_w1, J_joints, 0, k)
+        w0, w1, w2 = rotate_column(H_w1, J_joints, 3, k)
         out[0, nb + k] = u0 + py * w2 - pz * w1
         out[1, nb + k] = u1 + pz * w0 - px * w2
         out[2, nb + k] = u2 + px * w1 - py * w0

@@ -32,7 +32,7 @@ import pinocchio as pin
 
 from .errors import ConfigError
 from .jit import kernel
-from .lie import mul
+from .lie import mul, rotate_column
 
 BASE_TYPES = ("fixed", "omni", "diff_drive")
 
@@ -116,13 +116,8 @@ def place(
     mul(H_w1, H_1e, H_we)
     nb = W.shape[1] - J_arm.shape[1]
     for k in range(J_arm.shape[1]):
-        for i in range(3):
-            W[i, nb + k] = (
-                H_w1[i, 0] * J_arm[0, k] + H_w1[i, 1] * J_arm[1, k] + H_w1[i, 2] * J_arm[2, k]
-            )
-            W[i + 3, nb + k] = (
-                H_w1[i, 0] * J_arm[3, k] + H_w1[i, 1] * J_arm[4, k] + H_w1[i, 2] * J_arm[5, k]
-            )
+        W[0, nb + k], W[1, nb + k], W[2, nb + k] = rotate_column(H_w1, J_arm, 0, k)
+        W[3, nb + k], W[4, nb + k], W[5, nb + k] = rotate_column(H_w1, J_arm, 3, k)
     if code != 0:
         base_columns(code, W, c, s, H_we[0, 3] - x, H_we[1, 3] - y)
 

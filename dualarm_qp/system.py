@@ -23,7 +23,7 @@ import pinocchio as pin
 
 from .errors import DualArmError, check_vector
 from .jit import kernel
-from .lie import inv_mul
+from .lie import inv_mul, rotate_column_back
 from .robot import Robot, RobotState
 from .spatial import shift_rotate_matrix
 
@@ -289,19 +289,11 @@ def exact_relative_jacobian(H02: np.ndarray, H23: np.ndarray, W: np.ndarray, out
     """
     px, py, pz = H23[0, 3], H23[1, 3], H23[2, 3]
     for k in range(W.shape[1]):
-        # 2R0 = 0R2^T: column i of 0R2 dotted with each twist half.
-        u0 = H02[0, 0] * W[0, k] + H02[1, 0] * W[1, k] + H02[2, 0] * W[2, k]
-        u1 = H02[0, 1] * W[0, k] + H02[1, 1] * W[1, k] + H02[2, 1] * W[2, k]
-        u2 = H02[0, 2] * W[0, k] + H02[1, 2] * W[1, k] + H02[2, 2] * W[2, k]
-        w0 = H02[0, 0] * W[3, k] + H02[1, 0] * W[4, k] + H02[2, 0] * W[5, k]
-        w1 = H02[0, 1] * W[3, k] + H02[1, 1] * W[4, k] + H02[2, 1] * W[5, k]
-        w2 = H02[0, 2] * W[3, k] + H02[1, 2] * W[4, k] + H02[2, 2] * W[5, k]
-        b0 = H02[0, 0] * W[6, k] + H02[1, 0] * W[7, k] + H02[2, 0] * W[8, k]
-        b1 = H02[0, 1] * W[6, k] + H02[1, 1] * W[7, k] + H02[2, 1] * W[8, k]
-        b2 = H02[0, 2] * W[6, k] + H02[1, 2] * W[7, k] + H02[2, 2] * W[8, k]
-        c0 = H02[0, 0] * W[9, k] + H02[1, 0] * W[10, k] + H02[2, 0] * W[11, k]
-        c1 = H02[0, 1] * W[9, k] + H02[1, 1] * W[10, k] + H02[2, 1] * W[11, k]
-        c2 = H02[0, 2] * W[9, k] + H02[1, 2] * W[10, k] + H02[2, 2] * W[11, k]
+        # 2R0 = 0R2^T on each twist half: A's (u, w) and B's (b, c).
+        u0, u1, u2 = rotate_column_back(H02, W, 0, k)
+        w0, w1, w2 = rotate_column_back(H02, W, 3, k)
+        b0, b1, b2 = rotate_column_back(H02, W, 6, k)
+        c0, c1, c2 = rotate_column_back(H02, W, 9, k)
         # -(u - p23 x w) + b, and -w + c
         out[0, k] = b0 - u0 + (py * w2 - pz * w1)
         out[1, k] = b1 - u1 + (pz * w0 - px * w2)
