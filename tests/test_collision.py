@@ -457,3 +457,22 @@ def test_strict_hierarchy_keeps_the_distance(systems):
     ctrl = dq.Controller(system, dt=1e-2, limits=limits, hierarchy="strict")
     d, unmet, _ = _run(system, ctrl, _target(system, "tool_behind_wrist"), ticks=150)
     assert d.min() >= D_S - TOL and unmet > 0
+
+
+def test_broad_phase_and_selection_kernels_match_plain_numpy(systems, rng):
+    from dualarm_qp.collision import closest_under
+
+    system = systems["dual_ur5_omni", "omni"]
+    cm = dq.Controller(system).collision.model
+    for _ in range(20):
+        centers = cm.place(system.random_configuration(rng))
+        diff = centers[cm.i1] - centers[cm.i2]
+        expected = np.flatnonzero(np.einsum("ij,ij->i", diff, diff) < cm._reach2)
+        assert np.array_equal(cm.broad_phase(), expected)
+    ds = rng.uniform(-0.05, 0.3, size=40)
+    ds[5] = ds[6]  # a tie keeps candidate order
+    sel = closest_under(ds, 0.1, 7)
+    order = np.argsort(ds, kind="stable")
+    expected = order[ds[order] < 0.1][:7]
+    assert np.array_equal(sel, expected)
+    assert closest_under(ds, -1.0, 7).size == 0
