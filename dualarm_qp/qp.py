@@ -125,9 +125,11 @@ class Problem:
 
     def lm(self, rows: slice | None = None) -> float:
         """Sum of the Levenberg-Marquardt damping of the tasks whose rows lie in ``rows``."""
-        if rows is None:
-            return sum(t.lm for t in self.tasks)
         total = 0.0
+        if rows is None:
+            for t in self.tasks:  # a plain loop: a generator costs more on five tasks
+                total += t.lm
+            return total
         for t, sl in zip(self.tasks, self.task_rows, strict=True):
             if rows is None or (sl.start >= rows.start and sl.stop <= rows.stop):
                 total += t.lm

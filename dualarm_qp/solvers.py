@@ -16,13 +16,17 @@ from __future__ import annotations
 
 import contextlib
 import io
+import math
 from typing import ClassVar
 
 import numpy as np
 
+from .jit import kernel
+
 SOLVERS = ("proxsuite", "osqp", "daqp")
 
 OK = "ok"
+_EMPTY = np.zeros(0)
 
 
 class _Discard(io.TextIOBase):
@@ -108,6 +112,24 @@ class ProxsuiteSolver(QPSolver):
         self._qp = None
 
 
+@kernel
+def daqp_bounds(
+    lo: np.ndarray, hi: np.ndarray, cl: np.ndarray, cu: np.ndarray, e: np.ndarray,
+    bl: np.ndarray, bu: np.ndarray,
+) -> None:  # fmt: skip
+    """DAQP's stacked bounds ``[box; rows; equalities]``, infinities as +-1e30 (its own
+    convention: an infinite bound confuses the active set)."""
+    n, ni = lo.shape[0], cl.shape[0]
+    for i in range(n):
+        bl[i] = max(lo[i], -1e30)
+        bu[i] = min(hi[i], 1e30)
+    for i in range(ni):
+        bl[n + i] = max(cl[i], -1e30)
+        bu[n + i] = min(cu[i], 1e30)
+    for i in range(e.shape[0]):
+        bl[n + ni + i] = bu[n + ni + i] = e[i]
+
+
 class DaqpSolver(QPSolver):
     """DAQP, a dual active-set solver: exact and fast on small dense problems."""
 
@@ -126,21 +148,17 @@ class DaqpSolver(QPSolver):
         self._bl = np.empty(n + m)
         self._sense = np.zeros(n + m, dtype=ctypes.c_int)
         self._sense[n + n_in :] = 5  # equality rows
-        self._x0 = None
 
     def solve(self, H, g, lo, hi, E=None, e=None, C=None, cl=None, cu=None):
-        n, ni = self.n, self.n_in
-        # Infinite bounds confuse the active set; DAQP's own convention is +-1e30.
-        np.minimum(hi, 1e30, out=self._bu[:n])
-        np.maximum(lo, -1e30, out=self._bl[:n])
+        ni = self.n_in
         if ni:
             self._A[:ni] = C
-            np.minimum(cu, 1e30, out=self._bu[n : n + ni])
-            np.maximum(cl, -1e30, out=self._bl[n : n + ni])
         if self.n_eq:
             self._A[ni:] = E
-            self._bu[n + ni :] = e
-            self._bl[n + ni :] = e
+        daqp_bounds(
+            lo, hi, cl if ni else _EMPTY, cu if ni else _EMPTY, e if self.n_eq else _EMPTY,
+            self._bl, self._bu,
+        )  # fmt: skip
         x, _, flag, _ = self._daqp.solve(
             H, g, self._A, self._bu, self._bl, self._sense, primal_tol=1e-8, eps_prox=0
         )
@@ -149,7 +167,9 @@ class DaqpSolver(QPSolver):
             x, _, flag, _ = self._daqp.solve(
                 H, g, self._A, self._bu, self._bl, self._sense, primal_tol=1e-8, eps_prox=-1
             )
-        if flag < 1 or not np.all(np.isfinite(x)):
+        # NaN and inf propagate into the sum; a Python sum of a short list beats numpy's
+        # reductions here.
+        if flag < 1 or not math.isfinite(sum(x.tolist())):
             return None, f"{FAILED}: daqp exitflag {flag}"
         return x, OK
 
