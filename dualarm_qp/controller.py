@@ -260,7 +260,9 @@ class Controller:
         self._eye = np.eye(nv)
         self._strict_note = ""
         if self.relative_task is not None:
-            self._rel_rows = self.problem.task_rows[self.tasks.index(self.relative_task)]
+            sl = self._rel_rows = self.problem.task_rows[self.tasks.index(self.relative_task)]
+            # Views of the relative task's rows, for the residual check every tick.
+            self._rel_view = (self.problem.M[sl], self.problem.r[sl], self.problem.s[sl])
         if isinstance(solver, str):
             make_solver(solver, nv)  # fail now, with a clear message, on an unknown name
 
@@ -567,9 +569,8 @@ class Controller:
         info.solver_ok = status not in ("solver_failed", "solver_timeout")
         info.solve_time = solve_time
         if solved and rel is not None and rel.active and self._l1 is not None:
-            p = self.problem
-            sl = self._rel_rows
-            info.relative_residual, bmax = residual(p.M[sl], p.r[sl], p.s[sl], self.v)
+            M, r, s = self._rel_view
+            info.relative_residual, bmax = residual(M, r, s, self.v)
             # Met when the residual would leave less than 0.1 mm of steady-state error
             # (residual / K), or is within 1% of what the task asks.
             info.relative_task_met = info.relative_residual <= max(rel.gain * 1e-4, 1e-2 * bmax)
