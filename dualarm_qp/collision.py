@@ -84,18 +84,26 @@ def closest_under(ds: np.ndarray, d_i: float, max_pairs: int) -> np.ndarray:
 
 
 @kernel
-def sphere_candidates(
-    centers: np.ndarray, i1: np.ndarray, i2: np.ndarray, reach2: np.ndarray, out: np.ndarray
-) -> int:
-    """Broad phase: the pairs k whose bounding-sphere centres are closer than ``sqrt(reach2[k])``
-    (``(d_i + r1 + r2)^2``) into ``out[:n]``, in pair order; returns n."""
-    n = 0
+def sphere_gaps(
+    centers: np.ndarray, i1: np.ndarray, i2: np.ndarray, rsum: np.ndarray, out: np.ndarray
+) -> None:
+    """``out[k]``: the gap between pair k's bounding spheres (centre distance minus both
+    radii), a lower bound of its distance."""
     for k in range(i1.shape[0]):
         a, b = i1[k], i2[k]
         dx = centers[a, 0] - centers[b, 0]
         dy = centers[a, 1] - centers[b, 1]
         dz = centers[a, 2] - centers[b, 2]
-        if dx * dx + dy * dy + dz * dz < reach2[k]:
+        out[k] = math.sqrt(dx * dx + dy * dy + dz * dz) - rsum[k]
+
+
+@kernel
+def sphere_candidates(gaps: np.ndarray, d_i: float, out: np.ndarray) -> int:
+    """Broad phase: the pairs whose sphere gap is below ``d_i`` into ``out[:n]``, in pair
+    order; returns n."""
+    n = 0
+    for k in range(gaps.shape[0]):
+        if gaps[k] < d_i:
             out[n] = k
             n += 1
     return n
@@ -368,7 +376,6 @@ class CollisionModel:
                 src.append(q_arm[r].start + model.idx_qs[j])
                 dst.append(self.scene.idx_qs[jid])
         self._src, self._dst = np.array(src, int), np.array(dst, int)
-        self._yaw = list(zip(yaw_src, yaw_dst, strict=True))
         self._yaw_src, self._yaw_dst = np.array(yaw_src, int), np.array(yaw_dst, int)
 
         # Velocity masks: the columns of v that move each geometry (its robot's base, and the
@@ -413,11 +420,7 @@ class CollisionModel:
         self.i1 = np.array([p.g1 for p in pairs], int)
         self.i2 = np.array([p.g2 for p in pairs], int)
         self.rsum = self.radius[self.i1] + self.radius[self.i2]
-        # diff = D @ centres gives every pair's centre difference in one product.
-        self._D = np.zeros((len(pairs), self.n_geom))
-        self._D[np.arange(len(pairs)), self.i1] = 1.0
-        self._D[np.arange(len(pairs)), self.i2] = -1.0
-        self._reach2 = (self.config.d_i + self.rsum) ** 2
+        self._gaps = np.zeros(len(pairs))
         self._cand = np.zeros(len(pairs), dtype=np.int64)
         self.mask_diff = self.vmask[self.i2] - self.vmask[self.i1]
         self.geom.removeAllCollisionPairs()
@@ -446,12 +449,13 @@ class CollisionModel:
 
     def lower_bounds(self) -> np.ndarray:
         """Bounding-sphere lower bound of every pair's distance (after :meth:`place`)."""
-        diff = self._D @ self._centers
-        return np.sqrt(np.einsum("ij,ij->i", diff, diff)) - self.rsum
+        sphere_gaps(self._centers, self.i1, self.i2, self.rsum, self._gaps)
+        return self._gaps.copy()
 
     def broad_phase(self) -> np.ndarray:
         """Pairs whose bounding spheres are closer than ``d_i`` (after :meth:`place`)."""
-        n = sphere_candidates(self._centers, self.i1, self.i2, self._reach2, self._cand)
+        sphere_gaps(self._centers, self.i1, self.i2, self.rsum, self._gaps)
+        n = sphere_candidates(self._gaps, self.config.d_i, self._cand)
         return self._cand[:n]
 
     def exact(self, k: int) -> float:
@@ -474,7 +478,7 @@ class CollisionModel:
         cand = self.broad_phase()
         limit = 3 * cfg.max_pairs
         if cand.size > limit:  # many candidates: bound the exact work, closest bounds first
-            cand = cand[np.argsort(self.lower_bounds()[cand])[:limit]]
+            cand = cand[np.argsort(self._gaps[cand])[:limit]]
         self.n_exact = int(cand.size)
         if cand.size == 0:
             self.active = cand

@@ -94,6 +94,19 @@ def base_columns(code: int, out: np.ndarray, c: float, s: float, lx: float, ly: 
 
 
 @kernel
+def arm_root_pose(x: float, y: float, yaw: float, mount: np.ndarray, out: np.ndarray) -> None:
+    """``0T1 = (x, y, yaw) * mount``: the arm root in the world for a base at ``(x, y, yaw)``."""
+    c, s = math.cos(yaw), math.sin(yaw)
+    for j in range(4):
+        out[0, j] = c * mount[0, j] - s * mount[1, j]
+        out[1, j] = s * mount[0, j] + c * mount[1, j]
+        out[2, j] = mount[2, j]
+        out[3, j] = mount[3, j]
+    out[0, 3] += x
+    out[1, 3] += y
+
+
+@kernel
 def place(
     code: int, x: float, y: float, yaw: float, mount: np.ndarray, H_1e: np.ndarray,
     J_arm: np.ndarray, H_w1: np.ndarray, H_we: np.ndarray, W: np.ndarray,
@@ -104,22 +117,15 @@ def place(
     ``0T2 = 0T1 1T2``, and ``W = [X(0p2 - (x, y)) Jb, 0Omega1 JA]``: the per-robot half of
     eq. (13), end-effector point, world axes.
     """
-    c, s = math.cos(yaw), math.sin(yaw)
     if code != 0:
-        for j in range(4):
-            H_w1[0, j] = c * mount[0, j] - s * mount[1, j]
-            H_w1[1, j] = s * mount[0, j] + c * mount[1, j]
-            H_w1[2, j] = mount[2, j]
-            H_w1[3, j] = mount[3, j]
-        H_w1[0, 3] += x
-        H_w1[1, 3] += y
+        arm_root_pose(x, y, yaw, mount, H_w1)
     mul(H_w1, H_1e, H_we)
     nb = W.shape[1] - J_arm.shape[1]
     for k in range(J_arm.shape[1]):
         W[0, nb + k], W[1, nb + k], W[2, nb + k] = rotate_column(H_w1, J_arm, 0, k)
         W[3, nb + k], W[4, nb + k], W[5, nb + k] = rotate_column(H_w1, J_arm, 3, k)
     if code != 0:
-        base_columns(code, W, c, s, H_we[0, 3] - x, H_we[1, 3] - y)
+        base_columns(code, W, math.cos(yaw), math.sin(yaw), H_we[0, 3] - x, H_we[1, 3] - y)
 
 
 def _planar_step(qb: np.ndarray, dx: float, dy: float, dyaw: float) -> np.ndarray:
@@ -288,10 +294,7 @@ class Robot:
         x, y, yaw = self._placement
         st.xy, st.yaw = (x, y), yaw
         # The arm root's pose for the placement: constant for a fixed base.
-        c, s = math.cos(yaw), math.sin(yaw)
-        R = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-        base_pose = pin.SE3(R, np.array([x, y, 0.0]))
-        st.H_w1[:] = (base_pose * self.mount).homogeneous
+        arm_root_pose(x, y, yaw, self.mount_H, st.H_w1)
         st.H_we[:] = st.H_w1
         return st
 

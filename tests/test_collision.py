@@ -467,8 +467,9 @@ def test_broad_phase_and_selection_kernels_match_plain_numpy(systems, rng):
     for _ in range(20):
         centers = cm.place(system.random_configuration(rng))
         diff = centers[cm.i1] - centers[cm.i2]
-        expected = np.flatnonzero(np.einsum("ij,ij->i", diff, diff) < cm._reach2)
-        assert np.array_equal(cm.broad_phase(), expected)
+        gaps = np.sqrt(np.einsum("ij,ij->i", diff, diff)) - cm.rsum
+        assert np.allclose(cm.lower_bounds(), gaps, rtol=0, atol=1e-15)
+        assert np.array_equal(cm.broad_phase(), np.flatnonzero(gaps < cm.config.d_i))
     ds = rng.uniform(-0.05, 0.3, size=40)
     ds[5] = ds[6]  # a tie keeps candidate order
     sel = closest_under(ds, 0.1, 7)
