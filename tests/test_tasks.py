@@ -4,6 +4,7 @@ import numpy as np
 import pinocchio as pin
 import pytest
 
+import dualarm_qp as dq
 from dualarm_qp.robot import BASE_TYPES
 from dualarm_qp.tasks import (
     BaseRegularizationTask,
@@ -111,3 +112,18 @@ def test_target_rate_limit_follows_the_geodesic():
     # 1 m of screw motion at <= 0.5 m/s (and 1 rad at <= 1 rad/s) takes at least 2 s.
     assert steps >= 199
     assert np.allclose(t.current.homogeneous, goal.homogeneous)
+
+
+def test_dropping_the_speed_limit_mid_walk_takes_the_goal_at_once(systems):
+    system = systems["dual_ur5_omni", "omni"]
+    ctrl = dq.Controller(system, collision=False)
+    q = system.neutral()
+    T = system.relative_pose(q)
+    goal = pin.SE3(T.rotation, T.translation + np.array([0.3, 0.0, 0.0]))
+    ctrl.set_relative_target(goal)
+    ctrl.step(q)  # starts walking at 1 m/s
+    target = ctrl.relative_task.target
+    assert not target.settled
+    target.max_speed = None
+    ctrl.step(q)
+    assert target.settled and target.current.isApprox(goal, 1e-12)

@@ -260,7 +260,7 @@ class PoseTarget:
         """Move ``current`` toward ``goal``; True while it lags (feed-forward is then off)."""
         if self.settled or not self.has_current:
             return False
-        vmax, wmax = self.max_speed
+        vmax, wmax = self.max_speed if self.max_speed is not None else (math.inf, math.inf)
         self.settled = walk_target(self.cur_H, self.goal_H, vmax * dt, wmax * dt)
         return not self.settled
 
@@ -321,8 +321,8 @@ class _PoseTask(Task):
             # the rate limit, or, with no goal yet, holding here.
             tgt.start_at(T)
         walk = not tgt.settled
-        step_lin = step_ang = 0.0
-        if walk:
+        step_lin = step_ang = math.inf  # no speed limit (set after the goal): arrive at once
+        if walk and tgt.max_speed is not None:
             vmax, wmax = tgt.max_speed
             step_lin, step_ang = vmax * dt, wmax * dt
         use_twist = self.active and tgt.feed_forward(dt)
