@@ -258,6 +258,7 @@ class Controller:
         self._l2 = self.problem.levels.get(2)
         self._l3 = self.problem.levels.get(3)
         self._eye = np.eye(nv)
+        self._no_box = (np.full(nv, -np.inf), np.full(nv, np.inf))
         self._strict_note = ""
         if self.relative_task is not None:
             sl = self._rel_rows = self.problem.task_rows[self.tasks.index(self.relative_task)]
@@ -361,14 +362,11 @@ class Controller:
         if v is not None and self.solve_timeout is not None and solve_time > self.solve_timeout:
             took, budget = solve_time * 1e3, self.solve_timeout * 1e3
             v, status = None, f"timeout: solve took {took:.2f} ms > {budget:.2f} ms"
-        if v is not None and self.hierarchy != "eq18":
-            # Solver tolerances can overshoot a bound by ~1e-9: clip so limits hold exactly.
-            if not clip_into(v, prob.lo, prob.hi, self.v):
-                v, status = None, "failed: the solver returned non-finite velocities"
-        elif v is not None:
-            if math.isfinite(sum(v.tolist())):
-                self.v[:] = v
-            else:
+        if v is not None:
+            # Solver tolerances can overshoot a bound by ~1e-9: clip so limits hold exactly
+            # (eq. 18 has no limits, and no box).
+            lo, hi = self._no_box if self.hierarchy == "eq18" else (prob.lo, prob.hi)
+            if not clip_into(v, lo, hi, self.v):
                 v, status = None, "failed: non-finite velocities"
         if v is None:
             self._safe_stop()
