@@ -45,25 +45,13 @@ def mul(A: np.ndarray, B: np.ndarray, out: np.ndarray) -> None:
 
 @kernel
 def rotate_column(H: np.ndarray, M: np.ndarray, row: int, k: int) -> tuple[float, float, float]:
-    """``R M[row:row+3, k]``, with R the rotation of pose H: one 3-vector half of a twist."""
+    """``R M[row:row+3, k]``, with R the rotation of pose H: one 3-vector half of a twist.
+    ``rotate_column(H.T, ...)`` turns it by ``R^T``."""
     a, b, c = M[row, k], M[row + 1, k], M[row + 2, k]
     return (
         H[0, 0] * a + H[0, 1] * b + H[0, 2] * c,
         H[1, 0] * a + H[1, 1] * b + H[1, 2] * c,
         H[2, 0] * a + H[2, 1] * b + H[2, 2] * c,
-    )
-
-
-@kernel
-def rotate_column_back(
-    H: np.ndarray, M: np.ndarray, row: int, k: int
-) -> tuple[float, float, float]:
-    """``R^T M[row:row+3, k]``, with R the rotation of pose H."""
-    a, b, c = M[row, k], M[row + 1, k], M[row + 2, k]
-    return (
-        H[0, 0] * a + H[1, 0] * b + H[2, 0] * c,
-        H[0, 1] * a + H[1, 1] * b + H[2, 1] * c,
-        H[0, 2] * a + H[1, 2] * b + H[2, 2] * c,
     )
 
 

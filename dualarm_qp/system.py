@@ -23,7 +23,7 @@ import pinocchio as pin
 
 from .errors import DualArmError, check_vector
 from .jit import kernel
-from .lie import inv_mul, rotate_column_back
+from .lie import inv_mul, rotate_column
 from .robot import Robot, RobotState
 from .spatial import shift_rotate_matrix
 
@@ -288,12 +288,13 @@ def exact_relative_jacobian(H02: np.ndarray, H23: np.ndarray, W: np.ndarray, out
     columns and ``W_B`` (rows 6-11) in A's, so every column takes both halves.
     """
     px, py, pz = H23[0, 3], H23[1, 3], H23[2, 3]
+    R20 = H02.T  # its rotation block is 2R0 = 0R2^T
     for k in range(W.shape[1]):
-        # 2R0 = 0R2^T on each twist half: A's (u, w) and B's (b, c).
-        u0, u1, u2 = rotate_column_back(H02, W, 0, k)
-        w0, w1, w2 = rotate_column_back(H02, W, 3, k)
-        b0, b1, b2 = rotate_column_back(H02, W, 6, k)
-        c0, c1, c2 = rotate_column_back(H02, W, 9, k)
+        # 2R0 on each twist half: A's (u, w) and B's (b, c).
+        u0, u1, u2 = rotate_column(R20, W, 0, k)
+        w0, w1, w2 = rotate_column(R20, W, 3, k)
+        b0, b1, b2 = rotate_column(R20, W, 6, k)
+        c0, c1, c2 = rotate_column(R20, W, 9, k)
         # -(u - p23 x w) + b, and -w + c
         out[0, k] = b0 - u0 + (py * w2 - pz * w1)
         out[1, k] = b1 - u1 + (pz * w0 - px * w2)
