@@ -181,14 +181,7 @@ class CollisionLimit(Limit):
         k = act.size
         self.min_distance, self.min_pair = cm.min_distance, cm.min_pair
         self._active = act
-        if k == 0:
-            C[:] = 0.0
-            cl[:] = -np.inf
-            cu[:] = np.inf
-            self.distances = cm.active_distance
-            self._slot_of[:] = -1
-            self._cl = None
-            return
+        # With no active pair the same calls clear every row and every slot.
         rows = self._rows[:k]
         d = self.distances = cm.rows(kin, rows)
         # A pair keeps its row from tick to tick, so the solver's warm start (its dual values
