@@ -61,6 +61,29 @@ def _check(args: argparse.Namespace) -> int:
     return 0 if worst < 1e-6 else 1
 
 
+def _presets(args: argparse.Namespace) -> int:
+    from .catalog import presets_text
+
+    print(presets_text())
+    return 0
+
+
+def _scenarios(args: argparse.Namespace) -> int:
+    from .catalog import scenarios_text
+
+    print(scenarios_text())
+    return 0
+
+
+def _system_help() -> str:
+    from .catalog import preset_names
+
+    return (
+        f"robot preset: a shipped name ({', '.join(preset_names())}; dualarm-qp presets "
+        "describes them) or a preset TOML path"
+    )
+
+
 def plant_options(items: list[str]) -> dict:
     """``["servo_hz=40", "joint_limits=false"]`` -> ``{"servo_hz": 40, ...}`` (TOML values)."""
     try:
@@ -113,7 +136,7 @@ def _teleop_arguments(add) -> None:
         "--system",
         default="dual_ur5_omni",
         metavar="PRESET",
-        help="robot preset: a shipped name or a preset TOML path",
+        help=_system_help(),
     )
     p.add_argument(
         "--base",
@@ -290,7 +313,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--system",
         default="dual_ur5_omni",
         metavar="PRESET",
-        help="robot preset: a shipped name (dual_ur5_omni, ur5_srs7_omni) or a preset TOML path",
+        help=_system_help(),
     )
     p.add_argument(
         "--base",
@@ -345,7 +368,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(module="dualarm_qp.web.app")
 
     p = add("run", "play a scenario file")
-    p.add_argument("scenario", help="path to a scenario TOML, or a shipped scenario's name")
+    p.add_argument(
+        "scenario",
+        help="path to a scenario TOML, or a shipped scenario's name (dualarm-qp scenarios)",
+    )
     p.add_argument("--out", default=None, help="output folder (default: runs/<name>-<time>)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.add_argument(
@@ -401,6 +427,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--seed", type=int, default=0, help="seed of the random configurations")
     p.set_defaults(func=_check)
+    add("presets", "list the shipped robot presets, and the extra each needs").set_defaults(
+        func=_presets
+    )
+    add("scenarios", "list the shipped scenarios, and the preset each plays on").set_defaults(
+        func=_scenarios
+    )
     _replay_parser(add)
     _teleop_arguments(add)
     _export_parser(add)

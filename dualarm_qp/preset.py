@@ -118,8 +118,12 @@ def resolve_preset(name_or_path: str | Path) -> Path:
         return p
     candidate = robots_dir() / f"{name_or_path}.toml"
     if not candidate.is_file():
+        # Named after what the user typed, not the shipped folder's path (site-packages).
         raise ConfigError(
-            candidate, None, f"unknown preset '{name_or_path}'; shipped: {list_presets()}"
+            f"preset '{name_or_path}'",
+            None,
+            f"unknown preset: neither a shipped one ({', '.join(list_presets())}; "
+            "dualarm-qp presets describes them) nor a preset file",
         )
     return candidate
 

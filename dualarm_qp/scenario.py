@@ -842,8 +842,13 @@ def resolve_scenario(path: str | Path) -> Path:
         candidate = scenarios_dir() / f"{path}.toml"
         if candidate.is_file():
             return candidate
-        shipped = sorted(x.stem for x in scenarios_dir().glob("*.toml"))
-        raise ConfigError(candidate, None, f"unknown scenario '{path}'; shipped: {shipped}")
+        shipped = ", ".join(sorted(x.stem for x in scenarios_dir().glob("*.toml")))
+        raise ConfigError(
+            f"scenario '{path}'",
+            None,
+            f"unknown scenario: neither a shipped one ({shipped}; dualarm-qp scenarios "
+            "describes them) nor a scenario file",
+        )
     raise ConfigError(p, None, "scenario file not found")
 
 

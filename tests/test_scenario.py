@@ -125,7 +125,7 @@ def test_not_toml_and_missing_file(tmp_path):
         Scenario.load(write(tmp_path, "dt = = 1"))
     with pytest.raises(ConfigError, match="not found"):
         Scenario.load(tmp_path / "none.toml")
-    with pytest.raises(ConfigError, match="unknown scenario 'nope'"):
+    with pytest.raises(ConfigError, match="scenario 'nope': unknown scenario"):
         Scenario.load("nope")
 
 
