@@ -109,6 +109,18 @@ class KinematicPlant(Plant):
         return 1.0 / self._dt if getattr(self, "_dt", 0.0) > 0 else 0.0
 
 
+def check_plant_available(name: str | None, flag: str = "--plant") -> None:
+    """Raise, naming ``flag``, if plant ``name`` needs an extra that is not installed: called
+    before a command does slow work (loading a session, building a model) for that plant."""
+    import importlib.util
+
+    if name == "mujoco" and importlib.util.find_spec("mujoco") is None:
+        raise DualArmError(
+            f"argument '{flag} mujoco' needs MuJoCo, which is not installed: "
+            "pip install 'dualarm-qp[sim]' (PyPI package mujoco)"
+        )
+
+
 def make_plant(name: str, system, dt: float, **options) -> Plant:
     """The plant called ``name`` (one of :data:`PLANTS`) for ``system`` at control period
     ``dt``; ``options`` go to its constructor."""

@@ -529,8 +529,10 @@ def replay_plot(
 def main(args) -> int:
     """``dualarm-qp replay`` (see the module docstring)."""
     from .cli import plant_options
+    from .plant import check_plant_available
     from .playback import write_json_atomic
 
+    check_plant_available(args.plant)  # before loading the session, which may take a while
     session = load_session(args.session)
     print(session.describe())
     for flag, out in (("--plot", args.plot), ("--json", args.json)):

@@ -468,6 +468,8 @@ def main(args) -> int:
         f"(targets: {', '.join(loop.targets)}); Ctrl-C stops",
         flush=True,
     )
+    if loop.recorder is not None and hasattr(loop.recorder, "directory"):
+        print(f"teleop: recording into {loop.recorder.directory}", flush=True)
     try:
         if args.keyboard:
             from .devices.keyboard import start_in_thread
@@ -485,4 +487,6 @@ def main(args) -> int:
         if keyboard is not None:
             keyboard.stop()
     print("summary: " + json.dumps(summary), flush=True)
+    if loop.recorder is not None and hasattr(loop.recorder, "directory"):
+        print(f"teleop: session recorded in {loop.recorder.directory}", flush=True)
     return 0

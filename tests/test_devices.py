@@ -229,6 +229,11 @@ def test_spacemouse_list_and_missing_hidapi(monkeypatch, capsys):
     assert [d["path"] for d in spacemouse.candidates(fake)] == [b"/dev/hidraw5"]
     assert cli.main(["device", "spacemouse", "--list"]) == 0
     assert "SpaceNavigator" in capsys.readouterr().out
+    # No device: said on stderr with what was looked for, and exit 1 (not a silent 0).
+    fake.enumerate = lambda *a: [dict(path=b"/dev/hidraw6", vendor_id=0x1234, product_id=0x5678)]
+    assert cli.main(["device", "spacemouse", "--list"]) == 1
+    out = capsys.readouterr()
+    assert out.out == "" and "no 3Dconnexion HID device found" in out.err
     monkeypatch.setitem(sys.modules, "hid", None)
     with pytest.raises(DualArmError, match=r"pip install 'dualarm-qp\[spacemouse\]'"):
         spacemouse.import_hid()

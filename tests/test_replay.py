@@ -142,3 +142,19 @@ def test_cli_replay_errors(omni, tmp_path, capsys):
     # A tolerance the replay does not meet: exit 1.
     assert cli.main(["replay", str(omni), "--set", "rel_gain=5", "--tolerance", "1e-9"]) == 1
     assert "FAIL" in capsys.readouterr().out
+
+
+def test_replay_on_mujoco_without_the_extra_says_so_before_loading(monkeypatch, tmp_path, capsys):
+    """The missing extra is named first: the session (here: a folder that is no session at all)
+    is not even read, so a long session does not load for minutes before the error."""
+    import importlib.util
+
+    from dualarm_qp import cli
+
+    real = importlib.util.find_spec
+    monkeypatch.setattr(
+        importlib.util, "find_spec", lambda name, *a: None if name == "mujoco" else real(name, *a)
+    )
+    code = cli.main(["replay", str(tmp_path / "not-a-session"), "--plant", "mujoco"])
+    err = capsys.readouterr().err
+    assert code == 2 and "'--plant mujoco' needs MuJoCo" in err and "not-a-session" not in err

@@ -493,6 +493,10 @@ def test_teleop_cli_records_a_session_that_replays_bit_for_bit(tmp_path):
                 k += 1
                 time.sleep(0.01)
         assert p.wait(timeout=60) == 0, p.stderr.read()
+        said = _rest(lines)
+    # Where the session went, said at the start and again after the summary.
+    assert f"teleop: recording into {out}" in [x.strip() for x in said], said
+    assert said[-1].strip() == f"teleop: session recorded in {out}", said[-2:]
     session = load_session(out)
     assert session.closed and len(session.t) > 1000
     assert {m["target"] for m in (i.msg for i in session.inputs)} == {"relative", "reference"}

@@ -342,11 +342,20 @@ def main(args) -> int:
 
     hid = import_hid()
     if args.list:
-        for d in hid.enumerate():
-            if d.get("vendor_id") in VENDORS:
-                model = PRODUCTS.get((d["vendor_id"], d["product_id"]), d.get("product_string"))
-                usage = f"usage {d.get('usage_page', 0):#x}/{d.get('usage', 0):#x}"
-                print(f"{d['path']!r}: {d['vendor_id']:04x}:{d['product_id']:04x} {model} {usage}")
+        found = [d for d in hid.enumerate() if d.get("vendor_id") in VENDORS]
+        for d in found:
+            model = PRODUCTS.get((d["vendor_id"], d["product_id"]), d.get("product_string"))
+            usage = f"usage {d.get('usage_page', 0):#x}/{d.get('usage', 0):#x}"
+            print(f"{d['path']!r}: {d['vendor_id']:04x}:{d['product_id']:04x} {model} {usage}")
+        if not found:
+            # Silence would read as "listed nothing wrong"; say what was looked for, and exit 1.
+            print(
+                "no 3Dconnexion HID device found (vendor ids "
+                + ", ".join(f"{v:04x}" for v in sorted(VENDORS))
+                + "); is it plugged in, and may this user read /dev/hidraw*?",
+                file=sys.stderr,
+            )
+            return 1
         return 0
     if not (math.isfinite(args.rate) and 1 <= args.rate <= 1000):
         raise DualArmError(f"argument '--rate' must be in [1, 1000] Hz, got {args.rate}")
