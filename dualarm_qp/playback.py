@@ -37,12 +37,24 @@ def default_out(name: str, root: str | Path = "runs") -> Path:
     return Path(root) / f"{name}-{time.strftime('%Y%m%d-%H%M%S')}"
 
 
+def _umask() -> int:
+    mask = os.umask(0)  # read once at import, before any thread exists: umask has no getter
+    os.umask(mask)
+    return mask
+
+
+_UMASK = _umask()
+
+
 def write_json_atomic(path: str | Path, data: object) -> Path:
     """Write JSON to a temp file in the same folder, then ``os.replace`` it into place: a
     reader never sees half a file."""
     path = Path(path)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
+        # mkstemp makes the file 0600; the other outputs (plots, logs) are 0644 under the
+        # usual umask, and so is this one.
+        os.fchmod(fd, 0o666 & ~_UMASK)
         with os.fdopen(fd, "w") as f:
             json.dump(data, f, indent=2, allow_nan=False, default=_jsonable)
             f.write("\n")

@@ -89,11 +89,15 @@ def topview_plot(runs: dict, path: str | Path, title: str = "") -> Path:
     """Top view: both bases' paths (with heading ticks), A's end-effector and B's tool."""
     fig = _figure(7, 6)
     ax = fig.subplots()
-    colors = ["tab:blue", "tab:orange", "tab:green", "tab:red", "tab:purple", "tab:brown"]
-    for c, (name, r) in zip(colors * 4, runs.items(), strict=False):
+    # One colour per robot (the viewer's: A teal, B orange), one line style per run, so the two
+    # bases are told apart in a single run and the runs in a comparison.
+    robot_colors = {"A": "#168a8a", "B": "tab:orange"}
+    styles = ["-", "-.", (0, (5, 2)), (0, (1, 1)), (0, (3, 1, 1, 1, 1, 1))]
+    for ls, (name, r) in zip(styles * 4, runs.items(), strict=False):
         log = r.log
-        for base, mark, who in ((log.base_a, "o", "base A"), (log.base_b, "s", "base B")):
-            ax.plot(base[:, 0], base[:, 1], "-", color=c, lw=1.5, label=f"{who} ({name})")
+        for base, mark, who in ((log.base_a, "o", "A"), (log.base_b, "s", "B")):
+            c = robot_colors[who]
+            ax.plot(base[:, 0], base[:, 1], ls=ls, color=c, lw=1.5, label=f"base {who} ({name})")
             ax.plot(base[0, 0], base[0, 1], mark, color=c, mfc="none")
             step = max(1, len(base) // 12)
             h = base[::step]
@@ -107,8 +111,8 @@ def topview_plot(runs: dict, path: str | Path, title: str = "") -> Path:
                 scale=25,
                 alpha=0.7,
             )
-        ax.plot(log.ee_a[:, 0], log.ee_a[:, 1], "--", color=c, lw=0.7, alpha=0.8)
-        ax.plot(log.tool_b[:, 0], log.tool_b[:, 1], ":", color=c, lw=0.7, alpha=0.8)
+        ax.plot(log.ee_a[:, 0], log.ee_a[:, 1], "--", color=robot_colors["A"], lw=0.7, alpha=0.8)
+        ax.plot(log.tool_b[:, 0], log.tool_b[:, 1], ":", color=robot_colors["B"], lw=0.7)
     ax.plot([], [], "k--", lw=0.7, label="A's end-effector")
     ax.plot([], [], "k:", lw=0.7, label="B's tool")
     ax.set_aspect("equal", adjustable="datalim")

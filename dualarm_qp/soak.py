@@ -23,10 +23,8 @@ from __future__ import annotations
 
 import argparse
 import gc
-import json
 import os
 import sys
-import tempfile
 import time
 import tracemalloc
 from dataclasses import asdict, dataclass, field
@@ -36,6 +34,7 @@ import numpy as np
 import pinocchio as pin
 
 from .controller import Controller
+from .playback import write_json_atomic
 from .preset import DEFAULT_PRESET, load_system
 from .robot import BASE_TYPES
 from .system import DualArmSystem
@@ -310,22 +309,6 @@ def run(
     return res
 
 
-def write_json_atomic(path: Path, data) -> None:
-    """Write ``data`` as JSON via a temporary file and ``os.replace``: never half-written."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as f:
-            json.dump(data, f, indent=2)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
         prog="python -m dualarm_qp.soak",
@@ -373,6 +356,7 @@ def main(argv: list[str] | None = None) -> int:
             flush=True,
         )
         if args.out:
+            Path(args.out).parent.mkdir(parents=True, exist_ok=True)
             write_json_atomic(args.out, results)
     return 1 if failed else 0
 

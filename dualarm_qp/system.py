@@ -102,6 +102,11 @@ class Kinematics:
         return pin.SE3(self.a.H_we)
 
 
+def _article(word: str) -> str:
+    """``"an omni"``, ``"a fixed"``: the article a base kind takes in :meth:`describe`."""
+    return ("an " if word[:1].lower() in "aeiou" else "a ") + word
+
+
 class DualArmSystem:
     """Robot A (reference) and robot B (tool), each an arm on a base, as one manipulator.
 
@@ -387,14 +392,16 @@ class DualArmSystem:
         if self.one_robot:
             r = self.robot_a
             lines.append(
-                f"one robot, two arms: {r.urdf.name} on a {r.base.kind} base, root {r.root_link}; "
+                f"one robot, two arms: {r.urdf.name} on {_article(r.base.kind)} base, "
+                f"root {r.root_link}; "
                 f"shared: the base and {len(self.shared)} trunk joint(s) {self.shared}"
             )
         for tag, r in (("A", self.robot_a), ("B", self.robot_b)):
             cont = set(r.source.continuous)
             joints = ", ".join(n + (" (continuous)" if n in cont else "") for n in r.joint_names)
             lines.append(
-                f"robot {tag}: {r.urdf.name} on a {r.base.kind} base; arm root {r.root_link}, "
+                f"robot {tag}: {r.urdf.name} on {_article(r.base.kind)} base; "
+                f"arm root {r.root_link}, "
                 f"end-effector {r.ee_frame}"
             )
             lines.append(f"  controlled joints ({r.nv_arm}): {joints}")

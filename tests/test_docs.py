@@ -272,3 +272,18 @@ def test_readme_is_short_and_its_test_command_is_ci_s():
     command = ci[ci.index("# The README's test command, verbatim:") + 1]
     quick = readme.split("## Quick start", 1)[1].split("\n## ", 1)[0]
     assert command in quick.splitlines()
+
+
+def test_getting_started_lists_every_extra():
+    """Each optional extra of pyproject.toml has a row in getting-started's extras table."""
+    try:
+        import tomllib
+    except ImportError:  # pragma: no cover - Python 3.10
+        import tomli as tomllib
+
+    extras = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"][
+        "optional-dependencies"
+    ]
+    page = (DOCS / "getting-started.md").read_text(encoding="utf-8")
+    missing = [name for name in extras if f"| `{name}` |" not in page]
+    assert not missing, f"docs/getting-started.md's extras table lacks {missing}"

@@ -186,6 +186,9 @@ def test_cli_run_writes_outputs(tmp_path, capsys):
     assert {"metrics.json", "log-default.npz", "errors.png", "topview.png"} <= names
     assert "velocities-default.png" in names
     assert not [n for n in names if n.endswith(".tmp")]
+    # Every output has the same permissions (metrics.json was once 0600 from its temp file).
+    modes = {f.name: f.stat().st_mode & 0o777 for f in out.iterdir()}
+    assert len(set(modes.values())) == 1, modes
     data = json.loads((out / "metrics.json").read_text())
     assert data["scenario"] == "tiny" and "default" in data["runs"]
     log = np.load(out / "log-default.npz")

@@ -249,3 +249,9 @@ def test_dimension_and_nan_errors_name_the_argument(systems):
         system.relative_jacobian(system.neutral(), form="bogus")
     with pytest.raises(dq.DualArmError):
         system.integrate(system.neutral(), np.full(system.nv, np.inf), 0.01)
+
+
+def test_describe_reads_as_english_for_every_base_type():
+    for base, phrase in (("omni", "on an omni base"), ("fixed", "on a fixed base")):
+        text = dq.load_system(base=base).describe(collision=False)
+        assert phrase in text and " a omni " not in text, text
