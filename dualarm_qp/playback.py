@@ -137,25 +137,25 @@ def write_outputs(result: ScenarioResult, out: Path) -> list[Path]:
     return written
 
 
-def summary_table(result: ScenarioResult) -> Table:
+def summary_table(result: ScenarioResult, width: int | None = None) -> Table:
+    """The run's metrics, one row per variant; transposed (one row per metric, a column per
+    variant) when that would not fit in ``width`` columns, so that no cell is cut to ``…``."""
     sc = result.scenario
     title = f"{sc.name}: {sc.description}"
     physical = sc.plant != "kinematic"
     if physical:
         title += f" (plant: {sc.plant})"
-    table = Table(title=title)
     cols = ["variant", "rel RMS mm", "rel max mm", "rot max deg", "ref RMS mm", "violations"]
     cols += ["unmet", "solve ms p50/p99"]
     if physical:
         cols += ["torque sat."]
     if sc.held_object is not None:
         cols += ["f internal RMS N", "tau internal RMS N m"]
-    for col in cols:
-        table.add_column(col, justify="right")
 
     def f(x, fmt="{:.3g}"):
         return "-" if x is None else fmt.format(x)
 
+    rows = []
     for name, run in result.runs.items():
         m = run.metrics
         row = [
@@ -172,8 +172,28 @@ def summary_table(result: ScenarioResult) -> Table:
             row.append(str(m["torque_saturations"]))
         if sc.held_object is not None:
             row += [f(m["internal_force_rms_n"]), f(m["internal_torque_rms_nm"])]
-        table.add_row(*row)
+        rows.append(row)
+    table = Table(title=title)
+    if width is None or _table_width(cols, rows) <= width:
+        for col in cols:
+            table.add_column(col, justify="right")
+        for row in rows:
+            table.add_row(*row)
+        return table
+    table.add_column("metric", justify="left")
+    for row in rows:
+        # A long variant name folds over lines; it is never cut.
+        table.add_column(row[0], justify="right", overflow="fold")
+    for k, col in enumerate(cols[1:], start=1):
+        table.add_row(col, *(row[k] for row in rows))
     return table
+
+
+def _table_width(heads: list[str], rows: list[list[str]]) -> int:
+    """Columns a rich box table needs to show every cell whole: each column's widest cell plus
+    its padding and border (3), and the last border."""
+    widths = [max(len(h), *(len(r[k]) for r in rows)) for k, h in enumerate(heads)]
+    return sum(w + 3 for w in widths) + 1
 
 
 def main(args) -> int:
@@ -191,7 +211,7 @@ def main(args) -> int:
     with progress_bar(args.quiet) as update:
         result = scenario.run(getattr(args, "variant", None), progress=update)
     write_outputs(result, out)
-    console.print(summary_table(result))
+    console.print(summary_table(result, width=console.width))
     for name, run in result.runs.items():
         if run.metrics.get("plant_fault"):
             console.print(f"{name}: the plant faulted: {run.metrics['plant_fault']}")

@@ -314,3 +314,47 @@ def test_ctrl_c_as_the_url_is_printed_still_stops_the_viewer(monkeypatch):
     assert code == 0
     assert events[0] == "start" and events[-1] == "stop"
     assert "dualarm-qp web: stopping" in events
+
+
+# -- tables that fit the terminal ---------------------------------------------------------------
+def _held_box_like_result():
+    """A result with every column of the widest summary (a physical plant, a held object)."""
+    from types import SimpleNamespace
+
+    metrics = dict(
+        relative_position_rms_mm=0.412345,
+        relative_position_max_mm=1.23456,
+        relative_rotation_max_deg=0.0456,
+        reference_position_rms_mm=6.789,
+        limit_violations=0,
+        task_unmet_ticks=12,
+        solve_time_median_ms=0.0712,
+        solve_time_p99_ms=0.2345,
+        torque_saturations=3,
+        internal_force_rms_n=3.54321,
+        internal_torque_rms_nm=0.98765,
+    )
+    runs = {
+        name: SimpleNamespace(metrics=dict(metrics, limit_violations=k))
+        for k, name in enumerate(("with Psi (JR, eq. 2)", "without Psi (JR0)"))
+    }
+    scenario = SimpleNamespace(
+        name="held_box", description="A box held by both hands", plant="mujoco", held_object=1
+    )
+    return SimpleNamespace(scenario=scenario, runs=runs)
+
+
+@pytest.mark.parametrize("width", [60, 80, 100, 200])
+def test_run_summary_never_cuts_a_cell(width):
+    result = _held_box_like_result()
+    buf = io.StringIO()
+    console = Console(file=buf, width=width, markup=False)
+    console.print(playback.summary_table(result, width=width))
+    text = buf.getvalue()
+    assert "…" not in text, text
+    assert max(len(line) for line in text.splitlines()) <= width, text
+    words = set(text.replace("│", " ").replace("┃", " ").split())
+    for name in result.runs:  # a header may wrap at its spaces, but no word of it is cut
+        assert set(name.split()) <= words, (width, name, text)
+    for value in ("0.412", "1.23", "6.79", "3.54", "0.988", "0.071", "0.234", "12"):
+        assert value in words, (width, value, text)
