@@ -42,6 +42,7 @@ and twists in the target's parent axes, ``frame="target"`` in the target's own a
 
 from __future__ import annotations
 
+import errno
 import math
 import select
 import time
@@ -281,8 +282,15 @@ class InputServer:
             try:
                 s.bind(proto.endpoint(host, port if port else "*"))
             except zmq.ZMQError as exc:
+                hint = ""
+                if exc.errno == errno.EADDRINUSE:
+                    # The usual holder is the other front end: web and teleop both default here.
+                    hint = (
+                        " (a running 'dualarm-qp web' or 'dualarm-qp teleop' may hold it: both "
+                        "open the input stream there; port 0 picks a free one)"
+                    )
                 raise DualArmError(
-                    f"argument 'port': cannot bind {host}:{port} for the input stream: {exc}"
+                    f"argument 'port': cannot bind {host}:{port} for the input stream: {exc}{hint}"
                 ) from None
             self.endpoint = s.getsockopt_string(zmq.LAST_ENDPOINT)
             self._fd = s.getsockopt(zmq.FD)

@@ -505,3 +505,12 @@ def test_teleop_cli_records_a_session_that_replays_bit_for_bit(tmp_path):
     assert np.abs(session.v).max() > 1e-3  # the device moved the robot: v was not all zero
     export = export_scenario(session, tmp_path / "demo.toml")
     assert (tmp_path / "demo.toml").exists() and export is not None
+
+
+def test_a_busy_input_port_names_the_usual_holder():
+    from dualarm_qp.input_stream import InputServer
+
+    with InputServer(port=0) as first:
+        port = int(first.endpoint.rsplit(":", 1)[1])
+        with pytest.raises(DualArmError, match=r"cannot bind .*'dualarm-qp web'.*port 0"):
+            InputServer(port=port)
