@@ -20,8 +20,17 @@ reported); it stops at ``duration``, on SIGINT (Ctrl-C) or SIGTERM, or on :meth:
 then sends the plant zero velocity and closes everything, the recorder too, also when an
 exception ends it.
 
-Once a second it prints one status line: the tick rate, owner and state per target, the
-inputs accepted and dropped, the latency p50/p99 per stage, the controller's status.
+Once a second it prints one status line (about 100 characters), e.g.::
+
+  teleop 10.0 s 1000/s late 3 | relative: keyboard following twist | in 904 drop 0 | p99 1.3 ms | ok
+  teleop 12.0 s 2/s late 9 | in 0 drop 0 | p99 - | STOP solver_timeout 2 (total 26)
+
+the ticks counted in the last second (not 1 / a period: a stalled loop shows its real rate),
+the ticks that started more than a period late, each target someone has (idle ones are left
+out), the inputs accepted and dropped, the p99 latency from a sender's stamp to the command
+sent, and the verdict of :class:`~dualarm_qp.tick_status.TickWindow`: ``ok`` only when no tick
+in the last second was a safe stop, else the safe stops by kind in that second and in total.
+The summary printed at the end has every counter and the latency per stage.
 
 Latency stages, for every accepted input that reaches the controller (all s, reported in ms):
 ``transport`` sender stamp (its ``time.time()``) -> drained here (loopback: the same clock;
@@ -67,6 +76,7 @@ from .input_stream import (
     speed_limits,
 )
 from .teleop import TeleopOptions, apply_options, build_controller, session_meta
+from .tick_status import TickWindow
 
 STATUS_PERIOD = 1.0  # s between status lines and "latency" events
 
@@ -174,6 +184,7 @@ class TeleopLoop:
         self.schedule_restarts = 0
         self.step_errors = 0
         self.last_error = ""
+        self.window = TickWindow(STATUS_PERIOD)  # the status line's rate and safe stops
         self._t0: float | None = None
         self._last_start: float | None = None
         self._next_status = 0.0
@@ -289,17 +300,21 @@ class TeleopLoop:
         fault = self.plant.fault
         if fault is not None:
             v = ctrl.stop(q, f"plant fault: {fault}")
+            outcome = "plant_fault"
         else:
             used = arb.update(now)
             try:
                 v = ctrl.step(q)  # a solver failure is a safe stop inside, never a raise
+                outcome = self.controller.last.status
             except DualArmError as exc:  # e.g. a measured q with NaN from the plant
                 self.step_errors += 1
                 self.last_error = str(exc)
+                outcome = "step_refused"
                 try:
                     v = ctrl.stop(q, f"step refused: {exc}")
                 except DualArmError:
                     v = np.zeros(self.system.nv)
+        self.window.add(now, outcome)
         self.plant.send(v)
         sent = time.monotonic()
         self.v = v
@@ -321,28 +336,26 @@ class TeleopLoop:
 
     # -- reports ------------------------------------------------------------------------------
     def status_line(self, now: float | None = None) -> str:
-        """One line: time and rate, each target's owner and state, inputs, latency, controller."""
+        """One short line (see the module docstring): time, ticks counted in the last second,
+        late ticks, the targets someone has, inputs, p99 latency, and ``ok`` only when no
+        tick of the last second was a safe stop."""
         now = time.monotonic() if now is None else now
         t = now - self._t0 if self._t0 is not None else 0.0
-        per = self.periods.percentiles("period")
-        rate = f"{1.0 / per[0]:.0f} Hz, p99 period {per[1] * 1e3:.2f} ms" if per else "-"
-        parts = [f"teleop {t:6.1f} s {rate} late {self.late_ticks}"]
-        parts += [s.short() for s in self.arbiter.status(now).values()]
+        w = self.window
+        parts = [f"teleop {t:.1f} s {w.rate(now):.0f}/s late {self.late_ticks}"]
+        parts += [s.short() for s in self.arbiter.status(now).values() if s.state != "idle"]
         drops = {k: n for k, n in self.server.dropped.items() if n}
-        parts.append(f"inputs {self.server.accepted} dropped {sum(drops.values())}")
+        inputs = f"in {self.server.accepted} drop {sum(drops.values())}"
         if drops:
-            parts[-1] += " " + ",".join(f"{k}={n}" for k, n in drops.items())
-        lat = []
-        for stage in ("transport", "wait", "tick"):
-            p = self.latency.percentiles(stage)
-            if p:
-                lat.append(f"{stage} {p[0] * 1e3:.2f}/{p[1] * 1e3:.2f}")
-        parts.append("latency p50/p99 ms " + (" ".join(lat) if lat else "-"))
-        info = self.controller.last
-        ctl = f"ctrl {info.status}"
-        if self.plant.fault:
-            ctl += f" (plant fault: {self.plant.fault})"
-        parts.append(ctl)
+            worst = max(drops, key=drops.get)
+            inputs += f" ({worst} {drops[worst]}" + (", ..." if len(drops) > 1 else "") + ")"
+        parts.append(inputs)
+        p = self.latency.percentiles("total")
+        parts.append(f"p99 {p[1] * 1e3:.1f} ms" if p else "p99 -")
+        verdict = w.verdict(now)
+        if self.plant.fault and not verdict.startswith("STOP"):
+            verdict = "STOP plant_fault"  # the fault is present even if no tick ran since
+        parts.append(verdict)
         return " | ".join(parts)
 
     def summary(self) -> dict[str, Any]:
@@ -378,6 +391,7 @@ class TeleopLoop:
                 "status": self.controller.last.status,
                 "failures": self.controller.last.failures,
                 "step_errors": self.step_errors,
+                "safe_stops": dict(self.window.totals),
             },
             "plant_fault": self.plant.fault,
             "moved": moved,

@@ -203,7 +203,8 @@ def test_latency_events_once_a_second_and_close_in_real_time():
     assert summary["inputs"]["accepted"] - accepted0 == len(rec.inputs) > 10
     assert summary["targets"]["relative"]["owner"] == "test"
     assert summary["ticks"] == len(rec.ticks) > 100
-    assert "relative: test following twist" in lines[-1] and "latency p50/p99 ms" in lines[-1]
+    assert "relative: test following twist" in lines[-1] and " ms | " in lines[-1]
+    assert len(lines[-1]) <= 100, lines[-1]
     # Stopped on exit: the last command to the plant is zero velocity.
     assert np.all(loop.plant.v == 0) and summary["moved"]["B_tool_m"] > 1e-3
 
@@ -324,6 +325,81 @@ def test_remote_warning():
 
 
 # -- the command line, end to end --------------------------------------------------------------
+def _status_lines(loop: TeleopLoop, times) -> list[tuple[float, str]]:
+    """Tick the loop at the given (fake) times; the status lines printed, with their time."""
+    out: list[tuple[float, str]] = []
+    for t in times:
+        loop.status_out = lambda line, t=t: out.append((t, line))
+        loop.step(messages=[], now=t)
+    return out
+
+
+def test_status_rate_is_ticks_counted_when_the_loop_is_slow():
+    """Ticks 1.4 s apart (0.7 ticks/s): the line says 1/s, never the 1000 Hz of a period."""
+    loop = make_loop()
+    try:
+        times = [100.0, 100.001] + [100.001 + k / 0.7 for k in range(1, 6)]
+        lines = _status_lines(loop, times)
+        assert len(lines) >= 3
+        for _, line in lines:
+            assert " 1/s " in line, line
+            assert "1000" not in line
+    finally:
+        loop.close()
+
+
+def test_status_rate_at_440_ticks_per_second():
+    loop = make_loop()
+    try:
+        lines = _status_lines(loop, [50.0 + k / 440 for k in range(2 * 440 + 2)])
+        assert lines and all(" 440/s " in line or " 441/s " in line for _, line in lines), lines
+    finally:
+        loop.close()
+
+
+def test_status_never_says_ok_after_a_safe_stop_in_its_window():
+    """Solver timeouts for 1.5 s (fake clock, 100 ticks/s), then good ticks: every line
+    with a timeout in its last second says STOP and counts it; ok only once a whole second
+    has passed without one. The summary counts the same stops."""
+    loop = make_loop()
+    try:
+        dt = 0.01
+        loop.controller.tick_budget = 1e-12  # every solve out of time: a safe stop
+        bad = _status_lines(loop, [10.0 + k * dt for k in range(150)])
+        last_bad = 10.0 + 149 * dt
+        loop.controller.tick_budget = None
+        good = _status_lines(loop, [last_bad + k * dt for k in range(1, 300)])
+        assert bad and good
+        for t, line in bad + good:
+            assert len(line) <= 100, line
+            verdict = line.rsplit(" | ", 1)[1]
+            if t - last_bad < 1.0 - 1e-9:
+                assert verdict.startswith("STOP solver_timeout"), line
+                assert "ok" not in verdict
+            else:
+                assert verdict == "ok (stops total 150)", line
+        assert " 100/s " in bad[0][1]
+        assert bad[0][1].rsplit(" | ", 1)[1] == "STOP solver_timeout 100 (total 101)"
+        summary = loop.summary()
+        assert summary["controller"]["safe_stops"] == {"solver_timeout": 150}
+    finally:
+        loop.close()
+
+
+def test_status_names_a_plant_fault_and_a_refused_step():
+    loop = make_loop()
+    try:
+        loop.step(messages=[], now=1.0)
+        loop.plant = NanPlant(loop.plant)  # q with NaN: the controller refuses the step
+        for k in range(1, 5):
+            loop.step(messages=[], now=1.0 + 0.01 * k)
+        verdict = loop.status_line(now=1.05).rsplit(" | ", 1)[1]
+        assert verdict == "STOP step_refused 2 (total 2)"  # every other read has a NaN
+        assert loop.summary()["controller"]["safe_stops"] == {"step_refused": 2}
+    finally:
+        loop.close()
+
+
 def _spawn(*args: str, env_extra: dict | None = None) -> subprocess.Popen:
     env = dict(os.environ)
     env["PYTHONPATH"] = os.pathsep.join([str(ROOT), env.get("PYTHONPATH", "")])
