@@ -520,7 +520,7 @@ def test_teleop_cli_with_the_keyboard_on_a_pty():
     threading.Thread(target=drain, daemon=True).start()
     try:
         end = time.monotonic() + 120
-        while not seen(b"teleop    1.0 s") and time.monotonic() < end:  # running
+        while not seen(b"teleop 1.0 s") and time.monotonic() < end:  # running
             time.sleep(0.05)
         os.write(master, b"c")
         end = time.monotonic() + 30

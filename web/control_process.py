@@ -47,6 +47,7 @@ import numpy as np
 import pinocchio as pin
 
 from dualarm_qp.teleop import TeleopOptions
+from dualarm_qp.tick_status import TickWindow
 
 from .operator_io import DRAG_TARGETS
 from .shared_state import (
@@ -280,6 +281,9 @@ class ControlLoop:
         self.period = 0.0  # s, start-to-start of the last tick (set by run)
         self.rate_hz = 0.0
         self.overruns = 0
+        # Ticks counted and safe stops over the last second: the panel's Tick and QP lines.
+        self.window = TickWindow()
+        self._outcome = "idle"
         self.kin_rel_p = np.zeros(3)
         self.full_every = max(1, int(self.rate // 250))
         self._dirty = True
@@ -762,6 +766,7 @@ class ControlLoop:
         stepped = time.monotonic()  # the controller takes this tick's targets now
         v = ctrl.step(q) if plant.fault is None else ctrl.stop(q, plant.fault)
         info = ctrl.last
+        self._outcome = info.status
         kin = ctrl.kin
         self.kin_rel_p = kin.p23
         self.check_reach(info)
@@ -786,6 +791,7 @@ class ControlLoop:
             if msg != self.error:
                 log.error("control tick failed: %s\n%s", msg, traceback.format_exc())
             self.error = msg
+            self._outcome = "error"
             with self.state.write() as s:
                 s.v[:] = 0.0
                 s.status[()] = STATUS_INDEX["error"]
@@ -891,6 +897,11 @@ class ControlLoop:
                 set_text(s.error, self.error)
             s.rate_hz[()] = self.rate_hz
             s.overruns[()] = self.overruns
+            stops = self.window.stops(time.perf_counter())
+            s.stops_window[()] = sum(stops.values())
+            s.stops_total[()] = self.window.total_stops
+            worst = max(stops, key=stops.get) if stops else "ok"
+            s.stop_kind[()] = STATUS_INDEX.get(worst, STATUS_INDEX["error"])
             plant = self.plant
             set_text(s.plant, plant.describe())
             s.plant_rate[()] = plant.rate_hz
@@ -915,7 +926,7 @@ class ControlLoop:
         self.period = 0.0
         self.rate_hz = 0.0
         self.overruns = 0
-        count, count_t0 = 0, time.perf_counter()
+        count = 0
         parent = os.getppid()
         deadline = time.perf_counter()
         last_start = None
@@ -926,11 +937,11 @@ class ControlLoop:
             last_start = start
             if start - deadline > period:
                 self.overruns += 1
+            self._outcome = "idle"
             self.safe_tick()
             count += 1
-            if start - count_t0 >= 1.0:
-                self.rate_hz = count / (start - count_t0)
-                count, count_t0 = 0, start
+            self.window.add(start, self._outcome)
+            self.rate_hz = self.window.rate(start)
             if count % 100 == 0 and os.getppid() != parent:
                 # The viewer died without telling us (killed): never outlive it.
                 log.warning("the viewer process is gone; the control loop stops")

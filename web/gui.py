@@ -548,10 +548,7 @@ class Panel:
             lines.append(plant)
             if fault:
                 lines.append(f"### ⚠ Plant fault: {fault}")
-            lines.append(
-                f"**QP** `{status}` · solve {f.solve_time[()] * 1e3:.2f} ms · "
-                f"tick {f.tick_time[()] * 1e3:.2f} ms · failures {int(f.failures[()])}"
-            )
+            lines.append(qp_line(f, status))
             lines.append(
                 f"**Relative error** {f.rel_pos_err[()] * 1e3:.2f} mm · "
                 f"{math.degrees(f.rel_rot_err[()]):.2f}°"
@@ -640,6 +637,23 @@ class Panel:
             f"**{e.label}** {state}: {f.scenario_time[()]:.1f} / {f.scenario_duration[()]:.1f} s"
             + (f"\n\n{e.description}" if e.description else "")
         )
+
+
+def qp_line(f, status: str) -> str:
+    """The panel's QP line. It shows the last tick's status only when no tick of the last
+    second was a safe stop (the control process counts them with
+    :class:`~dualarm_qp.tick_status.TickWindow`); else the stops in that second and in
+    total, so a line never reads ``ok`` across stops between two refreshes."""
+    timing = f"solve {f.solve_time[()] * 1e3:.2f} ms · tick {f.tick_time[()] * 1e3:.2f} ms"
+    stops, total = int(f.stops_window[()]), int(f.stops_total[()])
+    if stops:
+        k = int(f.stop_kind[()])
+        kind = STATUS_CODES[k] if 0 <= k < len(STATUS_CODES) else "?"
+        return (
+            f"**QP** ⚠ `{kind}`: {stops} safe stops in the last second ({total} in total) · "
+            + timing
+        )
+    return f"**QP** `{status}` · {timing} · safe stops {total}"
 
 
 def _velocity_names(m: Mirror, scene: Scene) -> list[str]:
