@@ -53,6 +53,8 @@ from .robot import base_columns
 from .system import scatter_columns
 
 PREFIXES = ("A", "B")
+MAX_PAIRS = 1000  # collision rows a QP may have (a pair's row costs nv floats per tick)
+MAX_DISTANCE = 10.0  # m, the largest d_s / d_i: farther, every pair of links has a row
 CONFIG_KEYS = {"d_s", "d_i", "xi", "max_pairs", "self_collision", "allowed_pairs", "merge_bodies"}
 
 
@@ -174,16 +176,18 @@ class CollisionConfig:
             v = getattr(self, key)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
                 bad(key, f"expected a number, got {v!r}")
-        if self.d_s < 0:
-            bad("d_s", f"expected >= 0, got {self.d_s}")
+        if not 0 <= self.d_s <= MAX_DISTANCE:
+            bad("d_s", f"expected a distance in [0, {MAX_DISTANCE:g}] m, got {self.d_s}")
+        if self.d_i > MAX_DISTANCE:
+            bad("d_i", f"expected at most {MAX_DISTANCE:g} m, got {self.d_i}")
         if not self.d_i > self.d_s:
             bad("d_i", f"must be greater than d_s = {self.d_s}, got {self.d_i}")
         if not self.xi > 0:
             bad("xi", f"expected > 0, got {self.xi}")
         if isinstance(self.max_pairs, bool) or not isinstance(self.max_pairs, int):
             bad("max_pairs", f"expected an integer, got {self.max_pairs!r}")
-        if self.max_pairs < 1:
-            bad("max_pairs", f"expected >= 1, got {self.max_pairs}")
+        if not 1 <= self.max_pairs <= MAX_PAIRS:  # each is a QP row: the cap bounds memory
+            bad("max_pairs", f"expected an integer in [1, {MAX_PAIRS}], got {self.max_pairs}")
         if not isinstance(self.self_collision, bool):
             bad("self_collision", f"expected true or false, got {self.self_collision!r}")
         if not isinstance(self.merge_bodies, bool):

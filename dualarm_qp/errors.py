@@ -14,11 +14,25 @@ class DualArmError(ValueError):
 class ConfigError(DualArmError):
     """A preset, URDF or scenario file is missing or malformed. Names the file and the key."""
 
+    MAX_MESSAGE = 400  # characters: a value echoed from a hostile file is cut, never a flood
+
     def __init__(self, file: object, key: str | None, message: str):
         self.file = str(file)
         self.key = key
-        where = f"{self.file}: " + (f"key '{key}': " if key else "")
+        shown = _printable(key if key is None or len(key) <= 100 else key[:100] + "...")
+        where = f"{_printable(self.file)}: " + (f"key '{shown}': " if key else "")
+        message = _printable(" ".join(str(message).split("\n")))  # one line, always
+        if len(message) > self.MAX_MESSAGE:
+            message = message[: self.MAX_MESSAGE] + "... (cut)"
         super().__init__(where + message)
+
+
+def _printable(text: str | None) -> str | None:
+    """``text`` with control characters (terminal escapes, newlines) shown escaped: a name
+    read from a hostile file never drives the terminal it is printed on."""
+    if text is None or text.isprintable():
+        return text
+    return "".join(c if c.isprintable() else repr(c)[1:-1] for c in text)
 
 
 def check_vector(name: str, x: object, size: int) -> np.ndarray:

@@ -26,7 +26,7 @@ from rich.table import Table
 from . import plots
 from .errors import DualArmError
 from .playback import default_out, make_out_dir, plain_console, progress_bar, write_json_atomic
-from .scenario import Scenario, ScenarioResult
+from .scenario import DT_RANGE, MAX_DURATION, MAX_TICKS, Scenario, ScenarioResult
 
 SPEEDS = (0, 1, 3)
 # The paper's numbers (Section 3.2), mm: (with Psi, without Psi), "maximum RMS error".
@@ -37,15 +37,23 @@ def _load(name: str, dt: float | None, duration: float | None) -> Scenario:
     sc = Scenario.load(name)
     changes: dict[str, Any] = {}
     if dt is not None:
-        if not dt > 0:
-            raise DualArmError(f"argument '--dt' must be > 0, got {dt}")
+        lo, hi = DT_RANGE
+        if not lo <= dt <= hi:
+            raise DualArmError(f"argument '--dt' must be in [{lo:g}, {hi:g}] s, got {dt}")
         changes["dt"] = dt
     if duration is not None:
-        if not duration > 1.0:
-            raise DualArmError(f"argument '--duration' must be > 1 s, got {duration}")
+        if not 1.0 < duration <= MAX_DURATION:
+            raise DualArmError(
+                f"argument '--duration' must be in (1, {MAX_DURATION:g}] s, got {duration}"
+            )
         changes["duration"] = duration
         lo, hi = sc.metrics_window or (0.0, sc.duration)
         changes["metrics_window"] = (min(lo, duration / 2), min(hi, duration))
+    ticks = changes.get("duration", sc.duration) / changes.get("dt", sc.dt)
+    if ticks > MAX_TICKS + 0.5:
+        raise DualArmError(
+            f"arguments '--duration' / '--dt': at most {MAX_TICKS} ticks, got {ticks:.0f}"
+        )
     return dataclasses.replace(sc, **changes) if changes else sc
 
 

@@ -32,25 +32,20 @@ provides the files (``pip install "dualarm-qp[robots]"`` for example-robot-data'
 
 from __future__ import annotations
 
-import math
-import sys
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pinocchio as pin
 
+from .config_file import load_toml
 from .errors import ConfigError
 from .resources import robots_dir
 from .robot import BASE_TYPES, Robot, make_base
 from .system import DualArmSystem
 
-if sys.version_info >= (3, 11):
-    import tomllib
-else:  # pragma: no cover
-    import tomli as tomllib
-
 DEFAULT_PRESET = "dual_ur5_omni"
+MAX_MAGNITUDE = 1e6  # |x| of a preset's numbers (m, rad, m/s): farther is a typo or an attack
 ROBOT_KEYS = {
     "urdf",
     "ee_frame",
@@ -125,17 +120,9 @@ def resolve_preset(name_or_path: str | Path) -> Path:
 
 
 def read_toml(path: Path) -> dict[str, Any]:
-    try:
-        with open(path, "rb") as f:
-            return tomllib.load(f)
-    except FileNotFoundError:
-        raise ConfigError(path, None, "file not found") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(path, None, f"malformed TOML: {exc}") from None
-    except UnicodeDecodeError:
-        raise ConfigError(path, None, "malformed TOML: the file is not UTF-8 text") from None
-    except IsADirectoryError:
-        raise ConfigError(path, None, "is a directory, not a TOML file") from None
+    """A preset file's table (:func:`dualarm_qp.config_file.load_toml`: size, UTF-8, syntax,
+    depth and integers checked, each a ConfigError naming the file)."""
+    return load_toml(path, "preset file")
 
 
 def _floats(path: Path, key: str, value: Any, n: int | None = None) -> np.ndarray:
@@ -146,14 +133,19 @@ def _floats(path: Path, key: str, value: Any, n: int | None = None) -> np.ndarra
         want = f"a list of {n} numbers" if n else "a list of numbers"
         raise ConfigError(path, key, f"expected {want}, got {value!r}")
     arr = np.array(value, dtype=float)
-    if not np.all(np.isfinite(arr)):
-        raise ConfigError(path, key, f"expected finite numbers, got {value!r}")
+    if not np.all(np.abs(arr) <= MAX_MAGNITUDE):  # NaN and inf fail this too
+        raise ConfigError(
+            path, key, f"expected finite numbers within +-{MAX_MAGNITUDE:g}, got {value!r}"
+        )
     return arr
 
 
 def _positive(path: Path, key: str, value: Any) -> float:
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0 < value < math.inf:
-        raise ConfigError(path, key, f"expected a finite positive number, got {value!r}")
+    ok = isinstance(value, (int, float)) and not isinstance(value, bool)
+    if not ok or not 0 < value <= MAX_MAGNITUDE:
+        raise ConfigError(
+            path, key, f"expected a positive number up to {MAX_MAGNITUDE:g}, got {value!r}"
+        )
     return float(value)
 
 
@@ -385,7 +377,7 @@ def load_system(preset: str | Path = DEFAULT_PRESET, base: str | None = None) ->
         ra, rb, shared = _one_robot(path, cfg["robot"], base)
         system = DualArmSystem(ra, rb, name=name, source=path, shared=shared)
         system.config = cfg
-        return system
+        return _checked(system)
     for section in ("robot_a", "robot_b"):
         if section not in cfg:
             raise ConfigError(path, section, "missing section")
@@ -393,4 +385,13 @@ def load_system(preset: str | Path = DEFAULT_PRESET, base: str | None = None) ->
     rb = _robot(path, "robot_b", cfg["robot_b"], base)
     system = DualArmSystem(ra, rb, name=name, source=path)
     system.config = cfg  # the raw table, for optional sections such as [collision]
+    return _checked(system)
+
+
+def _checked(system: DualArmSystem) -> DualArmSystem:
+    """The optional [collision] table checked now, not when a controller (maybe in another
+    process) is built: a bad value is an error of loading the preset."""
+    from .collision import read_config
+
+    read_config(system)
     return system

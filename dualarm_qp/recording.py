@@ -903,12 +903,9 @@ def load_session(path: str | os.PathLike) -> Session:
     meta_file = p / META_FILE
     if not meta_file.is_file():
         raise ConfigError(meta_file, None, "missing: not a session directory")
-    try:
-        meta = json.loads(meta_file.read_text())
-    except (OSError, UnicodeDecodeError) as exc:
-        raise ConfigError(meta_file, None, f"cannot read: {exc}") from None
-    except json.JSONDecodeError as exc:
-        raise ConfigError(meta_file, None, f"not valid JSON: {exc}") from None
+    from .config_file import load_json
+
+    meta = load_json(meta_file, "session file")  # size, UTF-8, syntax, depth, integers
     if not isinstance(meta, dict):
         raise ConfigError(meta_file, None, "expected a JSON object")
     if meta.get("format") != FORMAT:

@@ -163,10 +163,7 @@ class ReplayResult:
 def parse_overrides(items: list[str]) -> dict[str, Any]:
     """``["rel_gain=10", "hierarchy=strict"]`` -> ``{"rel_gain": 10, "hierarchy": "strict"}``:
     TOML values, or the text itself when it is not one (``strict`` needs no quotes)."""
-    try:
-        import tomllib
-    except ImportError:  # pragma: no cover - Python 3.10
-        import tomli as tomllib
+    from .config_file import TOMLDecodeError, toml_value
 
     out: dict[str, Any] = {}
     for item in items:
@@ -175,8 +172,8 @@ def parse_overrides(items: list[str]) -> dict[str, Any]:
         if not sep or not key:
             raise DualArmError(f"argument --set: expected KEY=VALUE, got {item!r}")
         try:
-            out[key] = tomllib.loads(f"v = {value.strip()}")["v"]
-        except tomllib.TOMLDecodeError:
+            out[key] = toml_value(value.strip(), f"argument --set {key}")
+        except TOMLDecodeError:
             out[key] = value.strip()
     return out
 

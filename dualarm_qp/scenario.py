@@ -81,7 +81,6 @@ from __future__ import annotations
 import copy
 import dataclasses
 import math
-import sys
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -91,6 +90,7 @@ from typing import Any
 import numpy as np
 import pinocchio as pin
 
+from .config_file import load_toml
 from .controller import HIERARCHIES, Controller
 from .errors import ConfigError, DualArmError
 from .limits import AccelerationLimit, BaseVelocityLimit, JointPositionLimit, JointVelocityLimit
@@ -119,12 +119,13 @@ from .trajectory import (
     imposed_velocities,
 )
 
-if sys.version_info >= (3, 11):
-    import tomllib
-else:  # pragma: no cover
-    import tomli as tomllib
-
 LIMIT_NAMES = ("joint_velocity", "base_velocity", "joint_position")
+# Caps on what a file may ask for, so that no file allocates beyond them: a run keeps a
+# per-tick log (TickLog, about 0.8 kB a tick for dual_ur5_omni), so its ticks are capped.
+DT_RANGE = (1e-4, 1.0)  # s: 10 kHz to 1 Hz, the control rates the loops accept
+MAX_DURATION = 3600.0  # s
+MAX_TICKS = 200_000  # duration / dt: 200 s at 1 kHz, ~160 MB of log for dual_ur5_omni
+MAX_MAGNITUDE = 1e9  # |x| of any number in a scenario (gains, times, lengths, speeds)
 STATUSES = ("ok", "task_unmet", "solver_failed", "solver_timeout", "hold", "idle", "plant_fault")
 _SEGMENTS: dict[str, type[Segment]] = {
     "hold": Hold,
@@ -369,6 +370,11 @@ class Scenario:
         them."""
         if plant is not None or plant_options is not None:
             return self.with_plant(plant, plant_options).run(variants, progress)
+        if not self.ticks <= MAX_TICKS:  # also for a dt or duration changed after load()
+            raise DualArmError(
+                f"scenario {self.name!r}: at most {MAX_TICKS} ticks (duration / dt; each keeps "
+                f"a log row), got {self.duration:g} / {self.dt:g} = {self.ticks}"
+            )
         chosen = self.variants
         if variants is not None:
             names = [v.name for v in self.variants]
@@ -751,6 +757,8 @@ class _Reader:
         x = self.raw(k)
         if isinstance(x, bool) or not isinstance(x, (int, float)) or not math.isfinite(x):
             raise self.error(k, f"expected a finite number, got {x!r}")
+        if not abs(x) <= MAX_MAGNITUDE:
+            raise self.error(k, f"expected a number within +-{MAX_MAGNITUDE:g}, got {x!r}")
         if positive and not x > 0:
             raise self.error(k, f"expected a number > 0, got {x!r}")
         if nonneg and not x >= 0:
@@ -761,6 +769,8 @@ class _Reader:
         x = self.raw(k, default)
         if isinstance(x, bool) or not isinstance(x, int):
             raise self.error(k, f"expected an integer, got {x!r}")
+        if not abs(x) <= MAX_MAGNITUDE:
+            raise self.error(k, f"expected an integer within +-{MAX_MAGNITUDE:g}, got {x!r}")
         return x
 
     def string(self, k, default=None, choices=None, required=False) -> str:
@@ -787,11 +797,14 @@ class _Reader:
             return default
         x = self.raw(k)
         ok = isinstance(x, (list, tuple)) and all(
-            isinstance(e, (int, float)) and not isinstance(e, bool) and math.isfinite(e) for e in x
+            isinstance(e, (int, float)) and not isinstance(e, bool) and abs(e) <= MAX_MAGNITUDE
+            for e in x
         )
         if not ok or (n is not None and len(x) != n):
             size = f"{n} " if n is not None else ""
-            raise self.error(k, f"expected a list of {size}finite numbers, got {x!r}")
+            raise self.error(
+                k, f"expected a list of {size}finite numbers within +-{MAX_MAGNITUDE:g}, got {x!r}"
+            )
         arr = np.asarray(x, dtype=float)
         if nonneg and np.any(arr < 0):
             raise self.error(k, f"expected numbers >= 0, got {x!r}")
@@ -806,7 +819,8 @@ class _Reader:
             arr = np.asarray(x, dtype=float)
         except (TypeError, ValueError):
             arr = None
-        if arr is None or arr.ndim != 2 or arr.shape[1] != cols or not np.all(np.isfinite(arr)):
+        bad = arr is None or arr.ndim != 2 or arr.shape[1] != cols
+        if bad or not np.all(np.abs(arr) <= MAX_MAGNITUDE):  # NaN and inf fail this too
             raise self.error(k, f"expected a list of [{', '.join('xyz'[:cols])}] rows, got {x!r}")
         return arr
 
@@ -851,22 +865,28 @@ def load_scenario(path: str | Path) -> Scenario:
     """Parse and check a scenario file (a path, or a shipped scenario's name); a bad file is
     a :class:`~dualarm_qp.errors.ConfigError` naming the file and the key."""
     file = resolve_scenario(path)
-    try:
-        with open(file, "rb") as f:
-            data = tomllib.load(f)
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(file, None, f"not valid TOML: {exc}") from None
-    except OSError as exc:
-        raise ConfigError(file, None, f"cannot read: {exc.strerror}") from None
+    data = load_toml(file, "scenario file")  # size, UTF-8, syntax, depth, 64-bit integers
     top = _Reader(file, data)
     name = top.string("name", file.stem)
     description = top.string("description", "")
     preset = top.string("system", "dual_ur5_omni")
     base = top.string("base", None, choices=BASE_TYPES)
     dt = top.number("dt", positive=True, required=True)
+    if not DT_RANGE[0] <= dt <= DT_RANGE[1]:
+        raise top.error(
+            "dt", f"expected a period in [{DT_RANGE[0]:g}, {DT_RANGE[1]:g}] s, got {dt}"
+        )
     duration = top.number("duration", positive=True, required=True)
     if dt > duration:
         raise top.error("dt", f"expected dt <= duration ({duration}), got {dt}")
+    if duration > MAX_DURATION:
+        raise top.error("duration", f"expected at most {MAX_DURATION:g} s, got {duration:g}")
+    if duration / dt > MAX_TICKS + 0.5:
+        raise top.error(
+            "duration",
+            f"expected at most {MAX_TICKS} ticks (duration / dt; each keeps a log row), got "
+            f"{duration:g} / {dt:g} = {duration / dt:.0f}",
+        )
     preset_arg: str | Path = preset
     if preset.endswith(".toml") or "/" in preset:
         preset_arg = (file.parent / preset).resolve()

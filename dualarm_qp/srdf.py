@@ -11,10 +11,10 @@ Everything else (groups, end effectors, virtual joints) is ignored.
 from __future__ import annotations
 
 import math
-import xml.etree.ElementTree as ET
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from .config_file import parse_xml
 from .errors import ConfigError
 
 
@@ -44,12 +44,7 @@ def load_srdf(path: str | Path) -> Srdf:
     path = Path(path)
     if not path.is_file():
         raise ConfigError(path, None, "SRDF file not found")
-    try:
-        root = ET.parse(path).getroot()
-    except ET.ParseError as exc:
-        raise ConfigError(path, None, f"malformed SRDF: XML error: {exc}") from None
-    except UnicodeDecodeError:
-        raise ConfigError(path, None, "malformed SRDF: not UTF-8 text") from None
+    root = parse_xml(path, "SRDF").getroot()  # size and syntax: one ConfigError
     if root.tag != "robot":
         raise ConfigError(path, None, f"malformed SRDF: root element is <{root.tag}>, not <robot>")
     out = Srdf(path)

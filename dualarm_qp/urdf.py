@@ -32,6 +32,7 @@ import xml.etree.ElementTree as ET
 from dataclasses import dataclass
 from pathlib import Path
 
+from .config_file import parse_xml
 from .errors import ConfigError
 
 MOVABLE = ("revolute", "prismatic", "continuous")
@@ -132,12 +133,7 @@ class Urdf:
         self.package_dirs = tuple(Path(d) for d in package_dirs)
         if not self.path.is_file():
             raise ConfigError(self.path, None, "URDF file not found")
-        try:
-            self.tree = ET.parse(self.path)
-        except ET.ParseError as exc:
-            raise ConfigError(self.path, None, f"malformed URDF: XML error: {exc}") from None
-        except UnicodeDecodeError:
-            raise ConfigError(self.path, None, "malformed URDF: not UTF-8 text") from None
+        self.tree = parse_xml(self.path, "URDF")  # size and syntax: one ConfigError
         root = self.tree.getroot()
         if root.tag != "robot":
             raise ConfigError(

@@ -48,7 +48,7 @@ def test_missing_preset_names_the_file():
 
 def test_malformed_toml_names_the_file(preset_dir):
     p = write(preset_dir, "name = [unclosed\n")
-    with pytest.raises(dq.ConfigError, match=r"p\.toml.*malformed TOML"):
+    with pytest.raises(dq.ConfigError, match=r"p\.toml.*not valid TOML"):
         dq.load_system(p)
 
 

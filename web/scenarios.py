@@ -47,20 +47,15 @@ def list_scenarios(system, folder: Path | None = None) -> tuple[list[ScenarioEnt
     Only the files' headers are read here (a TOML parse each), so the viewer starts fast; a
     file with a mistake further in is reported when it is played, never fatally.
     """
-    try:
-        import tomllib
-    except ImportError:  # Python 3.10
-        import tomli as tomllib
-
+    from dualarm_qp.config_file import load_toml
     from dualarm_qp.resources import scenarios_dir
 
     folder = folder or scenarios_dir()
     ours = Path(system.source).resolve() if system.source else None
     entries, skipped = [], []
     for path in sorted(Path(folder).glob("*.toml")):
-        try:
-            with open(path, "rb") as f:
-                data = tomllib.load(f)
+        try:  # bounded: size, depth and integers checked (dualarm_qp.config_file)
+            data = load_toml(path, "scenario file")
         except Exception as exc:  # a broken shipped file must not take the viewer down
             skipped.append(f"{path.name}: {exc}")
             continue
@@ -69,7 +64,9 @@ def list_scenarios(system, folder: Path | None = None) -> tuple[list[ScenarioEnt
             skipped.append(f"{path.name}: another preset ({data.get('system')})")
             continue
         name = str(data.get("name", path.stem))
-        variants = [str(v.get("name")) for v in data.get("variant", []) if isinstance(v, dict)]
+        listed = data.get("variant", [])  # a header only: a wrong type is found when played
+        listed = listed if isinstance(listed, list) else []
+        variants = [str(v.get("name")) for v in listed if isinstance(v, dict)]
         for var in variants or ["default"]:
             label = name if len(variants) <= 1 else f"{name} · {var}"
             duration = data.get("duration", 0.0)

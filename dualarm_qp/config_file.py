@@ -1,0 +1,184 @@
+"""The one loading layer for every file the project reads: presets, scenarios (shipped,
+written by hand or exported from a session), the viewer's scenario list, session metadata,
+URDFs and SRDFs, and TOML values given on the command line.
+
+Each reader turns every way a file can be hostile into one :class:`~dualarm_qp.errors.
+ConfigError` naming the file (and the key, where there is one), never a traceback:
+
+- **size**: at most :data:`MAX_TOML_BYTES` (TOML, JSON) or :data:`MAX_XML_BYTES` (URDF,
+  SRDF) are read; a larger file is refused before it is parsed;
+- **decoding**: text must be UTF-8 (the error gives the byte offset);
+- **syntax**: the parser's message, on one line;
+- **depth**: tables and arrays nested deeper than :data:`MAX_DEPTH` (the parsers recurse:
+  a few thousand ``[`` would otherwise end in a RecursionError);
+- **integers**: outside the 64-bit signed range (what TOML allows; ``10**400`` would
+  otherwise overflow where it is turned into a float), or with more digits than Python
+  converts (4300);
+
+then the callers read each key typed and range-checked (:mod:`dualarm_qp.scenario`,
+:mod:`dualarm_qp.preset`, :mod:`dualarm_qp.collision`), so that no count or duration in a file
+allocates beyond the caps written down there and in docs/scenarios.md.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+import sys
+import xml.etree.ElementTree as ET
+from pathlib import Path
+from typing import Any
+
+from .errors import ConfigError, DualArmError
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pragma: no cover
+    import tomli as tomllib
+
+MAX_TOML_BYTES = 8 << 20  # 8 MiB: shipped presets and scenarios are < 10 kB
+MAX_XML_BYTES = 64 << 20  # 64 MiB: vendor URDFs are at most a few MB (meshes are separate)
+MAX_DEPTH = 32  # nested tables/arrays; the deepest shipped file nests 4
+INT_MIN, INT_MAX = -(2**63), 2**63 - 1
+
+
+def read_bytes(path: str | Path, limit: int, what: str = "file") -> bytes:
+    """The bytes of ``path``, at most ``limit`` of them (a larger file is an error)."""
+    p = Path(path)
+    try:
+        with open(p, "rb") as f:
+            data = f.read(limit + 1)
+    except FileNotFoundError:
+        raise ConfigError(p, None, f"{what} not found") from None
+    except IsADirectoryError:
+        raise ConfigError(p, None, f"is a directory, not a {what}") from None
+    except OSError as exc:
+        raise ConfigError(p, None, f"cannot read: {exc.strerror or exc}") from None
+    if len(data) > limit:
+        raise ConfigError(p, None, f"larger than the {limit >> 20} MiB a {what} may be")
+    return data
+
+
+def decode_text(path: str | Path, data: bytes, what: str = "TOML") -> str:
+    """``data`` as UTF-8 text, or an error giving the first bad byte's line and offset."""
+    try:
+        return data.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        line = data.count(b"\n", 0, exc.start) + 1
+        raise ConfigError(
+            path,
+            None,
+            f"not UTF-8 text ({what} must be): bad byte at line {line}, offset {exc.start}",
+        ) from None
+
+
+def check_tree(path: str | Path, data: Any, prefix: str = "") -> None:
+    """Walk parsed data (dicts, lists, scalars) without recursion: depth at most
+    :data:`MAX_DEPTH`, integers within 64 bits. Errors name the dotted key."""
+    stack: list[tuple[Any, str, int]] = [(data, prefix, 0)]
+    while stack:
+        x, key, depth = stack.pop()
+        if isinstance(x, dict):
+            if depth >= MAX_DEPTH:
+                raise ConfigError(path, key or None, f"nested deeper than {MAX_DEPTH} levels")
+            for k, v in x.items():
+                stack.append((v, f"{key}.{k}" if key else str(k), depth + 1))
+        elif isinstance(x, list):
+            if depth >= MAX_DEPTH:
+                raise ConfigError(path, key or None, f"nested deeper than {MAX_DEPTH} levels")
+            # Indices of nested lists are left out of the name: the key says where it is.
+            for i, v in enumerate(x):
+                stack.append((v, key if key.endswith("]") else f"{key}[{i}]", depth + 1))
+        elif isinstance(x, int) and not isinstance(x, bool) and not INT_MIN <= x <= INT_MAX:
+            raise ConfigError(path, key or None, "integer out of range (TOML integers are 64-bit)")
+
+
+def loads_toml(text: str, path: str | Path = "<string>") -> dict[str, Any]:
+    """Parse TOML text (see the module docstring for what is refused)."""
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(path, None, f"not valid TOML: {_one_line(exc)}") from None
+    except RecursionError:
+        line, key = _find_line(text, lambda s: s.count("[") + s.count("{") > MAX_DEPTH)
+        msg = f"not valid TOML: nested deeper than {MAX_DEPTH} levels{line}"
+        raise ConfigError(path, key, msg) from None
+    except ValueError:  # an integer of more digits than int() converts
+        line, key = _find_line(text, lambda s: _LONG_DIGITS.search(s) is not None)
+        msg = f"not valid TOML: an integer too long to convert (over 4300 digits){line}"
+        raise ConfigError(path, key, msg) from None
+    check_tree(path, data)
+    return data
+
+
+_LONG_DIGITS = re.compile(r"[0-9_]{400,}")
+
+
+def _find_line(text: str, bad) -> tuple[str, str | None]:
+    """(" at line N", the key on it) for the first line ``bad`` says is the culprit, to name
+    where a parser gave up without saying; ("", None) if no line matches."""
+    for n, line in enumerate(text.splitlines(), 1):
+        if bad(line):
+            left, eq, _ = line.partition("=")
+            key = left.strip().strip("[]").strip() if eq else None
+            return f" at line {n}", (key or None)
+    return "", None
+
+
+def toml_value(text: str, what: str) -> Any:
+    """One TOML value given on the command line (``--plant-option KEY=VALUE``, ``--set``).
+    Bad syntax raises ``tomllib.TOMLDecodeError`` (:data:`TOMLDecodeError`; the caller
+    decides what it means); a value too deep, too long or out of range raises a
+    :class:`~dualarm_qp.errors.DualArmError` naming ``what``."""
+    try:
+        data = tomllib.loads(f"v = {text}")
+        check_tree(what, data["v"])
+    except tomllib.TOMLDecodeError:
+        raise
+    except ConfigError as exc:
+        raise DualArmError(f"{what}: {exc}") from None
+    except RecursionError:
+        raise DualArmError(f"{what}: nested deeper than {MAX_DEPTH} levels") from None
+    except ValueError as exc:
+        raise DualArmError(f"{what}: {_one_line(exc)}") from None
+    return data["v"]
+
+
+TOMLDecodeError = tomllib.TOMLDecodeError
+
+
+def load_toml(path: str | Path, what: str = "TOML file") -> dict[str, Any]:
+    """Read and parse a TOML file (size, UTF-8, syntax, depth and integers checked)."""
+    data = read_bytes(path, MAX_TOML_BYTES, what)
+    return loads_toml(decode_text(path, data, "TOML"), path)
+
+
+def load_json(path: str | Path, what: str = "JSON file") -> Any:
+    """Read and parse a JSON file, with the same checks as :func:`load_toml`."""
+    text = decode_text(path, read_bytes(path, MAX_TOML_BYTES, what), "JSON")
+    try:
+        data = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise ConfigError(path, None, f"not valid JSON: {_one_line(exc)}") from None
+    except RecursionError:
+        msg = f"not valid JSON: nested deeper than {MAX_DEPTH} levels"
+        raise ConfigError(path, None, msg) from None
+    except ValueError as exc:
+        raise ConfigError(path, None, f"not valid JSON: {_one_line(exc)}") from None
+    check_tree(path, data)
+    return data
+
+
+def parse_xml(path: str | Path, what: str = "XML file") -> ET.ElementTree:
+    """Read and parse an XML file (URDF, SRDF): at most :data:`MAX_XML_BYTES`, its syntax
+    (expat also refuses undeclared entities and, since expat 2.4, entity expansion bombs)."""
+    data = read_bytes(path, MAX_XML_BYTES, what)
+    try:
+        root = ET.fromstring(data)
+    except (ET.ParseError, RecursionError, ValueError) as exc:
+        raise ConfigError(path, None, f"malformed {what}: XML error: {_one_line(exc)}") from None
+    return ET.ElementTree(root)
+
+
+def _one_line(exc: BaseException) -> str:
+    return " ".join(str(exc).split())[:300]
