@@ -35,6 +35,48 @@ class HelpFormatter(argparse.HelpFormatter):
         return f"{text} (default: %(default)s)"
 
 
+class FlagError(Exception):
+    """A numeric flag out of its range or not a number. Not a ValueError, so argparse lets it
+    through (its own message would not say the range): :func:`main` prints it on one line
+    and exits with code 2, as for every other bad input."""
+
+
+def number(
+    flag: str, lo: float, hi: float, kind: type = float, lo_open: bool = False, unit: str = ""
+):
+    """An argparse ``type`` for ``flag``: a ``kind`` (float or int) in [lo, hi] (``(lo, hi]``
+    with ``lo_open``), else a :class:`FlagError` naming the flag and the range."""
+    what = "a number" if kind is float else "an integer"
+    fmt = (lambda x: f"{x:g}") if kind is float else (lambda x: f"{int(x)}")
+    span = f"{'(' if lo_open else '['}{fmt(lo)}, {fmt(hi)}]" + (f" {unit}" if unit else "")
+
+    def parse(text: str):
+        try:
+            x = kind(text)
+        except (TypeError, ValueError):  # also int() of more than 4300 digits
+            x = None
+        # NaN and inf fail the comparison too.
+        if x is None or not lo <= x <= hi or (lo_open and x == lo):
+            shown = text if len(text) <= 40 else text[:40] + "..."
+            raise FlagError(f"argument '{flag}' must be {what} in {span}, got {shown!r}")
+        return x
+
+    parse.__name__ = kind.__name__
+    return parse
+
+
+def _port(flag: str):
+    return number(flag, 0, 65535, int)  # 0: any free port
+
+
+def _rate(flag: str = "--rate"):
+    return number(flag, 1, 10000, unit="Hz")  # the control loops' rates
+
+
+def _duration(flag: str = "--duration"):
+    return number(flag, 0, 1e7, lo_open=True, unit="s")  # ~116 days; nothing is kept per s
+
+
 def _check(args: argparse.Namespace) -> int:
     from .verify import jacobian_report
 
@@ -63,10 +105,7 @@ def _check(args: argparse.Namespace) -> int:
 
 def plant_options(items: list[str]) -> dict:
     """``["servo_hz=40", "joint_limits=false"]`` -> ``{"servo_hz": 40, ...}`` (TOML values)."""
-    try:
-        import tomllib
-    except ImportError:  # pragma: no cover - Python 3.10
-        import tomli as tomllib
+    from .config_file import TOMLDecodeError, toml_value
 
     options = {}
     for item in items:
@@ -74,8 +113,10 @@ def plant_options(items: list[str]) -> dict:
         if not sep or not key.strip():
             raise DualArmError(f"argument --plant-option: expected KEY=VALUE, got {item!r}")
         try:
-            options[key.strip()] = tomllib.loads(f"v = {value.strip()}")["v"]
-        except tomllib.TOMLDecodeError:
+            options[key.strip()] = toml_value(
+                value.strip(), f"argument --plant-option {key.strip()}"
+            )
+        except TOMLDecodeError:
             raise DualArmError(
                 f"argument --plant-option {key.strip()}: {value!r} is not a TOML value "
                 '(strings need quotes: host="10.0.0.2")'
@@ -121,9 +162,9 @@ def _teleop_arguments(add) -> None:
         choices=("fixed", "omni", "diff_drive"),
         help="base type for both robots (default: the preset's own)",
     )
-    p.add_argument("--rate", type=float, default=1000.0, help="control rate in Hz, 1 to 10000")
+    p.add_argument("--rate", type=_rate(), default=1000.0, help="control rate in Hz, 1 to 10000")
     p.add_argument(
-        "--duration", type=float, default=None, help="s, then stop (default: until Ctrl-C)"
+        "--duration", type=_duration(), default=None, help="s, then stop (default: until Ctrl-C)"
     )
     _plant_arguments(p, "kinematic")
     p.add_argument(
@@ -132,7 +173,12 @@ def _teleop_arguments(add) -> None:
         help="address the input stream binds; any other than loopback needs a token, and then "
         "anyone who can reach the port and holds the token can move the robot",
     )
-    p.add_argument("--input-port", type=int, default=port, help="input stream port (0: a free one)")
+    p.add_argument(
+        "--input-port",
+        type=_port("--input-port"),
+        default=port,
+        help="input stream port (0: a free one)",
+    )
     p.add_argument("--token", default=None, help=token)
     p.add_argument(
         "--stale", type=float, default=0.2, help="s without input before a target's goal holds"
@@ -157,7 +203,12 @@ def _teleop_arguments(add) -> None:
     for kind, text in kinds.items():
         d = sub.add_parser(kind, help=text, description=text, formatter_class=HelpFormatter)
         d.add_argument("--host", default="127.0.0.1", help="the teleop process's address")
-        d.add_argument("--port", type=int, default=port, help="its input stream port")
+        d.add_argument(
+            "--port",
+            type=number("--port", 1, 65535, int),
+            default=port,
+            help="its input stream port",
+        )
         d.add_argument("--token", default=None, help=token)
         d.add_argument("--device", default=kind, help="this device's id in status lines")
         d.add_argument(
@@ -165,30 +216,45 @@ def _teleop_arguments(add) -> None:
             default="relative,reference",
             help="targets to switch between: relative, reference, base_a, base_b",
         )
-        d.add_argument("--rate", type=float, default=50.0, help="messages per second")
         d.add_argument(
-            "--duration", type=float, default=None, help="s, then stop (default: until quit)"
+            "--rate", type=number("--rate", 1, 1000), default=50.0, help="messages per second"
+        )
+        d.add_argument(
+            "--duration", type=_duration(), default=None, help="s, then stop (default: until quit)"
         )
         fast = kind == "spacemouse"
         d.add_argument(
             "--lin-speed",
-            type=float,
+            type=number("--lin-speed", 0, 10, lo_open=True, unit="m/s"),
             default=0.1 if fast else 0.05,
             help="m/s " + ("at full deflection" if fast else "of a pressed key"),
         )
         d.add_argument(
             "--ang-speed",
-            type=float,
+            type=number("--ang-speed", 0, 50, lo_open=True, unit="rad/s"),
             default=0.5 if fast else 0.3,
             help="rad/s " + ("at full deflection" if fast else "of a pressed key"),
         )
         if kind == "keyboard":
-            d.add_argument("--pulse", type=float, default=0.15, help="s a key press moves")
+            d.add_argument(
+                "--pulse",
+                type=number("--pulse", 0, 10, lo_open=True),
+                default=0.15,
+                help="s a key press moves",
+            )
         else:
             d.add_argument(
-                "--deadband", type=float, default=0.1, help="fraction of full scale cut at zero"
+                "--deadband",
+                type=number("--deadband", 0, 0.99),
+                default=0.1,
+                help="fraction of full scale cut at zero",
             )
-            d.add_argument("--full-scale", type=float, default=350.0, help="counts of full scale")
+            d.add_argument(
+                "--full-scale",
+                type=number("--full-scale", 1, 1e6),
+                default=350.0,
+                help="counts of full scale",
+            )
             d.add_argument(
                 "--axis-map",
                 default="x,-y,-z,rx,-ry,-rz",
@@ -237,7 +303,7 @@ def _replay_parser(add) -> None:
     )
     p.add_argument(
         "--tolerance",
-        type=float,
+        type=number("--tolerance", 0, 1e9),
         default=None,
         help="exit 1 if max |v_replay - v_recorded| exceeds this (default: no check)",
     )
@@ -260,13 +326,13 @@ def _export_parser(add) -> None:
     )
     p.add_argument(
         "--rate",
-        type=float,
+        type=number("--rate", 0, 10000, unit="Hz"),
         default=100.0,
         help="MCAP: per-tick channels at this rate in Hz, 0 for every tick",
     )
     p.add_argument(
         "--tolerance",
-        type=float,
+        type=number("--tolerance", 0, 1, lo_open=True),
         default=1e-4,
         help="scenario: the most the waypoints may leave the recorded targets, in m and rad",
     )
@@ -306,12 +372,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument(
         "--port",
-        type=int,
+        type=_port("--port"),
         default=8080,
         help="port to serve on (0: any free port); if it is busy the next free one is used "
         "and the printed URL says which",
     )
-    p.add_argument("--rate", type=float, default=1000.0, help="control rate in Hz, 1 to 10000")
+    p.add_argument("--rate", type=_rate(), default=1000.0, help="control rate in Hz, 1 to 10000")
     p.add_argument(
         "--priority",
         choices=("realtime", "high", "normal"),
@@ -326,7 +392,10 @@ def build_parser() -> argparse.ArgumentParser:
         help="address of the device input stream (docs/devices.md); off loopback it needs --token",
     )
     p.add_argument(
-        "--input-port", type=int, default=5562, help="port of the device input stream (0: any)"
+        "--input-port",
+        type=_port("--input-port"),
+        default=5562,
+        help="port of the device input stream (0: any)",
     )
     p.add_argument("--no-input", action="store_true", help="no device input stream")
     p.add_argument(
@@ -364,13 +433,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.add_argument(
         "--dt",
-        type=float,
+        type=number("--dt", 1e-4, 1.0, unit="s"),
         default=None,
         help="control period in s (default: the scenarios' own, 0.001)",
     )
     p.add_argument(
         "--duration",
-        type=float,
+        type=number("--duration", 1, 3600, lo_open=True, unit="s"),
         default=None,
         help="run length in s, > 1 (default: the scenarios' own, 10)",
     )
@@ -379,12 +448,29 @@ def build_parser() -> argparse.ArgumentParser:
     p = add("bench", "benchmark the tick against pink")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("--markdown", action="store_true", help="print Markdown tables")
-    p.add_argument("--ticks", type=int, default=3000, help="timed ticks per row")
-    p.add_argument("--warmup", type=int, default=300, help="untimed ticks per row first")
-    p.add_argument("--rounds", type=int, default=10, help="interleaved rounds over the rows")
+    p.add_argument(
+        "--ticks", type=number("--ticks", 1, 1e7, int), default=3000, help="timed ticks per row"
+    )
+    p.add_argument(
+        "--warmup",
+        type=number("--warmup", 0, 1e7, int),
+        default=300,
+        help="untimed ticks per row first",
+    )
+    p.add_argument(
+        "--rounds",
+        type=number("--rounds", 1, 1000, int),
+        default=10,
+        help="interleaved rounds over the rows",
+    )
     p.add_argument("--no-scaling", action="store_true", help="skip the scaling table")
     p.add_argument("--memory", action="store_true", help="also measure memory growth (tracemalloc)")
-    p.add_argument("--memory-ticks", type=int, default=100_000, help="ticks for --memory")
+    p.add_argument(
+        "--memory-ticks",
+        type=number("--memory-ticks", 1, 1e8, int),
+        default=100_000,
+        help="ticks for --memory",
+    )
     p.add_argument(
         "--worst",
         action="store_true",
@@ -392,14 +478,27 @@ def build_parser() -> argparse.ArgumentParser:
         "through the other arm, singular poses, joints outside their limits), every base, "
         "hierarchy and solver",
     )
-    p.add_argument("--worst-ticks", type=int, default=400, help="ticks per --worst episode")
+    p.add_argument(
+        "--worst-ticks",
+        type=number("--worst-ticks", 1, 1e6, int),
+        default=400,
+        help="ticks per --worst episode",
+    )
     p.set_defaults(module="dualarm_qp.bench")
 
     p = add("check", "print finite-difference errors of every Jacobian form")
     p.add_argument(
-        "--samples", type=int, default=20, help="random configurations per preset and base type"
+        "--samples",
+        type=number("--samples", 1, 100000, int),
+        default=20,
+        help="random configurations per preset and base type",
     )
-    p.add_argument("--seed", type=int, default=0, help="seed of the random configurations")
+    p.add_argument(
+        "--seed",
+        type=number("--seed", 0, 2**32 - 1, int),
+        default=0,
+        help="seed of the random configurations",
+    )
     p.set_defaults(func=_check)
     _replay_parser(add)
     _teleop_arguments(add)
@@ -408,7 +507,13 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    argv = sys.argv[1:] if argv is None else argv
+    try:
+        args = build_parser().parse_args(argv)
+    except FlagError as exc:
+        command = next((a for a in argv if not a.startswith("-")), "")
+        print(f"dualarm-qp {command}: error: {exc}", file=sys.stderr)
+        return 2
     try:
         if getattr(args, "func", None) is not None:
             return args.func(args)

@@ -171,7 +171,7 @@ def test_version_from_the_console_script_and_python_m(tmp_path):
 def test_python_m_runs_the_same_commands(tmp_path):
     done = _run([sys.executable, "-m", "dualarm_qp", "check", "--samples", "0"], tmp_path)
     assert done.returncode == 2
-    assert "argument '--samples' must be >= 1" in done.stderr
+    assert "argument '--samples' must be an integer in [1, 100000], got '0'" in done.stderr
     done = _run([sys.executable, "-m", "dualarm_qp", "web", "--help"], tmp_path)
     assert done.returncode == 0 and "usage: dualarm-qp web" in done.stdout
 
@@ -269,7 +269,7 @@ def test_bad_port_and_host_are_clear_errors_before_anything_starts(capsys):
 
     assert cli.main(["web", "--port", "70000"]) == 2
     assert (
-        "argument '--port' must be an integer in [0, 65535], got 70000" in capsys.readouterr().err
+        "argument '--port' must be an integer in [0, 65535], got '70000'" in capsys.readouterr().err
     )
     # 192.0.2.1 is TEST-NET-1: no machine has it, so it cannot be bound (viser would retry a
     # thousand ports and then wait for ever).
