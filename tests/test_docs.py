@@ -71,6 +71,8 @@ CLASS_MODULES = (
     "dualarm_qp.recording",
     "dualarm_qp.replay",
     "dualarm_qp.export",
+    "dualarm_qp.config_file",
+    "dualarm_qp.tick_status",
 )
 # Public names still without a docstring, each with the reason; the test fails once one of them
 # has its docstring, so that this list only shrinks.
