@@ -81,12 +81,13 @@ def test_preset_collision_table_is_read(tmp_path):
         ("self_collision = 1\n", "collision.self_collision"),
         ('allowed_pairs = ["A.link1"]\n', "collision.allowed_pairs"),
         ("margin = 0.1\n", "collision.margin"),
+        ("max_pairs = 1000000000000\n", "collision.max_pairs"),
+        ("d_i = 1e300\n", "collision.d_i"),
     ],
 )
 def test_bad_collision_table_names_file_and_key(tmp_path, table, key):
-    system = dq.load_system(_preset_with(tmp_path, table), base="fixed")
-    with pytest.raises(ConfigError) as err:
-        CollisionModel(system)
+    with pytest.raises(ConfigError) as err:  # refused when the preset loads
+        CollisionModel(dq.load_system(_preset_with(tmp_path, table), base="fixed"))
     assert key in str(err.value) and "preset.toml" in str(err.value)
 
 
