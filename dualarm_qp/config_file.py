@@ -37,8 +37,8 @@ else:  # pragma: no cover
     import tomli as tomllib
 
 MAX_TOML_BYTES = 8 << 20  # 8 MiB: shipped presets and scenarios are < 10 kB
-MAX_XML_BYTES = 64 << 20  # 64 MiB: vendor URDFs are at most a few MB (meshes are separate)
-MAX_DEPTH = 32  # nested tables/arrays; the deepest shipped file nests 4
+MAX_XML_BYTES = 64 << 20  # 64 MiB: the largest vendor URDF here (tiago_dual) is 0.2 MB
+MAX_DEPTH = 32  # nested tables/arrays; the deepest shipped file (unreachable.toml) nests 5
 INT_MIN, INT_MAX = -(2**63), 2**63 - 1
 
 
