@@ -124,7 +124,8 @@ LIMIT_NAMES = ("joint_velocity", "base_velocity", "joint_position")
 # per-tick log (TickLog, about 0.8 kB a tick for dual_ur5_omni), so its ticks are capped.
 DT_RANGE = (1e-4, 1.0)  # s: 10 kHz to 1 Hz, the control rates the loops accept
 MAX_DURATION = 3600.0  # s
-MAX_TICKS = 200_000  # duration / dt: 200 s at 1 kHz, ~160 MB of log for dual_ur5_omni
+MAX_TICKS = 600_000  # duration / dt: 10 min at 1 kHz (a long exported session); 771 B a tick
+# of log for dual_ur5_omni (nq = nv = 18): ~460 MB at the cap
 MAX_MAGNITUDE = 1e9  # |x| of any number in a scenario (gains, times, lengths, speeds)
 STATUSES = ("ok", "task_unmet", "solver_failed", "solver_timeout", "hold", "idle", "plant_fault")
 _SEGMENTS: dict[str, type[Segment]] = {

@@ -100,7 +100,7 @@ SCENARIOS = {
     "ticks_past_the_cap": (
         SCENARIO_HEAD.replace("0.001", "0.0001") + "duration = 3000.0\n",
         "duration",
-        "200000 ticks",
+        "600000 ticks",
     ),
     "oversized": ("#" * (MAX_TOML_BYTES + 1) + "\n", None, "larger than the 8 MiB"),
 }
@@ -279,12 +279,12 @@ def test_numeric_flags_out_of_range_name_the_flag(capsys, argv, flag):
 def test_paper_ticks_are_capped_too():
     from dualarm_qp.paper import _load
 
-    with pytest.raises(DualArmError, match="at most 200000 ticks"):
+    with pytest.raises(DualArmError, match="at most 600000 ticks"):
         _load("paper_spin0", 1e-4, 3000.0)
     sc = _load("paper_spin0", None, None)
     import dataclasses
 
-    with pytest.raises(DualArmError, match="at most 200000 ticks"):
+    with pytest.raises(DualArmError, match="at most 600000 ticks"):
         dataclasses.replace(sc, dt=1e-6).run()  # the run itself refuses, before allocating
 
 
