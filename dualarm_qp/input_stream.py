@@ -28,8 +28,11 @@ process that is not there: a PUB with no subscriber drops what it sends, so when
 loop (re)starts nothing stale is waiting to be replayed into the robot. Every message carries
 the device's whole state (pose or twist, clutch, deadman), not events, so a message lost
 before the connection is up (ZeroMQ's slow joiner) or dropped costs one sample, never a missed
-"engage" or "release". The receive queue is bounded (``RCVHWM``) and each poll drains at most
-``max_per_poll`` messages, so a flood cannot stall a tick. A SUB socket attaches (and so
+"engage" or "release". The socket and every poll are under the input stream's
+:class:`~dualarm_qp.message_budget.MessageBudget` (a small ``RCVHWM`` and ``MAXMSGSIZE``, a
+count and a time budget per poll, the frame count and size, the MAC before any decoding, the
+decoder's length and depth limits), so a flood of anything cannot stall a tick or grow memory.
+A SUB socket attaches (and so
 subscribes to) a newly connected publisher only when it is next used: a server that nobody
 polls hears nothing, which the teleop loop, polling every tick, never is.
 
@@ -42,10 +45,11 @@ and twists in the target's parent axes, ``frame="target"`` in the target's own a
 
 from __future__ import annotations
 
+import dataclasses
 import math
+import re
 import select
 import time
-from collections import deque
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from typing import Any
@@ -56,6 +60,7 @@ import pinocchio as pin
 from . import network_protocol as proto
 from .errors import DualArmError
 from .goal_interpolator import GoalInterpolator
+from .message_budget import INPUT_BUDGET, BudgetedSocket, MessageBudget
 from .network_protocol import Dropped
 
 INPUT = "input"  # the message type
@@ -67,20 +72,39 @@ FRAMES = ("parent", "target")
 # What the server drops, in the order its checks run.
 INPUT_DROP_REASONS = (
     "frames",  # not exactly two frames
+    "size",  # a frame over the message budget's max_bytes
     "auth",  # MAC missing or wrong, or present when the server has no token
-    "decode",  # not msgpack, or not a map
+    "decode",  # not msgpack, not a map, or a string/array/map longer than the budget allows
+    "depth",  # nested deeper than the budget allows
     "type",  # not an "input" message
     "version",  # another protocol version
+    "device",  # a device id that is not 1 to 64 of the characters DEVICE_ID allows
     "schema",  # a field missing, of the wrong type or length, a non-unit quaternion
     "nonfinite",  # NaN or inf
     "target",  # a target this system does not have (base_b on fixed bases...)
-    "session",  # an earlier session of a device that has since restarted
-    "duplicate",  # seq equal to the device's last accepted one
+    "session",  # another session of a device id whose current session is live (not stale)
+    "duplicate",  # seq equal to the device's last accepted one (in that session)
     "out_of_order",  # seq below it
-    "stale",  # older than max_age by its sender's stamp (only with max_age set)
+    "stale",  # its sender's stamp more than max_age from the server's wall clock
     "devices",  # more devices at once than max_devices
 )
 MAX_DEVICE_NAME = 64
+# Device ids are echoed into terminals, logs and the viewer's panel (Markdown): ASCII letters,
+# digits and a few separators only, so no escape sequence or markup can ride on one.
+DEVICE_ID = re.compile(rf"[A-Za-z0-9][A-Za-z0-9_.:@/+-]{{0,{MAX_DEVICE_NAME - 1}}}")
+# The fields an input message may carry; anything else is dropped at parse (counted in
+# InputServer.unknown_fields), so nothing unbounded reaches the arbiter or a recorder.
+KNOWN_FIELDS = frozenset(
+    ("type", "version", "session", "seq", "stamp", "device", "target", "clutch", "deadman",
+     "frame", "pose", "twist")
+)  # fmt: skip
+DEFAULT_MAX_AGE = 1.0  # s: the age window on the sender's stamp, on by default
+MAX_AGE_RANGE = (0.01, 60.0)  # s: what --max-age / max_age accept
+# s: what the library's stale accepts (tests and offline drivers tick slowly) and what the
+# --stale flag accepts (a longer lost-input hold is no hold for an operator)
+STALE_RANGE = (0.005, 60.0)
+STALE_FLAG_RANGE = (0.005, 5.0)
+TAKEOVER = 0.5  # s: the longest silence before another session may take a device id over
 QUAT_TOLERANCE = 1e-2  # |1 - |q|| a quaternion may have (float32 bridges), normalised after
 MAX_POSE_DISTANCE = 100.0  # m: a device position farther than this is a glitch, not a hand
 
@@ -99,7 +123,8 @@ class InputMessage:
     ``[vx, vy, vz, wx, wy, wz]`` (m/s, rad/s) or, for a base, ``[vx, vy, wyaw]``. Exactly one
     of them is set. ``stamp`` is the sender's ``time.time()``; ``received`` the server's
     monotonic clock when it drained the message and ``received_wall`` its ``time.time()`` then.
-    ``raw`` is the decoded map as it came (what a recorder stores).
+    ``raw`` is the message as accepted: the known fields only, checked and normalised (what a
+    recorder stores); ``unknown``: how many other fields the sender put in (dropped).
     """
 
     device: str
@@ -115,6 +140,7 @@ class InputMessage:
     received: float = 0.0
     received_wall: float = 0.0
     raw: dict = field(default_factory=dict, repr=False)
+    unknown: int = 0
 
     @property
     def mode(self) -> str:
@@ -124,10 +150,18 @@ class InputMessage:
 
 def parse_input(msg: dict, targets: Iterable[str] = TARGETS) -> InputMessage:
     """The :class:`InputMessage` of a decoded ``input`` map whose common fields (type, version,
-    session, seq, stamp) are already checked; raises :class:`Dropped` naming the field."""
+    session, seq, stamp) are already checked; raises :class:`Dropped` naming the field. Only
+    the known fields (:data:`KNOWN_FIELDS`) are kept; the others are counted and dropped."""
     device = msg.get("device")
     if type(device) is not str or not 0 < len(device) <= MAX_DEVICE_NAME:
         raise Dropped("schema", f"'device' must be a string of 1 to {MAX_DEVICE_NAME} characters")
+    if DEVICE_ID.fullmatch(device) is None:
+        # repr() and a cut: the detail is printed, and must not carry the escapes either
+        raise Dropped(
+            "device",
+            f"'device' {device[:16]!a}: only ASCII letters, digits and . _ : @ / + - "
+            f"(a letter or digit first)",
+        )
     target = msg.get("target")
     if target not in TARGETS:
         raise Dropped("schema", f"'target' must be one of {TARGETS}, got {target!r}")
@@ -161,6 +195,23 @@ def parse_input(msg: dict, targets: Iterable[str] = TARGETS) -> InputMessage:
         pose = tuple(pose)
     else:
         twist = tuple(proto._numbers(msg, "twist", 3 if base else 6))
+    clean = {
+        "type": INPUT,
+        "version": msg["version"],
+        "session": msg["session"],
+        "seq": msg["seq"],
+        "stamp": float(msg["stamp"]),
+        "device": device,
+        "target": target,
+        "clutch": msg["clutch"],
+        "deadman": msg["deadman"],
+        "frame": frame,
+    }
+    if pose is not None:
+        clean["pose"] = list(pose)
+    else:
+        clean["twist"] = list(twist)
+    unknown = sum(1 for k in msg if k not in KNOWN_FIELDS)
     return InputMessage(
         device=device,
         target=target,
@@ -172,7 +223,8 @@ def parse_input(msg: dict, targets: Iterable[str] = TARGETS) -> InputMessage:
         frame=frame,
         pose=pose,
         twist=twist,
-        raw=msg,
+        raw=clean,
+        unknown=unknown,
     )
 
 
@@ -205,7 +257,9 @@ class _Device:
     def __init__(self, session: int):
         self.session = session
         self.seq = -1
-        self.retired: deque[int] = deque(maxlen=8)  # its earlier sessions: replays of them
+        # Its earlier sessions' last seqs (the newest 8): one that comes back resumes after
+        # them, so a replay of what it sent before is still out of order.
+        self.retired: dict[int, int] = {}
         self.last = 0.0
         self.accepted = 0
 
@@ -219,14 +273,31 @@ class InputServer:
         port: TCP port (0: a free one, see :attr:`port`).
         token: the shared secret (default: the ``DUALARM_QP_TOKEN`` environment variable, else
             none, loopback only).
-        stale: s without a message after which :meth:`devices` calls a device stale.
+        stale: s without a message after which :meth:`devices` calls a device stale; in
+            :data:`STALE_RANGE`.
         targets: the targets to accept (:func:`available_targets` of the system); a message for
             another is dropped (``target``).
-        max_age: s; drop a message whose sender stamp (``time.time()``) is older than this on
-            arrival (``stale``). Off by default: it compares two machines' wall clocks.
+        max_age: s, the age window: drop a message whose sender stamp (``time.time()``) is more
+            than this before (or after) the server's wall clock on arrival (``stale``), so a
+            capture replayed later, into this process or a restarted one, is refused. Default
+            :data:`DEFAULT_MAX_AGE`; in :data:`MAX_AGE_RANGE`; None turns it off. It compares
+            two machines' wall clocks: keep them synchronised (NTP) well within it.
         max_devices: devices tracked at once; a new one beyond that is dropped (``devices``)
             unless a tracked one has been silent for a minute.
-        max_per_poll: messages one :meth:`poll` drains at most, so a flood cannot stall a tick.
+        max_per_poll: messages one :meth:`poll` takes at most, dropped ones included (default:
+            the budget's).
+        budget: the :class:`~dualarm_qp.message_budget.MessageBudget` of the socket and of
+            every poll (default :data:`~dualarm_qp.message_budget.INPUT_BUDGET`).
+        takeover: s of silence after which another session may take a device id over
+            (default: the smaller of ``stale`` and :data:`TAKEOVER`).
+
+    Sessions: a device id belongs to one session at a time. A message of another session is
+    dropped (``session``) while the current one is live (a message accepted within
+    ``takeover`` s); once it has been silent that long, the new session takes the id over (a
+    restarted device: its first messages, within ``takeover`` of its last old one, are
+    dropped). So a single forged or replayed message under a new session cannot lock a live
+    device out; a session that comes back resumes after its last accepted seq, so a replay of
+    what it sent before stays out of order.
     """
 
     def __init__(
@@ -236,21 +307,35 @@ class InputServer:
         token: str | None = None,
         stale: float = 0.2,
         targets: Iterable[str] = TARGETS,
-        max_age: float | None = None,
+        max_age: float | None = DEFAULT_MAX_AGE,
         max_devices: int = 64,
-        max_per_poll: int = 1000,
+        max_per_poll: int | None = None,
+        budget: MessageBudget = INPUT_BUDGET,
+        takeover: float | None = None,
     ):
         if not isinstance(host, str) or not host.strip("[] "):
             raise DualArmError(f"argument 'host' must be an address, got {host!r}")
         proto.check_port(port, "argument 'port'", allow_zero=True)
         self.token = proto.resolve_token(token, "argument 'token'")
         proto.require_token_off_loopback(host, self.token, "argument 'host'", "argument 'token'")
-        _positive(stale, "stale")
+        check_range(stale, "argument 'stale'", STALE_RANGE)
         if max_age is not None:
-            _positive(max_age, "max_age")
-        for name, value in (("max_devices", max_devices), ("max_per_poll", max_per_poll)):
-            if type(value) is not int or value < 1:
-                raise DualArmError(f"argument '{name}' must be a positive integer, got {value!r}")
+            check_range(max_age, "argument 'max_age'", MAX_AGE_RANGE)
+        if takeover is None:
+            takeover = min(float(stale), TAKEOVER)
+        self.takeover = check_range(takeover, "argument 'takeover'", STALE_RANGE)
+        if not isinstance(budget, MessageBudget):
+            raise DualArmError(f"argument 'budget' must be a MessageBudget, got {budget!r}")
+        if max_per_poll is not None:
+            if type(max_per_poll) is not int or max_per_poll < 1:
+                raise DualArmError(
+                    f"argument 'max_per_poll' must be a positive integer, got {max_per_poll!r}"
+                )
+            budget = dataclasses.replace(budget, max_per_poll=max_per_poll)
+        if type(max_devices) is not int or max_devices < 1:
+            raise DualArmError(
+                f"argument 'max_devices' must be a positive integer, got {max_devices!r}"
+            )
         self.targets = tuple(targets)
         bad = [t for t in self.targets if t not in TARGETS]
         if bad:
@@ -259,22 +344,24 @@ class InputServer:
         self.stale = float(stale)
         self.max_age = None if max_age is None else float(max_age)
         self.max_devices = max_devices
-        self.max_per_poll = max_per_poll
+        self.budget = budget
+        self.max_per_poll = budget.max_per_poll
         zmq, msgpack = proto.import_transport()
         self._zmq = zmq
         # The common checks (frames, MAC, msgpack, type, version, session/seq, stamp) are the
-        # network protocol's; the input fields and the per-device order are checked here.
-        self._rx = proto.Receiver(INPUT, self.token, proto.unpacker(msgpack), {})
+        # network protocol's, the MAC before any decoding, the decoding under the budget's
+        # limits; the input fields and the per-device order are checked here.
+        self._rx = proto.Receiver(INPUT, self.token, budget.unpacker(msgpack), {})
         self.dropped = dict.fromkeys(INPUT_DROP_REASONS, 0)
         self.last_drop: Dropped | None = None
         self.accepted = 0
+        self.unknown_fields = 0  # accepted messages that came with unknown fields (dropped)
         self._devices: dict[str, _Device] = {}
         self._ctx = zmq.Context()
         try:
             s = self._sock = self._ctx.socket(zmq.SUB)
             s.setsockopt(zmq.LINGER, 0)
-            s.setsockopt(zmq.MAXMSGSIZE, proto.MAX_MESSAGE_BYTES)
-            s.setsockopt(zmq.RCVHWM, 1000)
+            budget.configure(s, zmq)
             if ":" in host.strip("[]"):
                 s.setsockopt(zmq.IPV6, 1)
             s.setsockopt(zmq.SUBSCRIBE, b"")
@@ -286,6 +373,7 @@ class InputServer:
                 ) from None
             self.endpoint = s.getsockopt_string(zmq.LAST_ENDPOINT)
             self._fd = s.getsockopt(zmq.FD)
+            self._in = BudgetedSocket(s, zmq, budget, self._drop)
         except BaseException:
             self._ctx.destroy(linger=0)
             raise
@@ -304,19 +392,16 @@ class InputServer:
         self.dropped[exc.reason] += 1
         self.last_drop = exc
 
-    def poll(self, now: float | None = None) -> list[InputMessage]:
-        """Drain what has arrived, without blocking (at most ``max_per_poll`` messages), and
-        return the accepted ones in arrival order. Each is stamped with the monotonic clock
-        when drained, or with ``now`` if given."""
+    def poll(self, now: float | None = None, until: float | None = None) -> list[InputMessage]:
+        """Drain what has arrived, without blocking, under the budget (at most
+        ``max_per_poll`` messages, dropped ones included, and for at most the budget's
+        ``poll_seconds``, or until the monotonic time ``until`` if sooner), and return the
+        accepted ones in arrival order. Each is stamped with the monotonic clock when drained,
+        or with ``now`` if given."""
         if self._closed:
             raise DualArmError("InputServer: poll() after close()")
-        zmq = self._zmq
         out: list[InputMessage] = []
-        for _ in range(self.max_per_poll):
-            try:
-                frames = self._sock.recv_multipart(zmq.NOBLOCK)
-            except zmq.Again:
-                break
+        for frames in self._in.drain(until):
             msg = self.accept(frames, _clock() if now is None else now, time.time())
             if msg is not None:
                 out.append(msg)
@@ -337,7 +422,7 @@ class InputServer:
             # is waiting (a select with a float timeout: zmq's own poll has whole ms only).
             if not self._sock.getsockopt(zmq.EVENTS) & zmq.POLLIN:
                 select.select([self._fd], [], [], left)
-            out += self.poll()
+            out += self.poll(until=until)
         return out
 
     def accept(self, frames: list[bytes], now: float, now_wall: float) -> InputMessage | None:
@@ -345,15 +430,18 @@ class InputServer:
         :class:`InputMessage`, or None after counting why it was dropped."""
         try:
             msg = parse_input(self._rx.parse(frames), self.targets)
-            if self.max_age is not None and now_wall - msg.stamp > self.max_age:
+            if self.max_age is not None and abs(now_wall - msg.stamp) > self.max_age:
                 age = now_wall - msg.stamp
-                raise Dropped("stale", f"sent {age:.3f} s ago, more than max_age {self.max_age}")
+                when = f"sent {age:.3f} s ago" if age > 0 else f"stamped {-age:.3f} s ahead"
+                raise Dropped("stale", f"{when}: outside the age window of {self.max_age:g} s")
             self._order(msg, now)
         except Dropped as exc:
             self._drop(exc)
             return None
         msg.received, msg.received_wall = now, now_wall
         self.accepted += 1
+        if msg.unknown:
+            self.unknown_fields += 1
         return msg
 
     def _order(self, msg: InputMessage, now: float) -> None:
@@ -368,10 +456,17 @@ class InputServer:
                     del self._devices[k]
             d = self._devices[msg.device] = _Device(msg.session)
         elif msg.session != d.session:
-            if msg.session in d.retired:
-                raise Dropped("session", f"device {msg.device!r}: a session it has restarted from")
-            d.retired.append(d.session)
-            d.session, d.seq = msg.session, -1
+            if now - d.last <= self.takeover:
+                raise Dropped(
+                    "session",
+                    f"device {msg.device!r}: another session while its current one is live "
+                    f"(a new session takes over after {self.takeover:g} s of silence)",
+                )
+            d.retired.pop(d.session, None)
+            d.retired[d.session] = d.seq
+            if len(d.retired) > 8:
+                del d.retired[next(iter(d.retired))]
+            d.session, d.seq = msg.session, d.retired.pop(msg.session, -1)
         if msg.seq == d.seq:
             raise Dropped("duplicate", f"device {msg.device!r}: seq {msg.seq} again")
         if msg.seq < d.seq:
@@ -405,6 +500,20 @@ class InputServer:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+def check_range(value: object, what: str, bounds: tuple[float, float]) -> float:
+    """``value`` as a float if it is a number of seconds within ``bounds`` (inclusive), else
+    a :class:`DualArmError` naming ``what`` (an argument or a flag) and the range."""
+    lo, hi = bounds
+    if (
+        not isinstance(value, (int, float))
+        or isinstance(value, bool)
+        or not math.isfinite(value)
+        or not lo <= value <= hi
+    ):
+        raise DualArmError(f"{what} must be a number of seconds in [{lo:g}, {hi:g}], got {value!r}")
+    return float(value)
 
 
 def _positive(value: object, name: str) -> float:
@@ -620,7 +729,7 @@ class InputArbiter:
         self.controller = controller
         self.goal_of = goal_of
         self.dt = _positive(dt, "dt")
-        self.stale = _positive(stale, "stale")
+        self.stale = check_range(stale, "argument 'stale'", STALE_RANGE)
         self.targets = {t: _Target(t, t in POSE_TARGETS) for t in targets}
         unknown = [t for t in self.targets if t not in TARGETS]
         if unknown:

@@ -35,8 +35,10 @@ MAX_MESSAGE_BYTES = 1 << 20
 # Every reason a receiver drops a message, in the order the checks run.
 DROP_REASONS = (
     "frames",  # not exactly two frames
+    "size",  # a frame over the receiver's message budget (dualarm_qp.message_budget)
     "auth",  # MAC missing, wrong (wrong token, altered payload) or present when none is expected
-    "decode",  # not msgpack, or not a map
+    "decode",  # not msgpack, or not a map, or a length over the decoder's limits
+    "depth",  # nested deeper than the decoder's limit
     "type",  # not the message type this socket carries
     "version",  # another protocol version
     "schema",  # a field missing, of the wrong type or length
@@ -225,6 +227,8 @@ class Receiver:
             raise Dropped("auth", "missing or wrong HMAC-SHA256 (wrong token?)")
         try:
             msg = self._unpackb(payload)
+        except Dropped:  # the decoder's own limits (depth): its reason stands
+            raise
         except Exception as exc:  # msgpack raises several types on garbage
             raise Dropped("decode", f"not msgpack: {type(exc).__name__}") from None
         if type(msg) is not dict:

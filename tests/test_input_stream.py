@@ -10,6 +10,7 @@ its calls. Every wait is bounded; no assertion is on a duration.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import json
 import math
 import os
@@ -40,6 +41,7 @@ from dualarm_qp.input_stream import (
     se3_from7,
     se3_to7,
 )
+from dualarm_qp.message_budget import INPUT_BUDGET
 from dualarm_qp.network_protocol import Dropped
 from dualarm_qp.teleop import base_task
 from dualarm_qp.teleop_loop import TeleopLoop
@@ -379,19 +381,25 @@ def test_malformed_out_of_order_and_stale_sessions_are_dropped_never_applied(loo
                 send(**c)
                 n += 1
         assert receive(server, n) == []
-        # A restarted device: a new session is accepted from seq 0 ...
+        # A restarted device: a new session while the old one is live is refused (one forged
+        # message cannot lock a live device out) ...
         send(op="restart", device="hand")
+        send(op="pose", device="hand", target="relative", values=pose(), clutch=True)
+        assert receive(server, 1) == []
+        # ... and taken over once the old one has been silent for the takeover time, from 0 ...
+        time.sleep(server.takeover + 0.1)
         send(op="pose", device="hand", target="relative", values=pose(), clutch=True)
         msgs = receive(server, 1)
         assert len(msgs) == 1
         run(loop, 1, msgs)
-        # ... and its earlier session is not: the +10 cm message of the old one, replayed.
-        send(op="resend", device="hand", back=3)
+        # ... and its earlier session is not, while the new one is live: the +10 cm message
+        # of the old one, replayed.
+        send(op="resend", device="hand", back=4)
         assert receive(server, 1) == []
         settle(loop)
         dropped = server.drop_counts()
         want = {r: len(bad.get(r, [])) for r in INPUT_DROP_REASONS}
-        want["session"] = 1
+        want["session"] = 2
         assert dropped == want
         assert server.last_drop.reason == "session"
         # Never applied: the robot is where the honest messages left it (back at the start).
@@ -497,7 +505,8 @@ def test_the_server_binds_loopback_by_default():
 
 
 def test_a_flood_is_drained_a_bounded_number_per_poll():
-    with InputServer(port=0, max_per_poll=50) as server:
+    budget = dataclasses.replace(INPUT_BUDGET, poll_seconds=1.0)  # the count bound alone
+    with InputServer(port=0, max_per_poll=50, budget=budget) as server:
         with InputClient(port=server.port, device="flood") as c:
             end = time.monotonic() + 20
             while not server.poll() and time.monotonic() < end:  # connected
