@@ -135,7 +135,17 @@ def _teleop_arguments(add) -> None:
     p.add_argument("--input-port", type=int, default=port, help="input stream port (0: a free one)")
     p.add_argument("--token", default=None, help=token)
     p.add_argument(
-        "--stale", type=float, default=0.2, help="s without input before a target's goal holds"
+        "--stale",
+        type=float,
+        default=0.2,
+        help="s without input before a target's goal holds, 0.005 to 5",
+    )
+    p.add_argument(
+        "--max-age",
+        type=float,
+        default=1.0,
+        help="s: inputs stamped further than this from this machine's clock are dropped (a "
+        "replayed capture); 0.01 to 60; keep the devices' clocks synchronised (NTP) within it",
     )
     p.add_argument(
         "--keyboard", action="store_true", help="also drive it from this terminal's keyboard"

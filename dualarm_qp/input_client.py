@@ -28,6 +28,7 @@ from .errors import DualArmError
 from .input_stream import (
     BASE_TARGETS,
     DEFAULT_INPUT_PORT,
+    DEVICE_ID,
     FRAMES,
     INPUT,
     MAX_DEVICE_NAME,
@@ -44,8 +45,9 @@ class InputClient:
         port: its input port (default 5562).
         token: the shared secret (default: the ``DUALARM_QP_TOKEN`` environment variable, else
             none, loopback only).
-        device: this device's id, 1 to 64 characters: status lines name it, and ownership and
-            sequence order are per device.
+        device: this device's id, 1 to 64 ASCII letters, digits and ``_ . : @ / + -`` (a letter
+            or digit first; :data:`~dualarm_qp.input_stream.DEVICE_ID`, what the server
+            accepts): status lines name it, and ownership and sequence order are per device.
         socket: a connected ZeroMQ PUB socket to share (not closed by :meth:`close`).
     """
 
@@ -57,10 +59,10 @@ class InputClient:
         device: str = "client",
         socket=None,
     ):
-        if type(device) is not str or not 0 < len(device) <= MAX_DEVICE_NAME:
+        if type(device) is not str or DEVICE_ID.fullmatch(device) is None:
             raise DualArmError(
-                f"argument 'device' must be a string of 1 to {MAX_DEVICE_NAME} characters, "
-                f"got {device!r}"
+                f"argument 'device' must be 1 to {MAX_DEVICE_NAME} ASCII letters, digits and "
+                f"_ . : @ / + - (a letter or digit first), got {device!r}"
             )
         self.device = device
         self.token = proto.resolve_token(token, "argument 'token'")

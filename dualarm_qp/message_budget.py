@@ -190,3 +190,16 @@ class BudgetedSocket:
 
 # The input stream's budget: an input message is about 200 bytes (a pose, a few flags).
 INPUT_BUDGET = MessageBudget(max_bytes=2048, transport_bytes=16384)
+# The network plant's protocol (states to the plant, commands to a driver): a state of a few
+# hundred joints, names included, is a few tens of kB; the names lists are the long arrays.
+WIRE_BUDGET = MessageBudget(
+    max_bytes=65536,
+    transport_bytes=262144,
+    hwm=32,
+    max_per_poll=1000,
+    poll_seconds=1e-3,
+    max_str_len=4096,
+    max_bin_len=4096,
+    max_array_len=4096,
+    max_map_len=64,
+)

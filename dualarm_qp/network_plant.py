@@ -44,6 +44,7 @@ import numpy as np
 
 from . import network_protocol as proto
 from .errors import DualArmError
+from .message_budget import WIRE_BUDGET, BudgetedSocket
 from .network_protocol import Dropped
 from .plant import Plant
 
@@ -140,7 +141,7 @@ class NetworkPlant(Plant):
         self._rx = proto.Receiver(
             proto.STATE,
             self._token,
-            proto.unpacker(msgpack),
+            WIRE_BUDGET.unpacker(msgpack),
             {"q_names": self.q_names, "v_names": self.v_names},
         )
         self.state_endpoint = proto.endpoint(host, state_port)
@@ -150,6 +151,7 @@ class NetworkPlant(Plant):
             self._sub = self._socket(zmq.SUB)
             self._sub.setsockopt(zmq.SUBSCRIBE, b"")
             self._sub.connect(self.state_endpoint)
+            self._in = BudgetedSocket(self._sub, zmq, WIRE_BUDGET, self._rx.drop)
             self._pub = self._socket(zmq.PUB)
             # Commands are latest-wins: a queue of old ones would only arrive late.
             self._pub.setsockopt(zmq.SNDHWM, 16)
@@ -187,7 +189,7 @@ class NetworkPlant(Plant):
         zmq = self._zmq
         s = self._ctx.socket(kind)
         s.setsockopt(zmq.LINGER, 0)
-        s.setsockopt(zmq.MAXMSGSIZE, proto.MAX_MESSAGE_BYTES)
+        WIRE_BUDGET.configure(s, zmq)
         if ":" in self.host.strip("[]"):
             s.setsockopt(zmq.IPV6, 1)
         return s
@@ -244,7 +246,7 @@ class NetworkPlant(Plant):
         within ``reset_tolerance``; does not move it. Clears a latched fault."""
         q = self.system.check_q(q)
         self._require_open()
-        zmq, rx, tx = self._zmq, self._rx, self._tx
+        rx, tx = self._rx, self._tx
         self.fault = None
         rx.session, rx.seq = None, -1
         first = tx.seq + 1  # the driver must echo a command of this reset, not an older one
@@ -263,11 +265,7 @@ class NetworkPlant(Plant):
                 next_send = t + RESET_SEND_PERIOD
             if not self._sub.poll(max(1, round(1e3 * min(RESET_SEND_PERIOD, t_end - t)))):
                 continue
-            while locked is None:
-                try:
-                    frames = self._sub.recv_multipart(zmq.NOBLOCK)
-                except zmq.Again:
-                    break
+            for frames in self._in.drain():
                 seen += 1
                 try:
                     msg = rx.parse(frames)
@@ -284,6 +282,7 @@ class NetworkPlant(Plant):
                 candidate = msg
                 if echo is not None and echo[0] == tx.session and echo[1] >= first:
                     locked = msg
+                    break
         rx.session, rx.seq = locked["session"], locked["seq"]
         self._last_valid = proto.now()
         self._rate, self._rate_mark = 0.0, (self._last_valid, self.received + 1)
@@ -373,12 +372,9 @@ class NetworkPlant(Plant):
         return c
 
     def _drain(self) -> None:
-        zmq, rx, sub = self._zmq, self._rx, self._sub
-        while True:
-            try:
-                frames = sub.recv_multipart(zmq.NOBLOCK)
-            except zmq.Again:
-                return
+        rx = self._rx
+        # Under the wire budget: a flood from the state endpoint costs a read bounded time.
+        for frames in self._in.drain():
             try:
                 msg = rx.parse(frames)
                 if msg["session"] != rx.session:

@@ -58,11 +58,15 @@ from . import network_protocol as proto
 from .errors import DualArmError
 from .input_stream import (
     DEFAULT_INPUT_PORT,
+    DEFAULT_MAX_AGE,
+    MAX_AGE_RANGE,
+    STALE_FLAG_RANGE,
     InputArbiter,
     InputMessage,
     InputServer,
     LatencyStats,
     available_targets,
+    check_range,
     controller_goals,
     speed_limits,
 )
@@ -96,6 +100,8 @@ class TeleopLoop:
         input_port: its port (0: any free one).
         token: its shared secret (default: the ``DUALARM_QP_TOKEN`` environment variable).
         stale: s without input from a target's owner before its goal holds.
+        max_age: s, the input stream's age window on the senders' stamps (None: off; see
+            :class:`~dualarm_qp.input_stream.InputServer`).
         q0: the start configuration (default: the preset's neutral one).
         recorder: a recorder object (see the module docstring), or
         record_dir: a folder for :class:`dualarm_qp.recording.SessionRecorder`.
@@ -114,6 +120,7 @@ class TeleopLoop:
         input_port: int = DEFAULT_INPUT_PORT,
         token: str | None = None,
         stale: float = 0.2,
+        max_age: float | None = DEFAULT_MAX_AGE,
         q0: np.ndarray | None = None,
         recorder=None,
         record_dir=None,
@@ -149,7 +156,12 @@ class TeleopLoop:
             self.q0 = self.q.copy()
             self.v = np.zeros(self.system.nv)
             self.server = InputServer(
-                input_host, input_port, token=token, stale=stale, targets=self.targets
+                input_host,
+                input_port,
+                token=token,
+                stale=stale,
+                targets=self.targets,
+                max_age=max_age,
             )
             if record_dir is not None:
                 recorder = _session_recorder(record_dir, self._meta())
@@ -442,6 +454,10 @@ def main(args) -> int:
 
     if args.duration is not None and not (math.isfinite(args.duration) and args.duration > 0):
         raise DualArmError(f"argument '--duration' must be a positive number of s: {args.duration}")
+    check_range(args.stale, "argument '--stale'", STALE_FLAG_RANGE)
+    max_age = getattr(args, "max_age", DEFAULT_MAX_AGE)
+    if max_age is not None:
+        check_range(max_age, "argument '--max-age'", MAX_AGE_RANGE)
     token = proto.resolve_token(args.token, "argument '--token'")
     proto.require_token_off_loopback(args.input_host, token, "argument '--input-host'", "--token")
     warning = remote_warning(args.input_host, args.input_port)
@@ -460,6 +476,7 @@ def main(args) -> int:
         input_port=args.input_port,
         token=args.token,
         stale=args.stale,
+        max_age=max_age,
         record_dir=args.record,
     )
     print(

@@ -33,10 +33,14 @@ FOLLOW_PERIOD = 1.0 / 30.0  # s: how often a device-driven goal is shown on its 
 class InputLink:
     """The input stream in the control loop (see the module docstring)."""
 
-    def __init__(self, host: str, port: int, token: str | None, stale: float = 0.2):
+    def __init__(
+        self, host: str, port: int, token: str | None, stale: float = 0.2, max_age: float = 1.0
+    ):
         from dualarm_qp.input_stream import InputServer, LatencyStats
 
-        self.server = InputServer(host=host, port=port, token=token, stale=stale)
+        # The age window on (max_age s, as in `dualarm-qp teleop`): a replayed capture is
+        # refused; the poll is under the input stream's message budget (Hold stays prompt).
+        self.server = InputServer(host=host, port=port, token=token, stale=stale, max_age=max_age)
         self.stale = stale
         # The last 1000 inputs per stage: the panel's percentiles (5 Hz) stay ~0.1 ms a stage.
         self.latency = LatencyStats(size=1000)

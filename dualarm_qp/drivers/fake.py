@@ -57,6 +57,7 @@ import numpy as np
 
 from .. import network_protocol as proto
 from ..errors import DualArmError
+from ..message_budget import WIRE_BUDGET, BudgetedSocket
 from ..network_protocol import Dropped
 
 SPIN = 2e-4  # s: sleep until this close to a deadline, then spin
@@ -98,7 +99,7 @@ class FakeDriver:
         self.v_lo, self.v_hi = system.velocity_limits()
         self.tx = proto.Sender(proto.STATE, self.token, proto.packer(msgpack))
         self.rx = proto.Receiver(
-            proto.COMMAND, self.token, proto.unpacker(msgpack), {"v_names": self.v_names}
+            proto.COMMAND, self.token, WIRE_BUDGET.unpacker(msgpack), {"v_names": self.v_names}
         )
         self.ctx = zmq.Context()
         try:
@@ -108,6 +109,7 @@ class FakeDriver:
             self.sub = self._socket(zmq.SUB, bind)
             self.sub.setsockopt(zmq.SUBSCRIBE, b"")
             self.command_endpoint = self._bind(self.sub, bind, command_port, "--command-port")
+            self._in = BudgetedSocket(self.sub, zmq, WIRE_BUDGET, self.rx.drop)
         except BaseException:
             self.ctx.destroy(linger=0)
             raise
@@ -125,7 +127,7 @@ class FakeDriver:
         zmq = self._zmq
         s = self.ctx.socket(kind)
         s.setsockopt(zmq.LINGER, 0)
-        s.setsockopt(zmq.MAXMSGSIZE, proto.MAX_MESSAGE_BYTES)
+        WIRE_BUDGET.configure(s, zmq)
         if ":" in bind.strip("[]"):
             s.setsockopt(zmq.IPV6, 1)
         return s
@@ -231,12 +233,8 @@ class FakeDriver:
         self.counters["published"] += 1
 
     def _drain(self) -> None:
-        zmq, rx = self._zmq, self.rx
-        while True:
-            try:
-                frames = self.sub.recv_multipart(zmq.NOBLOCK)
-            except zmq.Again:
-                return
+        rx = self.rx
+        for frames in self._in.drain():  # under the wire budget: a flood costs bounded time
             t = proto.now()
             try:
                 msg = rx.parse(frames)
