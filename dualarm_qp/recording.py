@@ -17,7 +17,7 @@ process, a script) records a session with :class:`SessionRecorder`::
 :func:`load_session` reads it back (:class:`Session`); :mod:`dualarm_qp.replay` re-runs it
 against any plant, :mod:`dualarm_qp.export` turns it into a scenario or an MCAP file.
 
-The format (version 1): a directory ::
+The format (version 2): a directory ::
 
     session.json          the meta (below), written atomically at the start, again when the
                           first controller is taped (the system's q/v names) and at close()
@@ -25,17 +25,24 @@ The format (version 1): a directory ::
     chunk-000001.msgpack  every call, input and event recorded meanwhile
     ...
 
-Each chunk is one msgpack map. Per-tick data are float64 (uint8 for codes) arrays, stored as
-their raw little-endian bytes, and so are the arguments of the calls (a ``pin.SE3`` as its 4x4
-homogeneous matrix): the bits go to disk as they were, nothing is printed as text and parsed
-back, which is what lets a replay reproduce v bit for bit.
+Each chunk is one msgpack map followed by a 16-byte trailer: ``DQPC``, the map's length
+(uint64) and its CRC32 (uint32), little-endian. ``session.json`` carries ``checksum``: the
+CRC32 of its content as canonical JSON (sorted keys, no spaces, without ``checksum``; null
+accepts a hand edit). :func:`load_session` verifies both and names a file that fails; version-1
+sessions (no checksums) still load, with a note that nothing was verified.
+
+Per-tick data are float64 (uint8 for codes) arrays, stored as their raw little-endian bytes,
+and so are the arguments of the calls (a ``pin.SE3`` as its 4x4 homogeneous matrix): the bits
+go to disk as they were, nothing is printed as text and parsed back, which is what lets a
+replay reproduce v bit for bit.
 
 Why a directory of chunks, each written whole to a hidden temporary file, ``fsync``'d, and
 renamed into place (``os.replace``, atomic on POSIX):
 
 - a crash (``kill -9``, a power cut after the fsync) leaves only whole chunks under their
-  final names: the reader needs no recovery scan, checksums or length prefixes to find where
-  a torn write ends, and a half-written file is a ``.tmp`` it ignores. At most the chunk in
+  final names: the reader needs no recovery scan to find where a torn write ends, and a
+  half-written file is a ``.tmp`` it ignores (the checksums are for a disk or a copy that
+  changes bits later, not for finding a torn tail). At most the chunk in
   memory is lost: less than ``chunk_seconds`` of wall time, plus the tick in progress and the
   few milliseconds the writer thread takes to put the previous chunk on disk;
 - the control thread never writes: :meth:`SessionRecorder.tick` copies a few vectors into
@@ -48,6 +55,20 @@ renamed into place (``os.replace``, atomic on POSIX):
 
 The cost: a file per chunk (3600 an hour at the default one second). ``chunk_seconds`` trades
 that against what a crash may lose.
+
+Bounds (what the recorder accepts, so a hostile or broken input cannot fill the disk or the
+memory, nor raise into the control loop): an input or event of more than
+``max_record_bytes`` (64 KiB) packed, or one msgpack cannot encode (nested deeper than its
+limit, an int beyond 64 bits), is recorded with its top-level fields that fit and a
+``<cut: ...>`` marker (:class:`Unrecorded`) for each that does not; once a chunk's log holds
+``max_chunk_bytes`` (4 MiB per second of ``chunk_seconds``), further inputs and events of that
+chunk are dropped (calls are always kept: a replay needs them). Each is counted
+(:attr:`SessionRecorder.cut`, per chunk under ``cut``, in total in the meta at close). More
+than ``MAX_PENDING_CHUNKS`` chunks waiting for the writer (a disk far too slow) stop the
+recording. Any failure (a full disk, an error inside the recorder) stops the recording at
+once: :attr:`SessionRecorder.error` says why, ``report`` (stderr by default) prints it, what
+was written stays readable, the loop goes on, and :meth:`SessionRecorder.close` writes the
+meta (``error``, the ticks and chunks on disk) and then raises.
 
 The meta, given by the caller: ``preset`` (a name or a preset path), ``base`` (None: the
 preset's own), ``dt`` (s), ``controller`` (:meth:`TeleopOptions.to_dict`), ``plant``
@@ -69,8 +90,10 @@ import json
 import math
 import os
 import queue
+import sys
 import threading
 import time
+import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -83,7 +106,7 @@ from . import __version__
 from .errors import ConfigError, DualArmError
 
 FORMAT = "dualarm-qp session"
-VERSION = 1
+VERSION = 2  # 2: per-chunk CRC32 trailers and the meta's checksum; 1 (none) still loads
 META_FILE = "session.json"
 CHUNK_GLOB = "chunk-*.msgpack"
 # The controller methods a tape records; each one's arguments in the order of its signature.
@@ -107,6 +130,15 @@ _REQUIRED_META = ("preset", "dt", "controller", "q0")
 # UNRECORDED: the repr of a value that has no exact encoding (a replay skips that call).
 # NESTED: a value packed when it was recorded (an input's message), unpacked on load.
 EXT_NDARRAY, EXT_SE3, EXT_UNRECORDED, EXT_NESTED = 1, 2, 3, 4
+
+# A chunk's trailer: magic, the map's length (uint64), its CRC32 (uint32); little-endian.
+TRAILER_MAGIC = b"DQPC"
+TRAILER_SIZE = 16
+MAX_RECORD_BYTES = 64 * 1024  # an input or event, packed: more is cut (marker, counted)
+CHUNK_LOG_BYTES_PER_S = 4 * 1024 * 1024  # a chunk's log per second of chunk_seconds
+MAX_PENDING_CHUNKS = 16  # chunks waiting for the writer before the recording stops
+_MAX_KEYS = 64  # top-level fields of a cut record that may keep their values
+_MAX_KEY_CHARS = 64
 
 
 # -- encoding -------------------------------------------------------------------------------------
@@ -175,15 +207,23 @@ def _write_atomic(path: Path, data, fsync: bool) -> int:
     """Write ``data`` (bytes, or a function that writes to the open file) to a hidden
     temporary file beside ``path``, then rename it into place. Returns the bytes written."""
     tmp = path.with_name(f".{path.name}.tmp")
-    with open(tmp, "wb", buffering=0) as f:
-        if callable(data):
-            data(f)
-        else:
-            f.write(data)
-        if fsync:
-            os.fsync(f.fileno())
-        size = f.tell()
-    os.replace(tmp, path)
+    try:
+        with open(tmp, "wb", buffering=0) as f:
+            if callable(data):
+                data(f)
+            else:
+                f.write(data)
+            if fsync:
+                os.fsync(f.fileno())
+            size = f.tell()
+        os.replace(tmp, path)
+    except BaseException:
+        # A full disk: the partial file would hold on to the space the meta still needs.
+        try:
+            tmp.unlink()
+        except OSError:
+            pass
+        raise
     if fsync:  # the rename itself, for a power cut (a kill -9 needs only the page cache)
         fd = os.open(path.parent, os.O_RDONLY)
         try:
@@ -191,6 +231,97 @@ def _write_atomic(path: Path, data, fsync: bool) -> int:
         finally:
             os.close(fd)
     return size
+
+
+class _Crc32File:
+    """A file's ``write`` that also keeps the CRC32 and the length of what went through it."""
+
+    __slots__ = ("_f", "crc", "size")
+
+    def __init__(self, f):
+        self._f, self.crc, self.size = f, 0, 0
+
+    def write(self, b) -> None:
+        self.crc = zlib.crc32(b, self.crc)
+        self.size += len(b) if isinstance(b, bytes) else memoryview(b).nbytes
+        self._f.write(b)
+
+    def trailer(self) -> bytes:
+        return TRAILER_MAGIC + self.size.to_bytes(8, "little") + self.crc.to_bytes(4, "little")
+
+
+def chunk_body(path: Path, data: bytes) -> bytes:
+    """The msgpack map of a version-2 chunk file's bytes ``data``, its trailer verified; a
+    :class:`ConfigError` naming ``path`` if the trailer is missing or the CRC32 differs."""
+    if len(data) < TRAILER_SIZE or data[-TRAILER_SIZE:-12] != TRAILER_MAGIC:
+        raise ConfigError(path, None, "corrupt chunk: no checksum trailer (truncated or damaged)")
+    size = int.from_bytes(data[-12:-4], "little")
+    stored = int.from_bytes(data[-4:], "little")
+    if size != len(data) - TRAILER_SIZE:
+        raise ConfigError(
+            path,
+            None,
+            f"corrupt chunk: the trailer says {size} bytes, the file holds "
+            f"{len(data) - TRAILER_SIZE} before it",
+        )
+    body = memoryview(data)[:size]
+    crc = zlib.crc32(body)
+    if crc != stored:
+        raise ConfigError(
+            path, None, f"corrupt chunk: CRC32 {crc:08x}, the trailer says {stored:08x}"
+        )
+    return bytes(body)
+
+
+def frame_chunk(body: bytes) -> bytes:
+    """A chunk map's bytes ``body`` with its trailer: a chunk file's content (for tools and
+    tests that write one; the recorder streams the same)."""
+    crc = zlib.crc32(body)
+    return body + TRAILER_MAGIC + len(body).to_bytes(8, "little") + crc.to_bytes(4, "little")
+
+
+def meta_checksum(meta: dict) -> int:
+    """The CRC32 of ``meta`` (without its ``checksum``) as canonical JSON: what a version-2
+    ``session.json`` stores under ``checksum``."""
+    rest = {k: v for k, v in meta.items() if k != "checksum"}
+    text = json.dumps(rest, sort_keys=True, separators=(",", ":"), default=_jsonable)
+    return zlib.crc32(text.encode())
+
+
+def _marker(why: str) -> Unrecorded:
+    return Unrecorded(f"<cut: {why}>")
+
+
+def _bounded(fields: dict, cap: int) -> tuple[bytes, str | None]:
+    """``fields`` packed, and None; or, if that is over ``cap`` bytes or cannot be packed, the
+    top-level fields that fit with a marker for each of the others, and why it was cut."""
+    try:
+        data = pack(fields)
+    except Exception as exc:  # nested beyond msgpack's limit, an int over 64 bits, ...
+        why = f"unencodable ({type(exc).__name__}: {str(exc)[:80]})"
+    else:
+        if len(data) <= cap:
+            return data, None
+        why = f"{len(data)} bytes, over the {cap}-byte cap per record"
+    kept: dict = {}
+    room = max(0, cap - 8192)  # the keys' and markers' own bytes (at most ~8 KiB)
+    for i, (key, value) in enumerate(fields.items()):
+        if i == _MAX_KEYS:
+            kept["..."] = _marker(f"{len(fields) - i} more fields")
+            break
+        if not (type(key) is int or (type(key) is str and len(key) <= _MAX_KEY_CHARS)):
+            key = repr(key)[:_MAX_KEY_CHARS]
+        try:
+            b = pack(value)
+        except Exception as exc:
+            kept[key] = _marker(f"unencodable ({type(exc).__name__})")
+            continue
+        if len(b) > room:
+            kept[key] = _marker(f"{len(b)} bytes")
+            continue
+        room -= len(b)
+        kept[key] = msgpack.ExtType(EXT_NESTED, b)
+    return pack(kept), why
 
 
 _LOG_BATCH = 128  # log entries packed per write: ~0.1 ms of the writer holding the GIL
@@ -226,6 +357,17 @@ def _write_chunk(f, chunk: dict, packer: msgpack.Packer) -> None:
             f.write(packer.pack(value))
 
 
+def _write_verified(f, chunk: dict, packer: msgpack.Packer) -> None:
+    """``chunk`` (:func:`_write_chunk`) and its CRC32 trailer."""
+    w = _Crc32File(f)
+    _write_chunk(w, chunk, packer)
+    f.write(w.trailer())
+
+
+def _stderr(line: str) -> None:
+    print(line, file=sys.stderr, flush=True)
+
+
 # The kinds of a call's frozen arguments: a pose, a float64 vector, a packed value, as is.
 _K_SE3, _K_VEC, _K_PACKED, _K_PLAIN = "s", "a", "x", "v"
 
@@ -245,7 +387,13 @@ def _freeze(args: tuple) -> tuple[list, str]:
             out.append(a.tobytes())
             kinds.append(_K_VEC)
         else:  # lists, numpy scalars, anything else: packed whole, exactly
-            out.append(pack(a))
+            try:
+                b = pack(a)
+            except Exception as exc:  # too deep, too big an int: a replay skips the call
+                b = pack(_marker(f"unencodable ({type(exc).__name__})"))
+            if len(b) > MAX_RECORD_BYTES:
+                b = pack(_marker(f"{len(b)} bytes, over the {MAX_RECORD_BYTES}-byte cap"))
+            out.append(b)
             kinds.append(_K_PACKED)
     return out, "".join(kinds)
 
@@ -431,11 +579,19 @@ class SessionRecorder:
         fsync: fsync every chunk and the directory (a power cut then loses at most a chunk
             too; a killed process loses nothing written, with or without).
         clock: the clock of the chunk timer (default ``time.monotonic``).
+        max_record_bytes: the most an input or event may take packed; more is cut (module
+            docstring) and counted in :attr:`cut`.
+        max_chunk_bytes: the most a chunk's log may hold before its further inputs and
+            events are dropped and counted (default: 4 MiB per second of ``chunk_seconds``).
+        report: called with one line when the recording stops on a failure (default: print
+            to stderr), from the thread that saw it.
 
     Not thread-safe for the tape and :meth:`tick` (the control loop's own thread), but
-    :meth:`input` and :meth:`event` may come from other threads. A failure to write (a full
-    disk) does not stop the loop: recording stops, :attr:`error` says why, and :meth:`close`
-    raises it.
+    :meth:`input` and :meth:`event` may come from other threads. Nothing but a misuse of the
+    contract (a tick without a step, ...) raises from a method the loop calls: a failure (a
+    full disk, a value the recorder cannot handle) stops the recording at once, says so
+    through ``report``, sets :attr:`error` and :attr:`state`, and the loop goes on;
+    :meth:`close` then writes the meta and raises it.
     """
 
     def __init__(
@@ -445,11 +601,22 @@ class SessionRecorder:
         chunk_seconds: float = 1.0,
         fsync: bool = True,
         clock=time.monotonic,
+        max_record_bytes: int = MAX_RECORD_BYTES,
+        max_chunk_bytes: int | None = None,
+        report=None,
     ):
         if not (isinstance(chunk_seconds, int | float) and 0 < chunk_seconds < math.inf):
             raise DualArmError(f"argument 'chunk_seconds' must be > 0, got {chunk_seconds!r}")
         if not isinstance(meta, dict):
             raise DualArmError(f"argument 'meta' must be a dict, got {type(meta).__name__}")
+        if max_chunk_bytes is None:
+            max_chunk_bytes = int(CHUNK_LOG_BYTES_PER_S * max(1.0, chunk_seconds))
+        for name, value in (
+            ("max_record_bytes", max_record_bytes),
+            ("max_chunk_bytes", max_chunk_bytes),
+        ):
+            if type(value) is not int or value < 1024:
+                raise DualArmError(f"argument {name!r} must be an int >= 1024, got {value!r}")
         for key in _REQUIRED_META:
             if key not in meta:
                 raise DualArmError(f"argument 'meta': key {key!r} missing (needs {_REQUIRED_META})")
@@ -509,6 +676,17 @@ class SessionRecorder:
         self._taped = 0
         self._closed = False
         self.error: str | None = None  # why recording stopped, if it did
+        self.max_record_bytes = max_record_bytes
+        self.max_chunk_bytes = max_chunk_bytes
+        self._report = report if report is not None else _stderr
+        # What the bounds cut or dropped, by reason: "oversized" and "unencodable" records
+        # (kept with markers), "chunk_full" (dropped); and the bytes not recorded.
+        self.cut: dict[str, int] = {"oversized": 0, "unencodable": 0, "chunk_full": 0}
+        self.cut_bytes = 0
+        self._chunk_cut: dict[str, int] = {}
+        self._log_bytes = 0  # in the chunk in memory
+        self.chunks_written = 0
+        self.ticks_written = 0
         self.bytes_written = 0
         self.write_seconds: list[float] = []  # the writer thread's time per chunk
         self._queue: queue.Queue = queue.Queue()
@@ -547,7 +725,7 @@ class SessionRecorder:
         derived = options is None
         payload = {"options": controller_options(ctrl) if derived else dict(options)}
         payload["derived"] = derived
-        self._append("tape", "", payload)
+        self._append("tape", "", pack(payload), None, keep=True)  # a replay needs it
         self._taped += 1
         return TapedController(ctrl, self)
 
@@ -556,8 +734,16 @@ class SessionRecorder:
         loop's clock). Frozen now: the caller may reuse ``msg``."""
         if not isinstance(msg, dict):
             raise DualArmError(f"argument 'msg' must be a dict, got {type(msg).__name__}")
-        data = pack({"msg": msg, "received": received})
-        self._append("input", "", msgpack.ExtType(EXT_NESTED, data))
+        if self.error is not None or self._closed:
+            return
+        try:
+            body, why = _bounded(msg, self.max_record_bytes)
+            payload = {"msg": msgpack.ExtType(EXT_NESTED, body), "received": float(received)}
+            if why is not None:
+                payload["cut"] = why
+            self._append("input", "", pack(payload), why)
+        except Exception as exc:  # never into the loop: the recording stops, saying why
+            self._fail(f"recording an input: {type(exc).__name__}: {exc}")
 
     def event(self, kind: str, **fields: Any) -> None:
         """Something that happened: ``"options"`` (the :class:`TeleopOptions` dict as fields,
@@ -565,7 +751,13 @@ class SessionRecorder:
         statistics, a plant reading, a ``"notice"``."""
         if not isinstance(kind, str) or not kind:
             raise DualArmError(f"argument 'kind' must be a non-empty string, got {kind!r}")
-        self._append("event", kind, msgpack.ExtType(EXT_NESTED, pack(fields)))
+        if self.error is not None or self._closed:
+            return
+        try:
+            body, why = _bounded(fields, self.max_record_bytes)
+            self._append("event", kind[:_MAX_KEY_CHARS], body, why)
+        except Exception as exc:
+            self._fail(f"recording an event {kind[:_MAX_KEY_CHARS]!r}: {type(exc).__name__}: {exc}")
 
     def tick(
         self,
@@ -589,6 +781,12 @@ class SessionRecorder:
             self._pending = None
             return
         self._pending = None
+        try:
+            self._row(pending, t, q, v, v_measured)
+        except Exception as exc:  # a q of another length, ...: stop recording, not the loop
+            self._fail(f"recording tick {self.ticks}: {type(exc).__name__}: {exc}")
+
+    def _row(self, pending, t, q, v, v_measured) -> None:
         ctrl, kind, reason = pending
         rows = self._rows
         k = rows.n
@@ -627,26 +825,57 @@ class SessionRecorder:
 
     def close(self) -> None:
         """Write what is left, wait for the writer, and mark the session closed. Idempotent;
-        raises :class:`DualArmError` if a chunk could not be written."""
+        raises :class:`DualArmError` if the recording stopped on a failure (after writing the
+        meta with ``error`` and what is on disk, if the disk still takes it)."""
         if self._closed:
             if self.error is not None:
                 raise DualArmError(f"session recording failed: {self.error}")
             return
         if self.error is None:
-            self._flush()
+            try:
+                self._flush()
+            except Exception as exc:
+                self._fail(f"the last chunk: {type(exc).__name__}: {exc}")
         self._closed = True
         self._queue.put(None)
         self._writer.join()
-        if self.error is not None:
-            raise DualArmError(f"session recording failed: {self.error}")
         self.meta.update(
             closed=True,
             ended=time.time(),
-            ticks=self._first_tick,
-            chunks=self._chunks,
+            ticks=self.ticks_written,
+            chunks=self.chunks_written,
             bytes=self.bytes_written,
+            cut={**self.cut, "bytes": self.cut_bytes},
         )
+        if self.error is not None:
+            self.meta["error"] = self.error
+            try:
+                self._write_meta()
+            except DualArmError:
+                pass  # the disk that failed may refuse this too; the chunks on it still load
+            raise DualArmError(f"session recording failed: {self.error}")
         self._write_meta()
+
+    @property
+    def state(self) -> str:
+        """``"recording"``, ``"stopped"`` (a failure: :attr:`error`) or ``"closed"``."""
+        if self.error is not None:
+            return "stopped"
+        return "closed" if self._closed else "recording"
+
+    def summary(self) -> dict[str, Any]:
+        """The recording's state as plain data: ``state``, ``error``, the ticks, chunks and
+        bytes on disk, and what the bounds cut (:attr:`cut`, ``bytes``)."""
+        return {
+            "directory": str(self.directory),
+            "state": self.state,
+            "error": self.error,
+            "ticks": self.ticks,
+            "ticks_written": self.ticks_written,
+            "chunks_written": self.chunks_written,
+            "bytes_written": self.bytes_written,
+            "cut": {**self.cut, "bytes": self.cut_bytes},
+        }
 
     def __enter__(self) -> SessionRecorder:
         return self
@@ -660,12 +889,41 @@ class SessionRecorder:
         return self._first_tick + (self._rows.n if self._rows is not None else 0)
 
     # -- internals --------------------------------------------------------------------------------
-    def _append(self, typ: str, name: str, payload: Any) -> None:
+    def _count(self, reason: str, nbytes: int) -> None:
+        # Under the lock: inputs and events may come from other threads.
+        self.cut[reason] = self.cut.get(reason, 0) + 1
+        self._chunk_cut[reason] = self._chunk_cut.get(reason, 0) + 1
+        self.cut_bytes += nbytes
+
+    def _append(self, typ: str, name: str, data: bytes, why: str | None, keep=False) -> None:
+        """An entry's packed payload ``data`` (cut, if ``why``), within the chunk's byte
+        budget unless ``keep``."""
         if self.error is not None or self._closed:
             return  # recording stopped: keep nothing, so memory does not grow
         with self._lock:
-            self._log.append([self._seq, self._steps, typ, name, payload])
+            if not keep and self._log_bytes + len(data) > self.max_chunk_bytes:
+                self._count("chunk_full", len(data))
+                return
+            if why is not None:
+                self._count("unencodable" if why.startswith("unencodable") else "oversized", 0)
+            self._log_bytes += len(data)
+            self._log.append([self._seq, self._steps, typ, name, msgpack.ExtType(EXT_NESTED, data)])
             self._seq += 1
+
+    def _fail(self, why: str) -> None:
+        """Stop recording (once) and say why, at once; never raises."""
+        with self._lock:
+            if self.error is not None:
+                return
+            self.error = why
+            self._log, self._reasons = [], []  # what is in memory is not written: free it
+        try:
+            self._report(
+                f"recording stopped: {why}; the loop goes on; the {self.chunks_written} "
+                f"chunks ({self.ticks_written} ticks) in {self.directory} stay readable"
+            )
+        except Exception:
+            pass
 
     def _call(self, name: str, args: tuple) -> None:
         # Frozen now, as bytes (the caller may reuse its arrays), in the control thread at a
@@ -673,10 +931,15 @@ class SessionRecorder:
         # holds the GIL long: a pose as its 4x4 matrix, a float64 vector as its raw bytes.
         if self.error is not None or self._closed:
             return
-        frozen, kinds = _freeze(args)
-        with self._lock:
-            self._log.append([self._seq, self._steps, "call", name, [frozen, kinds]])
-            self._seq += 1
+        try:
+            frozen, kinds = _freeze(args)
+            size = sum(len(a) for a in frozen if isinstance(a, bytes))
+            with self._lock:
+                self._log_bytes += size  # kept whatever the budget: a replay needs every call
+                self._log.append([self._seq, self._steps, "call", name, [frozen, kinds]])
+                self._seq += 1
+        except Exception as exc:
+            self._fail(f"recording a call to {name}: {type(exc).__name__}: {exc}")
 
     def _stepped(self, ctrl, kind: int, reason: str | None) -> None:
         if self._pending is not None:
@@ -693,6 +956,8 @@ class SessionRecorder:
         with self._lock:
             log, self._log = self._log, []
             reasons, self._reasons = self._reasons, []
+            cut, self._chunk_cut = self._chunk_cut, {}
+            self._log_bytes = 0
         n = rows.n if rows is not None else 0
         now, wall = self._clock(), time.time()
         if n == 0 and not log:
@@ -708,6 +973,14 @@ class SessionRecorder:
             "reasons": reasons,
             "log": log,
         }
+        if cut:
+            chunk["cut"] = cut
+        if self._queue.qsize() >= MAX_PENDING_CHUNKS:
+            self._fail(
+                f"{MAX_PENDING_CHUNKS} chunks are waiting for the writer (the disk is too "
+                "slow for this session)"
+            )
+            return
         self._queue.put((self._chunks, chunk, rows))
         self._chunks += 1
         self._first_tick += n
@@ -737,20 +1010,24 @@ class SessionRecorder:
                 continue
             try:
                 t0 = time.perf_counter()
-                write = functools.partial(_write_chunk, chunk=chunk, packer=packer)
+                write = functools.partial(_write_verified, chunk=chunk, packer=packer)
                 size = _write_atomic(path, write, self.fsync)
                 self.write_seconds.append(time.perf_counter() - t0)
                 self.bytes_written += size
+                self.chunks_written += 1
+                self.ticks_written = chunk["first_tick"] + chunk["n"]
                 del chunk
                 if rows is not None and self._spare.empty():
                     self._spare.put(rows)  # written: the control thread may fill it again
             except Exception as exc:  # a full disk, a removed folder: stop recording, say why
                 packer = msgpack.Packer(default=_default, use_bin_type=True)
-                self.error = f"{path}: {type(exc).__name__}: {exc}"
+                why = exc.strerror if isinstance(exc, OSError) and exc.strerror else exc
+                self._fail(f"cannot write {path}: {type(exc).__name__}: {why}")
 
     def _write_meta(self) -> None:
         path = self.directory / META_FILE
         try:
+            self.meta["checksum"] = meta_checksum(self.meta)
             text = json.dumps(self.meta, indent=2, default=_jsonable, allow_nan=False)
         except (TypeError, ValueError) as exc:
             raise DualArmError(f"argument 'meta' is not JSON-serialisable: {exc}") from None
@@ -773,14 +1050,20 @@ class Call:
 
 @dataclass
 class Input:
+    """An operator input as recorded, before step ``tick``; ``cut``: why the recorder cut it
+    (its bounds; the fields it could not keep hold ``<cut: ...>`` markers), else None."""
+
     seq: int
     tick: int
     received: float
     msg: dict
+    cut: str | None = None
 
 
 @dataclass
 class Event:
+    """Something the loop recorded before step ``tick``: its ``kind`` and ``fields``."""
+
     seq: int
     tick: int
     kind: str
@@ -829,6 +1112,7 @@ class Session:
     chunks: int
     bytes: int
     notes: list[str] = field(default_factory=list)
+    cut: dict[str, int] = field(default_factory=dict)  # what the recorder's bounds cut
 
     @property
     def ticks(self) -> int:
@@ -886,12 +1170,16 @@ def _chunk_index(path: Path) -> int | None:
     return int(stem) if stem.isdigit() else None
 
 
-def load_session(path: str | os.PathLike) -> Session:
+def load_session(path: str | os.PathLike, skip_corrupt: bool = False) -> Session:
     """Read a session directory (or its ``session.json``).
 
-    Every whole chunk is read; a missing or unreadable *last* chunk (a crash) is tolerated and
-    said in ``notes``. A missing or malformed ``session.json``, a corrupt chunk followed by
-    others, or chunks that do not fit together raise :class:`ConfigError` naming the file.
+    Every chunk is read and (version 2) its CRC32 verified. A missing or malformed
+    ``session.json`` (its checksum too), a corrupt chunk, or chunks that do not fit together
+    raise :class:`ConfigError` naming the file and key. One exception: in a session that was
+    not closed (a crash), an unreadable *last* chunk is skipped and said in ``notes``.
+    ``skip_corrupt``: instead of raising for a corrupt chunk, load the chunks before it and
+    skip it and every later one (their ticks cannot be placed without it), saying so in
+    ``notes``.
     """
     p = Path(path)
     if p.name == META_FILE and p.is_file():
@@ -914,9 +1202,9 @@ def load_session(path: str | os.PathLike) -> Session:
     if meta.get("format") != FORMAT:
         raise ConfigError(meta_file, "format", f"expected {FORMAT!r}, got {meta.get('format')!r}")
     version = meta.get("version")
-    if not isinstance(version, int) or version > VERSION:
+    if type(version) is not int or not 1 <= version <= VERSION:
         raise ConfigError(
-            meta_file, "version", f"expected a version <= {VERSION} (this reader), got {version!r}"
+            meta_file, "version", f"expected a version 1..{VERSION} (this reader), got {version!r}"
         )
     for key in _REQUIRED_META:
         if key not in meta:
@@ -929,10 +1217,36 @@ def load_session(path: str | os.PathLike) -> Session:
     q0 = meta["q0"]
     if not isinstance(q0, list) or not all(isinstance(x, int | float) for x in q0):
         raise ConfigError(meta_file, "q0", "expected a list of numbers")
+    for key in ("position_names", "velocity_names"):
+        names = meta.get(key, [])
+        if not isinstance(names, list) or not all(isinstance(x, str) for x in names):
+            raise ConfigError(meta_file, key, "expected a list of names")
+    if "position_names" in meta and len(q0) != len(meta["position_names"]):
+        raise ConfigError(
+            meta_file,
+            "q0",
+            f"has {len(q0)} entries, but the session records {len(meta['position_names'])} "
+            "positions (position_names)",
+        )
     nq = len(meta.get("position_names", q0))
     nv = len(meta.get("velocity_names", []))
 
     notes: list[str] = []
+    if version >= 2:
+        stored = meta.get("checksum", "missing")
+        if stored is None:
+            notes.append(f"{META_FILE}: checksum cleared (edited by hand?): not verified")
+        elif stored == "missing":
+            raise ConfigError(meta_file, "checksum", "missing (a version-2 session has one)")
+        elif stored != meta_checksum(meta):
+            raise ConfigError(
+                meta_file,
+                "checksum",
+                f"the content's CRC32 is {meta_checksum(meta)}, the file says {stored!r}: "
+                "corrupted (or edited by hand: to accept an edit, set 'checksum' to null)",
+            )
+    else:
+        notes.append(f"format version {version}: no checksums, chunks not verified")
     files: dict[int, Path] = {}
     for f in p.glob(CHUNK_GLOB):
         i = _chunk_index(f)
@@ -948,6 +1262,7 @@ def load_session(path: str | os.PathLike) -> Session:
     status_names: list[str] = list(_STATUSES)
     reasons: dict[int, str] = {}
     calls, inputs, events, tapes = [], [], [], []
+    cut: dict[str, int] = {}
     ticks = 0
     total = 0
     read = 0
@@ -955,24 +1270,27 @@ def load_session(path: str | os.PathLike) -> Session:
         f = files[i]
         last = i == len(files) - 1
         try:
-            data = f.read_bytes()
-            chunk = unpack(data)
+            try:
+                data = f.read_bytes()
+                body = chunk_body(f, data) if version >= 2 else data
+                chunk = unpack(body)
+            except ConfigError:
+                raise
+            except Exception as exc:
+                raise ConfigError(f, None, f"corrupt chunk ({type(exc).__name__}: {exc})") from None
             n, names, arrays = _check_chunk(f, chunk, ticks, nq, nv)
         except ConfigError as exc:
-            if last:
+            if last and not meta.get("closed"):
                 notes.append(f"last chunk {f.name} unreadable, skipped (a crash?): {exc}")
+                break
+            if skip_corrupt:
+                later = len(files) - i - 1
+                notes.append(
+                    f"{f.name} is corrupt, skipped with the {later} chunks after it (ticks from "
+                    f"{ticks} on not loaded): {exc}"
+                )
                 break
             raise
-        except Exception as exc:
-            if last:
-                notes.append(f"last chunk {f.name} unreadable, skipped (a crash?): {exc}")
-                break
-            raise ConfigError(
-                f,
-                None,
-                f"corrupt chunk ({type(exc).__name__}: {exc}); later chunks exist, "
-                "so it is not a truncated tail",
-            ) from None
         total += len(data)
         read += 1
         # Status codes are positions in the chunk's table, which only grows.
@@ -985,13 +1303,20 @@ def load_session(path: str | os.PathLike) -> Session:
         ticks += n
         for tick, reason in chunk.get("reasons", []):
             reasons[int(tick)] = str(reason)
+        chunk_cut = chunk.get("cut", {})
+        if isinstance(chunk_cut, dict):
+            for reason, count in chunk_cut.items():
+                if isinstance(count, int):
+                    cut[str(reason)] = cut.get(str(reason), 0) + count
         for entry in chunk["log"]:
             try:
                 seq, tick, typ, name, payload = entry
                 if typ == "call":
                     calls.append(Call(seq, tick, name, _thaw(*payload)))
                 elif typ == "input":
-                    inputs.append(Input(seq, tick, payload["received"], payload["msg"]))
+                    inputs.append(
+                        Input(seq, tick, payload["received"], payload["msg"], payload.get("cut"))
+                    )
                 elif typ == "event":
                     events.append(Event(seq, tick, name, dict(payload)))
                 elif typ == "tape":
@@ -1000,6 +1325,14 @@ def load_session(path: str | os.PathLike) -> Session:
                     raise ValueError(f"unknown entry type {typ!r}")
             except (ValueError, TypeError, KeyError) as exc:
                 raise ConfigError(f, "log", f"malformed entry {entry!r}: {exc}") from None
+    if meta.get("error"):
+        notes.append(f"the recording stopped early: {meta['error']}")
+    if any(cut.values()):
+        notes.append(
+            "the recorder's bounds cut "
+            + ", ".join(f"{n} {reason}" for reason, n in cut.items() if n)
+            + " records (module docstring: Bounds)"
+        )
     if not meta.get("closed"):
         notes.append(
             f"the session was not closed (the recorder stopped without close(), e.g. a crash): "
@@ -1039,6 +1372,7 @@ def load_session(path: str | os.PathLike) -> Session:
         chunks=read,
         bytes=total + meta_file.stat().st_size,
         notes=notes,
+        cut=cut,
     )
 
 

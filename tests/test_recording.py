@@ -3,6 +3,7 @@ recorder's session is readable; malformed sessions fail naming the file."""
 
 from __future__ import annotations
 
+import json
 import math
 import shutil
 import signal
@@ -20,7 +21,7 @@ from dualarm_qp import teleop
 from dualarm_qp.errors import ConfigError, DualArmError
 from dualarm_qp.plant import KinematicPlant
 from dualarm_qp.preset import load_system
-from dualarm_qp.recording import STOP, SessionRecorder, load_session
+from dualarm_qp.recording import STOP, SessionRecorder, frame_chunk, load_session, meta_checksum
 from dualarm_qp.replay import replay
 
 sys.path.insert(0, str(Path(__file__).parent))
@@ -287,7 +288,7 @@ def test_a_bad_session_json_names_the_file_and_key(copy):
     meta.write_text(good.replace('"dt": 0.01', '"dt": -1'))
     with pytest.raises(ConfigError, match=r"session\.json: key 'dt': expected a positive number"):
         load_session(copy)
-    meta.write_text(good.replace('"version": 1', '"version": 99'))
+    meta.write_text(good.replace('"version": 2', '"version": 99'))
     with pytest.raises(ConfigError, match="key 'version'"):
         load_session(copy)
     meta.write_text(good.replace('"format": "dualarm-qp session"', '"format": "other"'))
@@ -309,20 +310,32 @@ def test_a_missing_middle_chunk_names_the_file(copy):
 
 def test_a_chunk_of_another_shape_names_the_key(copy):
     f = copy / "chunk-000001.msgpack"
-    chunk = msgpack.unpackb(f.read_bytes(), raw=False, strict_map_key=False)
+    chunk = msgpack.unpackb(f.read_bytes()[:-16], raw=False, strict_map_key=False)  # no trailer
     chunk["ticks"]["q"] = chunk["ticks"]["v"][:10]  # the wrong bytes under q
-    f.write_bytes(msgpack.packb(chunk, use_bin_type=True))
+    f.write_bytes(frame_chunk(msgpack.packb(chunk, use_bin_type=True)))  # a valid CRC32
     with pytest.raises(ConfigError, match=r"chunk-000001\.msgpack: key 'ticks\.q': expected"):
         load_session(copy)
 
 
-def test_a_truncated_last_chunk_is_skipped_and_said(copy):
+def test_a_truncated_last_chunk_is_an_error_unless_skipped_or_a_crash(copy):
+    """A closed session's chunks were all renamed whole: a truncated last one is damage, named;
+    ``skip_corrupt`` loads what is before it; in a crashed (not closed) session it is the
+    tail a crash may leave, skipped and said."""
     f = copy / "chunk-000005.msgpack"
     f.write_bytes(f.read_bytes()[:1000])
     (copy / ".chunk-000006.msgpack.tmp").write_bytes(b"half")
-    s = load_session(copy)
+    with pytest.raises(ConfigError, match=r"chunk-000005\.msgpack: corrupt chunk"):
+        load_session(copy)
+    s = load_session(copy, skip_corrupt=True)
     assert s.ticks == 250 and s.chunks == 5
     text = " ".join(s.notes)
-    assert "chunk-000005.msgpack unreadable" in text
+    assert "chunk-000005.msgpack is corrupt, skipped with the 0 chunks after it" in text
     assert ".chunk-000006.msgpack.tmp" in text
     assert "closed with 300 ticks in 6 chunks, but 250 ticks in 5 chunks are readable" in text
+
+    meta = json.loads((copy / "session.json").read_text())
+    meta["closed"] = False
+    meta["checksum"] = meta_checksum(meta)
+    (copy / "session.json").write_text(json.dumps(meta))
+    s = load_session(copy)
+    assert s.ticks == 250 and "last chunk chunk-000005.msgpack unreadable" in " ".join(s.notes)
