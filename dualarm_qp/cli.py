@@ -207,6 +207,15 @@ def _teleop_arguments(add) -> None:
         d.set_defaults(module=f"dualarm_qp.devices.{kind}")
 
 
+def _skip_corrupt_argument(p) -> None:
+    p.add_argument(
+        "--skip-corrupt",
+        action="store_true",
+        help="a chunk that fails its checksum: load the chunks before it and skip it and the "
+        "later ones, saying so (default: stop with an error naming it)",
+    )
+
+
 def _replay_parser(add) -> None:
     """``dualarm-qp replay`` (dualarm_qp.replay)."""
     p = add("replay", "re-run a recorded session against a plant, base or controller options")
@@ -241,6 +250,7 @@ def _replay_parser(add) -> None:
         default=None,
         help="exit 1 if max |v_replay - v_recorded| exceeds this (default: no check)",
     )
+    _skip_corrupt_argument(p)
     p.set_defaults(module="dualarm_qp.replay")
 
 
@@ -270,6 +280,7 @@ def _export_parser(add) -> None:
         default=1e-4,
         help="scenario: the most the waypoints may leave the recorded targets, in m and rad",
     )
+    _skip_corrupt_argument(p)
     p.set_defaults(module="dualarm_qp.export")
 
 

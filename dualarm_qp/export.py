@@ -50,7 +50,7 @@ import numpy as np
 import pinocchio as pin
 
 from . import __version__, teleop
-from .errors import DualArmError
+from .errors import ConfigError, DualArmError
 from .recording import STOP, Session, Unrecorded, load_session
 
 _ROT_SPLIT = 2.5  # rad: a segment ends before its rotation vector nears pi (log3's cut)
@@ -249,12 +249,41 @@ def _spins(session: Session, n: int) -> list[tuple[str, float, float, float]]:
     return sorted(out, key=lambda x: (x[2], x[0]))
 
 
+def _recorded_system(session: Session):
+    """The session's preset and base as recorded, or a :class:`ConfigError` naming the meta's
+    key that does not fit it (the preset, the layout of q and v, ``q0``)."""
+    from .preset import load_system
+
+    meta = session.meta
+    preset = meta.get("preset_path") or meta["preset"]
+    try:
+        system = load_system(preset, base=meta.get("base"))
+    except DualArmError as exc:
+        raise ConfigError(session.meta_file, "preset", f"cannot load {preset!r}: {exc}") from None
+    for key, names in (
+        ("position_names", system.position_names),
+        ("velocity_names", system.velocity_names),
+    ):
+        if list(names) != list(meta.get(key, names)):
+            raise ConfigError(
+                session.meta_file,
+                key,
+                f"the preset {preset!r} (base {meta.get('base')}) has another layout than recorded",
+            )
+    if len(meta["q0"]) != system.nq:
+        raise ConfigError(
+            session.meta_file,
+            "q0",
+            f"has {len(meta['q0'])} entries, the preset {preset!r} has {system.nq} positions",
+        )
+    return system
+
+
 def export_scenario(
     session: Session | str | os.PathLike, path: str | os.PathLike, tolerance: float = 1e-4
 ) -> ScenarioExport:
     """Write ``session`` as a scenario TOML at ``path`` (see the module docstring); the file is
     loaded back and its targets compared with the recorded ones at every tick."""
-    from .preset import load_system
     from .scenario import load_scenario
 
     if not (isinstance(tolerance, int | float) and 0 < tolerance < math.inf):
@@ -267,9 +296,7 @@ def export_scenario(
     meta = session.meta
     dt = session.dt
     preset = meta.get("preset_path") or meta["preset"]
-    system = load_system(preset, base=meta.get("base"))
-    if list(system.velocity_names) != session.velocity_names:
-        raise DualArmError(f"{session.meta_file}: the preset no longer has the recorded layout")
+    system = _recorded_system(session)
     opts = teleop.TeleopOptions.from_dict(meta["controller"], what=f"{session.meta_file}")
     for g in (opts.rel_gain, opts.ref_gain):
         if g * dt >= 2.0:
@@ -526,9 +553,15 @@ def _stamp(ns: int) -> dict:
     return {"sec": ns // 1_000_000_000, "nsec": ns % 1_000_000_000}
 
 
-def _json_value(x: Any) -> Any:
+MAX_JSON_DEPTH = 64  # a recorded value nested deeper becomes a marker string in the MCAP
+
+
+def _json_value(x: Any, depth: int = 0) -> Any:
     """A recorded value as JSON: SE3 as translation, rotation matrix and quaternion; arrays as
-    lists; NaN and infinities as null."""
+    lists; NaN and infinities as null; below :data:`MAX_JSON_DEPTH` levels a marker (an input
+    may carry anything, and neither this nor ``json.dumps`` may recurse without bound)."""
+    if depth >= MAX_JSON_DEPTH and isinstance(x, dict | list | tuple):
+        return f"<cut: nested deeper than {MAX_JSON_DEPTH} levels>"
     if isinstance(x, pin.SE3):
         return {
             "translation": _json_value(x.translation),
@@ -536,13 +569,17 @@ def _json_value(x: Any) -> Any:
             "quaternion_xyzw": _json_value(pin.Quaternion(x.rotation).coeffs()),
         }
     if isinstance(x, np.ndarray | np.generic):
-        return _json_value(x.tolist())
+        if x.ndim > MAX_JSON_DEPTH - depth:
+            return f"<cut: an array of {x.ndim} dimensions>"
+        return _json_value(x.tolist(), depth)
     if isinstance(x, float):
         return x if math.isfinite(x) else None
+    if isinstance(x, int) and not isinstance(x, bool) and abs(x) >= 1 << 64:
+        return str(x)  # JSON readers lose such ints; a recorded one is data, not a number
     if isinstance(x, dict):
-        return {str(k): _json_value(v) for k, v in x.items()}
+        return {str(k): _json_value(v, depth + 1) for k, v in x.items()}
     if isinstance(x, list | tuple):
-        return [_json_value(v) for v in x]
+        return [_json_value(v, depth + 1) for v in x]
     if isinstance(x, bytes):
         return x.hex()
     if isinstance(x, Unrecorded):
@@ -592,7 +629,6 @@ def export_mcap(
         raise DualArmError(
             "MCAP export needs the mcap package: pip install 'dualarm-qp[record]'"
         ) from None
-    from .preset import load_system
 
     if not (isinstance(rate, int | float) and 0 <= rate < math.inf):
         raise DualArmError(f"argument '--rate' must be >= 0 (0: every tick), got {rate!r}")
@@ -600,7 +636,7 @@ def export_mcap(
         session = load_session(session)
     meta = session.meta
     n, dt = session.ticks, session.dt
-    system = load_system(meta.get("preset_path") or meta["preset"], base=meta.get("base"))
+    system = _recorded_system(session)
     stride = 1 if rate == 0 else max(1, round(1.0 / (rate * dt)))
     ticks = sorted(set(range(0, n, stride)) | ({n - 1} if n else set()))
     start_ns = round(float(meta.get("started", 0.0)) * 1e9)
@@ -798,7 +834,7 @@ def main(args) -> int:
     """``dualarm-qp export`` (see the module docstring)."""
     if not args.scenario and not args.mcap:
         raise DualArmError("export: nothing to write; give --scenario OUT.toml and/or --mcap OUT")
-    session = load_session(args.session)
+    session = load_session(args.session, skip_corrupt=args.skip_corrupt)
     print(session.describe())
     if args.scenario:
         out = export_scenario(session, args.scenario, tolerance=args.tolerance)

@@ -1000,14 +1000,16 @@ class SessionRecorder:
 
     def _write_loop(self) -> None:
         packer = msgpack.Packer(default=_default, use_bin_type=True)
+        write_failed = False  # (a failure in the control thread: the chunks queued are whole)
         while True:
             item = self._queue.get()
             if item is None:
                 return
             index, chunk, rows = item
             path = self.directory / f"chunk-{index:06d}.msgpack"
-            if self.error is not None:
-                continue
+            if write_failed:
+                continue  # chunks after one not written would not load: write none
+
             try:
                 t0 = time.perf_counter()
                 write = functools.partial(_write_verified, chunk=chunk, packer=packer)
@@ -1021,6 +1023,7 @@ class SessionRecorder:
                     self._spare.put(rows)  # written: the control thread may fill it again
             except Exception as exc:  # a full disk, a removed folder: stop recording, say why
                 packer = msgpack.Packer(default=_default, use_bin_type=True)
+                write_failed = True
                 why = exc.strerror if isinstance(exc, OSError) and exc.strerror else exc
                 self._fail(f"cannot write {path}: {type(exc).__name__}: {why}")
 

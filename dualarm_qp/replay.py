@@ -531,7 +531,7 @@ def main(args) -> int:
     from .cli import plant_options
     from .playback import write_json_atomic
 
-    session = load_session(args.session)
+    session = load_session(args.session, skip_corrupt=args.skip_corrupt)
     print(session.describe())
     for flag, out in (("--plot", args.plot), ("--json", args.json)):
         if out is not None and not Path(out).parent.is_dir():

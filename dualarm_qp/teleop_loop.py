@@ -174,6 +174,7 @@ class TeleopLoop:
         self.schedule_restarts = 0
         self.step_errors = 0
         self.last_error = ""
+        self.record_error: str | None = None  # why the recorder's close() failed
         self._t0: float | None = None
         self._last_start: float | None = None
         self._next_status = 0.0
@@ -249,6 +250,8 @@ class TeleopLoop:
             for sig, handler in restore:
                 signal.signal(sig, handler)
         self.close()
+        if "recording" in summary:  # as closed: the last chunk written, or why not
+            summary["recording"] = self._recording_summary()
         return summary
 
     def step(self, messages: list[InputMessage] | None = None, now: float | None = None) -> None:
@@ -343,7 +346,23 @@ class TeleopLoop:
         if self.plant.fault:
             ctl += f" (plant fault: {self.plant.fault})"
         parts.append(ctl)
+        rec = self._recording_summary()
+        if rec is not None and (rec["state"] == "stopped" or any(rec["cut"].values())):
+            line = f"rec {rec['state'].upper()}" if rec["state"] == "stopped" else "rec"
+            cut = {k: n for k, n in rec["cut"].items() if n and k != "bytes"}
+            if cut:
+                line += " cut " + ",".join(f"{k}={n}" for k, n in cut.items())
+            parts.append(line)
         return " | ".join(parts)
+
+    def _recording_summary(self) -> dict[str, Any] | None:
+        rec = self.recorder
+        if rec is None or not hasattr(rec, "summary"):
+            return None
+        out = rec.summary()
+        if self.record_error is not None and not out.get("error"):
+            out["error"] = self.record_error
+        return out
 
     def summary(self) -> dict[str, Any]:
         """Counters, latency, periods and each target's status, as plain data (JSON-ready)."""
@@ -381,6 +400,7 @@ class TeleopLoop:
             },
             "plant_fault": self.plant.fault,
             "moved": moved,
+            **({"recording": rec} if (rec := self._recording_summary()) is not None else {}),
         }
 
     # -- closing ------------------------------------------------------------------------------
@@ -408,7 +428,12 @@ class TeleopLoop:
             try:
                 part.close()
             except Exception as exc:
-                errors.append(exc)
+                if part is self.recorder:
+                    # Said when it happened and in the summary; closing the rest and printing
+                    # the summary matter more than raising it again.
+                    self.record_error = str(exc)
+                else:
+                    errors.append(exc)
         if errors and not quiet:
             raise errors[0]
 
@@ -485,4 +510,13 @@ def main(args) -> int:
         if keyboard is not None:
             keyboard.stop()
     print("summary: " + json.dumps(summary), flush=True)
+    rec = summary.get("recording") or {}
+    if rec.get("error"):
+        print(
+            f"teleop: the recording stopped early ({rec['error']}); the "
+            f"{rec['chunks_written']} chunks written ({rec['ticks_written']} ticks) load",
+            file=sys.stderr,
+            flush=True,
+        )
+        return 1
     return 0
