@@ -10,6 +10,8 @@ set every tick (a drag of both gizmos: the most calls a tick has), the kinematic
   and a taped ``set_relative_target`` against the bare one;
 - the writer thread's work per chunk (pack, write, fsync, rename), off the control thread;
 - bytes per tick and per minute at 1 kHz; reading a session back (``load_session``);
+- the per-chunk CRC32 (format version 2): the writer's packing of the first chunk into memory
+  with and without the checksum (interleaved, medians), and verifying it on load;
 - ``--kill-trials N``: N recordings at 100 Hz of wall time (1 s chunks), each killed with
   SIGKILL at a random moment between 1.5 and 4.5 s; the wall time between the last tick the
   loop finished and the last tick on disk (the loss), worst over the trials.
@@ -35,10 +37,10 @@ import pinocchio as pin
 
 os.environ.setdefault("DUALARM_TICK_BUDGET", "none")
 
-from dualarm_qp import teleop
+from dualarm_qp import recording, teleop
 from dualarm_qp.plant import KinematicPlant
 from dualarm_qp.preset import load_system
-from dualarm_qp.recording import SessionRecorder, load_session, unpack
+from dualarm_qp.recording import SessionRecorder, chunk_body, load_session, unpack
 
 DT = 1e-3
 
@@ -167,8 +169,9 @@ def cost(ticks: int) -> dict:
         s = load_session(d)
         load_s = time.perf_counter() - t0
         first = sorted(d.glob("chunk-*.msgpack"))[0]
-        chunk = unpack(first.read_bytes())
         data = first.read_bytes()
+        chunk = unpack(chunk_body(first, data))
+        crc = checksum_cost(first, data)
         per_tick = s.bytes / s.ticks
         med = {k: float(np.median(v)) for k, v in us.items() if v.size}
         return {
@@ -191,7 +194,49 @@ def cost(ticks: int) -> dict:
             "bytes_per_tick": per_tick,
             "mb_per_minute_1khz": per_tick * 60_000 / 1e6,
             "load_us_per_tick": load_s / s.ticks * 1e6,
+            **crc,
         }
+
+
+class _Sink:
+    """A file that keeps nothing: the writer's work without the disk's."""
+
+    def write(self, b) -> None:
+        pass
+
+
+def checksum_cost(path: Path, data: bytes, reps: int = 100) -> dict:
+    """The writer's in-memory work on the chunk at ``path`` with and without its CRC32 (the
+    chunk re-read as the recorder holds it: arrays, log entries as packed payloads)."""
+    import msgpack
+
+    def keep_ext(code, b):  # the log's payloads stay packed, as in the recorder's memory
+        if code == recording.EXT_NDARRAY:
+            return recording._ext_hook(code, b)
+        return msgpack.ExtType(code, b)
+
+    chunk = msgpack.unpackb(
+        chunk_body(path, data), ext_hook=keep_ext, raw=False, strict_map_key=False
+    )
+    packer = msgpack.Packer(default=recording._default, use_bin_type=True)
+    plain, crc = [], []
+    for _ in range(reps):  # interleaved, so load on the machine falls on both alike
+        t0 = time.perf_counter()
+        recording._write_chunk(_Sink(), chunk, packer)
+        plain.append(time.perf_counter() - t0)
+        t0 = time.perf_counter()
+        recording._write_verified(_Sink(), chunk, packer)
+        crc.append(time.perf_counter() - t0)
+    verify = []
+    for _ in range(reps):
+        t0 = time.perf_counter()
+        chunk_body(path, data)
+        verify.append(time.perf_counter() - t0)
+    return {
+        "chunk_pack_ms_median": float(np.median(plain)) * 1e3,
+        "chunk_pack_crc_ms_median": float(np.median(crc)) * 1e3,
+        "crc_verify_ms_median": float(np.median(verify)) * 1e3,
+    }
 
 
 def kill_trials(n: int, seed: int = 1) -> dict:
@@ -296,6 +341,11 @@ def main() -> int:
     lines.append(
         f"writer thread per chunk (the first: {c['chunk_ticks']} ticks, "
         f"{c['chunk_bytes'] / 1e6:.2f} MB): {ms} ms (pack, write, fsync, rename)"
+    )
+    lines.append(
+        f"CRC32 per chunk: the writer's packing {c['chunk_pack_ms_median']:.2f} ms without, "
+        f"{c['chunk_pack_crc_ms_median']:.2f} ms with (medians of 100, in memory); verifying "
+        f"on load {c['crc_verify_ms_median']:.2f} ms"
     )
     lines.append(
         f"size: {c['bytes_per_tick']:.0f} bytes per tick, {c['mb_per_minute_1khz']:.1f} MB per "

@@ -933,9 +933,9 @@ class SessionRecorder:
             return
         try:
             frozen, kinds = _freeze(args)
-            size = sum(len(a) for a in frozen if isinstance(a, bytes))
+            # Kept whatever the chunk's budget (a replay needs every call), and not counted
+            # in it: a call's arguments are few and capped, and one comes per command.
             with self._lock:
-                self._log_bytes += size  # kept whatever the budget: a replay needs every call
                 self._log.append([self._seq, self._steps, "call", name, [frozen, kinds]])
                 self._seq += 1
         except Exception as exc:

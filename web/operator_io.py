@@ -213,7 +213,8 @@ class SessionLink:
             controller=teleop_options(s).to_dict(), plant=loop.plant_name,
             plant_options=loop.plant_options, q0=loop.q, source="web",
         )  # fmt: skip
-        self.recorder = SessionRecorder(path, meta=meta)
+        # A failure (a full disk) is logged the moment it happens; the panel then says it.
+        self.recorder = SessionRecorder(path, meta=meta, report=lambda line: log.error("%s", line))
         self.path = path
         self.started = loop.sim_time
         loop.build(carry=True)  # taped inside build, before its first call
@@ -240,4 +241,9 @@ class SessionLink:
             return ""
         t = loop.sim_time - self.started
         mb = self.recorder.bytes_written / 1e6
+        if self.recorder.error is not None:
+            return (
+                f"**⏹ Recording stopped** ({self.recorder.error}); {mb:.1f} MB written in "
+                f"{self.path} load; press Record to close it"
+            )
         return f"**⏺ Recording** {self.path} · {t:.1f} s · {mb:.1f} MB written"
