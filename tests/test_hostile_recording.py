@@ -582,3 +582,28 @@ def _one_tick_chunks(d: Path, nq: int) -> None:
     meta.update(ticks=2, chunks=1)
     meta["checksum"] = meta_checksum(meta)
     (d / "session.json").write_text(json.dumps(meta))
+
+
+def test_the_viewer_says_when_its_recording_stopped(tmp_path):
+    """The viewer's Record path (web/operator_io.SessionLink): a recorder that stopped on a
+    failure shows as stopped in the panel, not as recording, and Record then closes it with
+    the reason."""
+    import types
+
+    from dualarm_qp.web.operator_io import SessionLink
+
+    system = load_system("dual_ur5_omni", base="fixed")
+    meta = {"preset": "dual_ur5_omni", "base": "fixed", "dt": DT}
+    meta["controller"] = teleop.TeleopOptions().to_dict()
+    meta["q0"] = system.neutral()
+    link = SessionLink(tmp_path)
+    link.recorder = SessionRecorder(tmp_path / "s", meta, report=lambda line: None)
+    link.path = tmp_path / "s"
+    loop = types.SimpleNamespace(sim_time=1.0)
+    assert link.panel_text(loop).startswith("**⏺ Recording**")
+    link.recorder._fail("cannot write chunk-000004.msgpack: OSError: No space left on device")
+    text = link.panel_text(loop)
+    assert text.startswith("**⏹ Recording stopped**") and "No space left on device" in text
+    said = link.stop()
+    assert "failed to close" in said and "No space left on device" in said
+    assert not link.active
