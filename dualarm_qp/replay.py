@@ -530,7 +530,7 @@ def main(args) -> int:
     from .playback import write_json_atomic
 
     check_plant_available(args.plant)  # before loading the session, which may take a while
-    session = load_session(args.session)
+    session = load_session(args.session, skip_corrupt=args.skip_corrupt)
     print(session.describe())
     for flag, out in (("--plot", args.plot), ("--json", args.json)):
         if out is not None and not Path(out).parent.is_dir():
