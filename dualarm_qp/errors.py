@@ -19,15 +19,15 @@ class ConfigError(DualArmError):
     def __init__(self, file: object, key: str | None, message: str):
         self.file = str(file)
         self.key = key
-        shown = _printable(key if key is None or len(key) <= 100 else key[:100] + "...")
-        where = f"{_printable(self.file)}: " + (f"key '{shown}': " if key else "")
-        message = _printable(" ".join(str(message).split("\n")))  # one line, always
+        shown = printable(key if key is None or len(key) <= 100 else key[:100] + "...")
+        where = f"{printable(self.file)}: " + (f"key '{shown}': " if key else "")
+        message = printable(" ".join(str(message).split("\n")))  # one line, always
         if len(message) > self.MAX_MESSAGE:
             message = message[: self.MAX_MESSAGE] + "... (cut)"
         super().__init__(where + message)
 
 
-def _printable(text: str | None) -> str | None:
+def printable(text: str | None) -> str | None:
     """``text`` with control characters (terminal escapes, newlines) shown escaped: a name
     read from a hostile file never drives the terminal it is printed on."""
     if text is None or text.isprintable():

@@ -64,7 +64,7 @@ from typing import Any
 import numpy as np
 
 from . import network_protocol as proto
-from .errors import DualArmError
+from .errors import DualArmError, printable
 from .input_stream import (
     DEFAULT_INPUT_PORT,
     InputArbiter,
@@ -356,7 +356,8 @@ class TeleopLoop:
         if self.plant.fault and not verdict.startswith("STOP"):
             verdict = "STOP plant_fault"  # the fault is present even if no tick ran since
         parts.append(verdict)
-        return " | ".join(parts)
+        # Device ids come off the network: a terminal escape in one is shown, never obeyed.
+        return printable(" | ".join(parts))
 
     def summary(self) -> dict[str, Any]:
         """Counters, latency, periods and each target's status, as plain data (JSON-ready)."""

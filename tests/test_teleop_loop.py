@@ -400,6 +400,21 @@ def test_status_names_a_plant_fault_and_a_refused_step():
         loop.close()
 
 
+def test_status_line_shows_a_terminal_escape_in_a_device_id_and_never_sends_it():
+    from dualarm_qp.input_stream import TargetStatus
+
+    loop = make_loop()
+    try:
+        loop.step(messages=[], now=1.0)
+        evil = TargetStatus("relative", "\x1b[2J\x1b]0;owned\x07pad", "following", "", "twist")
+        loop.arbiter.status = lambda now=None: {"relative": evil}
+        line = loop.status_line(now=1.0)
+        assert "\x1b" not in line and "\x07" not in line
+        assert "relative: \\x1b[2J\\x1b]0;owned\\x07pad following twist" in line
+    finally:
+        loop.close()
+
+
 def _spawn(*args: str, env_extra: dict | None = None) -> subprocess.Popen:
     env = dict(os.environ)
     env["PYTHONPATH"] = os.pathsep.join([str(ROOT), env.get("PYTHONPATH", "")])
