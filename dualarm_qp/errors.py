@@ -14,7 +14,7 @@ class DualArmError(ValueError):
 class ConfigError(DualArmError):
     """A preset, URDF or scenario file is missing or malformed. Names the file and the key."""
 
-    MAX_MESSAGE = 400  # characters: a value echoed from a hostile file is cut, never a flood
+    MAX_MESSAGE = 2000  # characters: a value echoed from a hostile file is cut, never a flood
 
     def __init__(self, file: object, key: str | None, message: str):
         self.file = str(file)

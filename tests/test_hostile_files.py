@@ -231,11 +231,16 @@ def test_hostile_toml_values_on_the_command_line(text, words):
 
 def test_error_messages_are_one_printable_line_of_bounded_length(tmp_path):
     f = tmp_path / "s.toml"
-    f.write_text(SCENARIO_HEAD + 'duration = 1.0\n"\\u001b[31mkey" = [' + "1, " * 100000 + "1]\n")
+    f.write_text(SCENARIO_HEAD + 'duration = 1.0\n"\\u001b[31mkey" = 1\n')
     with pytest.raises(dq.ConfigError) as info:
         dq.Scenario.load(f)
     msg = str(info.value)
-    assert "\x1b" not in msg and "\\x1b" in msg and "\n" not in msg and len(msg) < 700, msg
+    assert "\x1b" not in msg and "key '\\x1b[31mkey'" in msg and "\n" not in msg, msg
+    f.write_text(SCENARIO_HEAD + "duration = 1.0\n[relative]\noffset = [" + "1, " * 100000 + "1]\n")
+    with pytest.raises(dq.ConfigError) as info:
+        dq.Scenario.load(f)
+    msg = str(info.value)  # the value is echoed, 300 kB of it: cut
+    assert "key 'relative.offset'" in msg and msg.endswith("... (cut)") and len(msg) < 2200
 
 
 # -- numeric flags -------------------------------------------------------------------------------
