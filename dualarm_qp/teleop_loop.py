@@ -374,7 +374,8 @@ class TeleopLoop:
         return {
             "ticks": self.ticks,
             "seconds": (now - self._t0) if self._t0 is not None else 0.0,
-            "rate_hz": self.rate,
+            "rate_hz": self.rate,  # the target; what ran: ticks / seconds, and the last second's
+            "ticks_last_second": round(self.window.rate(now) * self.window.window),
             "period": per,
             "late_ticks": self.late_ticks,
             "schedule_restarts": self.schedule_restarts,

@@ -382,6 +382,7 @@ def test_status_never_says_ok_after_a_safe_stop_in_its_window():
         assert bad[0][1].rsplit(" | ", 1)[1] == "STOP solver_timeout 100 (total 101)"
         summary = loop.summary()
         assert summary["controller"]["safe_stops"] == {"solver_timeout": 150}
+        assert summary["ticks"] == 449
     finally:
         loop.close()
 
