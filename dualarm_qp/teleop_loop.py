@@ -64,7 +64,7 @@ from typing import Any
 import numpy as np
 
 from . import network_protocol as proto
-from .errors import DualArmError
+from .errors import DualArmError, printable
 from .input_stream import (
     DEFAULT_INPUT_PORT,
     DEFAULT_MAX_AGE,
@@ -378,7 +378,8 @@ class TeleopLoop:
         if self.plant.fault and not verdict.startswith("STOP"):
             verdict = "STOP plant_fault"  # the fault is present even if no tick ran since
         parts.append(verdict)
-        return " | ".join(parts)
+        # Device ids come off the network: a terminal escape in one is shown, never obeyed.
+        return printable(" | ".join(parts))
 
     def _recording_summary(self) -> dict[str, Any] | None:
         rec = self.recorder
@@ -404,7 +405,8 @@ class TeleopLoop:
         return {
             "ticks": self.ticks,
             "seconds": (now - self._t0) if self._t0 is not None else 0.0,
-            "rate_hz": self.rate,
+            "rate_hz": self.rate,  # the target; what ran: ticks / seconds, and the last second's
+            "ticks_last_second": round(self.window.rate(now) * self.window.window),
             "period": per,
             "late_ticks": self.late_ticks,
             "schedule_restarts": self.schedule_restarts,

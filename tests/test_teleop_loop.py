@@ -382,6 +382,7 @@ def test_status_never_says_ok_after_a_safe_stop_in_its_window():
         assert bad[0][1].rsplit(" | ", 1)[1] == "STOP solver_timeout 100 (total 101)"
         summary = loop.summary()
         assert summary["controller"]["safe_stops"] == {"solver_timeout": 150}
+        assert summary["ticks"] == 449
     finally:
         loop.close()
 
@@ -396,6 +397,21 @@ def test_status_names_a_plant_fault_and_a_refused_step():
         verdict = loop.status_line(now=1.05).rsplit(" | ", 1)[1]
         assert verdict == "STOP step_refused 2 (total 2)"  # every other read has a NaN
         assert loop.summary()["controller"]["safe_stops"] == {"step_refused": 2}
+    finally:
+        loop.close()
+
+
+def test_status_line_shows_a_terminal_escape_in_a_device_id_and_never_sends_it():
+    from dualarm_qp.input_stream import TargetStatus
+
+    loop = make_loop()
+    try:
+        loop.step(messages=[], now=1.0)
+        evil = TargetStatus("relative", "\x1b[2J\x1b]0;owned\x07pad", "following", "", "twist")
+        loop.arbiter.status = lambda now=None: {"relative": evil}
+        line = loop.status_line(now=1.0)
+        assert "\x1b" not in line and "\x07" not in line
+        assert "relative: \\x1b[2J\\x1b]0;owned\\x07pad following twist" in line
     finally:
         loop.close()
 
