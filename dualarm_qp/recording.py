@@ -1200,6 +1200,8 @@ def load_session(path: str | os.PathLike, skip_corrupt: bool = False) -> Session
         raise ConfigError(meta_file, None, f"cannot read: {exc}") from None
     except json.JSONDecodeError as exc:
         raise ConfigError(meta_file, None, f"not valid JSON: {exc}") from None
+    except RecursionError:
+        raise ConfigError(meta_file, None, "nested too deep to be a session's meta") from None
     if not isinstance(meta, dict):
         raise ConfigError(meta_file, None, "expected a JSON object")
     if meta.get("format") != FORMAT:

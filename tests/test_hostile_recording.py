@@ -492,6 +492,14 @@ def test_a_bit_flip_in_session_json_is_caught_or_changes_nothing(scripted, tmp_p
     assert caught + same == 200 and caught >= 150
 
 
+def test_a_session_json_nested_without_end_is_one_error_naming_it(tmp_path):
+    d = tmp_path / "deep"
+    d.mkdir()
+    (d / "session.json").write_text('{"format": ' + "[" * 100_000 + "]" * 100_000 + "}")
+    with pytest.raises(ConfigError, match=r"deep/session\.json: nested too deep"):
+        load_session(d)
+
+
 def test_a_version_1_session_still_loads_and_says_it_is_unverified(scripted, tmp_path):
     d = tmp_path / "v1"
     shutil.copytree(scripted, d)
