@@ -140,13 +140,23 @@ def _summary(lines: list[str]) -> dict:
     return json.loads(text[len("summary: ") :])
 
 
-def _run_with_sender(tmp_path: Path, mode: str, seconds: float = 2.5):
+def _rss_kb(pid: int) -> int:
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1])
+    return 0
+
+
+def _run_with_sender(tmp_path: Path, mode: str, seconds: float = 2.5, rss: list | None = None):
     """``teleop --record`` with a sender of ``mode`` for ``seconds`` s; the loop is stopped
     (SIGINT, as Ctrl-C) 0.5 s after the sender is done (a sender starting under load may take
-    seconds to import). (exit code, stdout lines, stderr text, summary, the session, sent)."""
+    seconds to import). (exit code, stdout lines, stderr text, summary, the session, sent).
+    ``rss``: gets the teleop process's RSS (kB) before the sender and after it."""
     d = tmp_path / "session"
     with _process(_teleop("--base", "fixed", "--record", str(d))) as (proc, out, err):
         port = _port(out)
+        if rss is not None:
+            rss.append(_rss_kb(proc.pid))
         sender = subprocess.run(
             [sys.executable, "-c", SENDER, str(port), mode, str(seconds)],
             capture_output=True,
@@ -156,6 +166,8 @@ def _run_with_sender(tmp_path: Path, mode: str, seconds: float = 2.5):
             timeout=BOUND,
         )
         time.sleep(0.5)
+        if rss is not None:
+            rss.append(_rss_kb(proc.pid))
         proc.send_signal(signal.SIGINT)
         rc = proc.wait(timeout=BOUND)
         lines = _drain(out)
@@ -262,9 +274,11 @@ def test_an_error_inside_the_recorder_stops_recording_not_the_loop(tmp_path):
 
 # -- item 7: bounded per record and per chunk -----------------------------------------------------
 def test_padded_inputs_into_teleop_record_stay_within_the_bounds(tmp_path):
-    """800 kB inputs at 100 Hz for 2.5 s (~200 MB unbounded): the loop runs, the session stays
-    within the per-record cap (each padded field cut to a marker, counted)."""
-    rc, _lines, err, summary, d, sent = _run_with_sender(tmp_path, "pad")
+    """800 kB inputs at up to 100 Hz for 5 s (main: 1.32 GB and 1.66 GB of RSS in 5 s): the
+    loop runs, the session stays within the per-record cap (each padded field cut to a
+    marker, counted), and the teleop process's memory does not grow with what was offered."""
+    rss: list[int] = []
+    rc, _lines, err, summary, d, sent = _run_with_sender(tmp_path, "pad", 5.0, rss)
     assert rc == 0, err[-3000:]
     s = load_session(d)
     assert s.closed and s.ticks == summary["ticks"]
@@ -277,6 +291,13 @@ def test_padded_inputs_into_teleop_record_stay_within_the_bounds(tmp_path):
     per_tick = s.bytes / max(s.ticks, 1)
     assert s.bytes < s.ticks * 2000 + len(s.inputs) * (MAX_RECORD_BYTES + 512), per_tick
     assert s.bytes < 20e6 and sent > 100
+    grown_mb = (rss[1] - rss[0]) / 1024
+    offered_mb = sent * 0.8
+    print(
+        f"padded: {sent} sent ({offered_mb:.0f} MB), {len(s.inputs)} recorded, session "
+        f"{s.bytes / 1e6:.1f} MB, RSS {rss[0] / 1024:.0f} -> {rss[1] / 1024:.0f} MB"
+    )
+    assert grown_mb < 100, (rss, offered_mb)
 
 
 def test_a_chunk_takes_at_most_its_budget_and_counts_the_rest(tmp_path):
