@@ -75,6 +75,8 @@ AGREE_TICKS = 500
 AGREE_TOL_V = 1e-6  # max |v_ours - v_pink| on any tick, rad/s or m/s
 AGREE_TOL_ERR = 1e-7  # |task error ours - task error pink| after AGREE_TICKS, m or rad
 MEMORY_TOL_BYTES = 64 * 1024  # traced change over the --memory run that still counts as none
+# The circle's tracking (see :func:`circle_tracking`): one turn of the reference circle.
+CIRCLE_TICKS = 4000
 
 
 # -- the workload --------------------------------------------------------------------------
@@ -725,8 +727,9 @@ def agreement(ticks: int = AGREE_TICKS, solver: str = "daqp") -> dict:
     rate limiter of our pose tasks off (``max_target_speed=None``, so the target each task sees
     is the commanded one on both sides; the workload never moves faster than that limiter
     anyway), and with our pose tasks' Levenberg-Marquardt damping off (``lm_damping=0``): ours
-    starts past a 2 cm error threshold, pink's (``lm_damping``, 0 by default) has no threshold, so
-    the two cannot be made equal; both are zero here. Our controller uses proxsuite; pink
+    starts past its thresholds (2 cm, 0.1 rad), pink's (``lm_damping``, 0 by default) has none,
+    so the two cannot be made equal; both are zero here (:func:`circle_tracking` shows that the
+    default damping leaves this near work undamped). Our controller uses proxsuite; pink
     ``solver`` (daqp by default: an exact active set). Reported: the largest |v_ours - v_pink|
     over all ticks (velocities mapped between the two models), and each task error after
     ``ticks`` ticks on both sides, measured by our kinematics from each side's own final q.
@@ -787,6 +790,56 @@ def agreement(ticks: int = AGREE_TICKS, solver: str = "daqp") -> dict:
         "tolerance_velocity": AGREE_TOL_V,
         "agree": bool(derr <= AGREE_TOL_ERR and dv <= AGREE_TOL_V),
     }
+
+
+def circle_tracking(ticks: int = CIRCLE_TICKS, solver: str = "daqp") -> dict:
+    """How closely A's end-effector follows the circle: the reference task's position error
+    ``|0p2 - 0p2*|`` (m) over ``ticks`` ticks (by default one turn of the reference circle),
+    RMS and max, each tick's q against the target of the tick it reached.
+
+    Rows, all from the same start on the same targets: our default controller (its tasks as
+    they come: target rate limiter, Levenberg-Marquardt damping, midpoint rows) with and
+    without feed-forward; the same without feed-forward and with the pose tasks' damping off
+    (``lm_damping=0``); and pink ``solver`` (no feed-forward: its tasks take none), when pink
+    is installed. The first two without feed-forward should be equal: the circle is near, and
+    a near target should not be damped.
+    """
+    system = load_system()
+    rows = []
+
+    def run_one(name, runner, wl):
+        errs = np.empty(ticks)
+        for k in range(ticks):
+            runner.tick(wl.targets(runner.k))
+            runner.advance()
+            q = runner.q if runner.kind == "ours" else runner.cm.from_q(runner.q, system.neutral())
+            p_star = wl.targets(runner.k)[2].translation
+            errs[k] = float(np.linalg.norm(system.reference_pose(q).translation - p_star))
+        rows.append(
+            {
+                "name": name,
+                "rms_m": float(np.sqrt(np.mean(errs**2))),
+                "max_m": float(errs.max()),
+                "failures": int(runner.ctrl.last.failures) if runner.kind == "ours" else 0,
+            }
+        )
+        return runner
+
+    wl_ff = Workload.for_system(system)
+    wl = Workload.for_system(system, feedforward=False)
+    run_one("ours default, feed-forward", OursRunner(system, wl_ff, "weighted", None), wl_ff)
+    ours = run_one("ours default", OursRunner(system, wl, "weighted", None), wl)
+    no_lm = [
+        _make(RelativePoseTask, lm_damping=0.0),
+        _make(FramePoseTask, lm_damping=0.0),
+        PostureTask(),
+        BaseRegularizationTask(),
+        DampingTask(),
+    ]
+    run_one("ours lm_damping=0", OursRunner(system, wl, "weighted", None, tasks=no_lm), wl)
+    if _pink_available() is None:
+        run_one(f"pink {solver}", PinkRunner(system, wl, solver, ours.ctrl), wl)
+    return {"ticks": ticks, "rows": rows}
 
 
 # -- memory --------------------------------------------------------------------------------
@@ -942,6 +995,7 @@ def run(
     agree_ticks: int = AGREE_TICKS,
     memory_ticks: int | None = None,
     progress=None,
+    circle_ticks: int = CIRCLE_TICKS,
 ) -> dict:
     """Everything ``dualarm-qp bench`` reports, as one dict (the ``--json`` object)."""
     result = main_table(ticks, warmup, rounds, progress)
@@ -954,6 +1008,9 @@ def run(
     if progress:
         progress("agreement")
     result["agreement"] = agreement(agree_ticks) if result["pink_missing"] is None else None
+    if progress:
+        progress("circle tracking")
+    result["tracking"] = circle_tracking(circle_ticks) if circle_ticks else None
     result["memory"] = None
     if memory_ticks:
         if progress:
@@ -1037,6 +1094,16 @@ def _print(result: dict) -> None:
             f"reference {e['reference_position_m'] * 1e3:.3f} mm / "
             f"{e['reference_rotation_rad'] * 1e3:.3f} mrad"
         )
+    tr = result.get("tracking")
+    if tr:
+        con.print(
+            f"Circle tracking, A's end-effector position error over {tr['ticks']} ticks "
+            "(no feed-forward unless named): "
+            + "; ".join(
+                f"{r['name']} {r['rms_m'] * 1e3:.2f} mm RMS, {r['max_m'] * 1e3:.2f} max"
+                for r in tr["rows"]
+            )
+        )
     mem = result["memory"]
     if mem:
         con.print(
@@ -1097,6 +1164,15 @@ def markdown(result: dict) -> str:
             f"max |Δ task error| {a['max_error_difference']:.1e} "
             f"(tolerance {a['tolerance_error']:.0e}): {verdict}.",
         ]
+    tr = result.get("tracking")
+    if tr:
+        out += [
+            "",
+            f"| circle tracking, {tr['ticks']} ticks | A's end-effector RMS mm | max mm |",
+            "|---|---:|---:|",
+        ]
+        for r in tr["rows"]:
+            out.append(f"| {r['name']} | {r['rms_m'] * 1e3:.2f} | {r['max_m'] * 1e3:.2f} |")
     return "\n".join(out) + "\n"
 
 
@@ -1109,11 +1185,13 @@ def main(args) -> int:
     warmup = int(getattr(args, "warmup", WARMUP))
     rounds = int(getattr(args, "rounds", ROUNDS))
     memory_ticks = int(getattr(args, "memory_ticks", 100_000))
+    circle_ticks = int(getattr(args, "circle_ticks", CIRCLE_TICKS))
     for name, value, least in (
         ("--ticks", ticks, 1),
         ("--warmup", warmup, 0),
         ("--rounds", rounds, 1),
         ("--memory-ticks", memory_ticks, 1),
+        ("--circle-ticks", circle_ticks, 0),
     ):
         if value < least:
             raise DualArmError(f"argument '{name}' must be >= {least}, got {value}")
@@ -1128,6 +1206,7 @@ def main(args) -> int:
         scaling=not getattr(args, "no_scaling", False),
         memory_ticks=memory_ticks,
         progress=progress,
+        circle_ticks=circle_ticks,
     )
     if as_json:
         print(json.dumps(result))

@@ -386,6 +386,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--memory", action="store_true", help="also measure memory growth (tracemalloc)")
     p.add_argument("--memory-ticks", type=int, default=100_000, help="ticks for --memory")
     p.add_argument(
+        "--circle-ticks", type=int, default=4000,
+        help="ticks of the circle-tracking rows (A's end-effector error; 0: skip them)",
+    )  # fmt: skip
+    p.add_argument(
         "--worst",
         action="store_true",
         help="instead: the worst case on adversarial starts (interpenetrating arms, targets "

@@ -15,6 +15,8 @@ from dualarm_qp.cli import main as cli_main
 
 pytest.importorskip("pink")
 
+CIRCLE_TICKS = 1500  # past the relative task's rotation lag of the rocking tool (~30 mrad)
+
 
 @pytest.fixture(scope="module")
 def quick_result():
@@ -22,7 +24,7 @@ def quick_result():
     argv = ["bench", "--json", "--ticks", "8", "--warmup", "2", "--rounds", "2", "--memory"]
     out = io.StringIO()
     with contextlib.redirect_stdout(out):
-        code = cli_main([*argv, "--memory-ticks", "50"])
+        code = cli_main([*argv, "--memory-ticks", "50", "--circle-ticks", str(CIRCLE_TICKS)])
     assert code == 0
     return json.loads(out.getvalue())
 
@@ -90,14 +92,36 @@ def test_tables_agreement_memory_and_goals(quick_result):
     assert all(row["failures"] == 0 for row in r["rows"] if row["kind"] == "ours")
 
 
+def test_circle_tracking_is_not_damped_by_a_rotation_lag(quick_result):
+    """A's end-effector on the bench's circle: the default controller tracks it as well as with
+    its pose tasks' Levenberg-Marquardt damping off, and as pink does. The relative task's
+    rotation lag (the rocking tool, ~30 mrad without feed-forward) once counted as a 3 cm miss
+    against the 2 cm threshold, damped the whole QP and tripled this error."""
+    tr = quick_result["tracking"]
+    assert tr["ticks"] == CIRCLE_TICKS
+    rows = {r["name"]: r for r in tr["rows"]}
+    default, undamped = rows["ours default"], rows["ours lm_damping=0"]
+    assert default["rms_m"] == pytest.approx(undamped["rms_m"], rel=1e-6)
+    assert default["max_m"] == pytest.approx(undamped["max_m"], rel=1e-6)
+    assert 1e-3 < default["rms_m"] < 1.25 * rows["pink daqp"]["rms_m"]
+    # Feed-forward takes most of the lag away.
+    assert rows["ours default, feed-forward"]["rms_m"] < 0.6 * default["rms_m"]
+    assert all(r["failures"] == 0 for r in tr["rows"])
+
+
 def test_printed_tables(quick_result, capsys):
     bench._print(quick_result)
     out = capsys.readouterr().out
     assert "pink daqp" in out and "Scaling" in out and "AGREE" in out and "Goals" in out
     md = bench.markdown(quick_result)
     rows = [line for line in md.splitlines() if line.startswith("| ")]
-    # header + 11 rows, header + 6 scaling rows
-    assert len(rows) == 2 + len(quick_result["rows"]) + len(quick_result["scaling"])
+    # header + 11 rows, header + 6 scaling rows, header + 4 tracking rows
+    n = (
+        len(quick_result["rows"])
+        + len(quick_result["scaling"])
+        + len(quick_result["tracking"]["rows"])
+    )
+    assert len(rows) == 3 + n
     assert "agree." in md
 
 

@@ -1,5 +1,7 @@
 """Task rows against finite differences of the task errors they claim to drive."""
 
+import math
+
 import numpy as np
 import pinocchio as pin
 import pytest
@@ -82,6 +84,37 @@ def test_lm_damping_counts_only_weighted_axes(systems):
     full.set_axis_weights((1, 1, 1, 1, 1, 0))
     full.compute(kin, 1e-3)
     assert full.lm == 0.0
+
+
+def test_lm_damping_thresholds_are_per_unit(systems):
+    """Metres against 2 cm and radians against 0.1 rad, each on its own: a 50 mrad rotation
+    error (a teleoperated tool's rotation lag) is no far target, a 3 cm one or 0.2 rad is;
+    past both thresholds the two parts add. Bad thresholds are a clear error."""
+    system = systems["dual_ur5_omni", "fixed"]
+    kin = system.update(system.neutral(), system.new_kinematics())
+    T = system.reference_pose(system.neutral())
+
+    def lm(offset: pin.SE3, **kw) -> float:
+        task = bound_task(system, FramePoseTask(max_target_speed=None, **kw))
+        task.set_target(T * offset)
+        task.compute(kin, 1e-3)
+        return task.lm
+
+    turn = lambda a: pin.SE3(pin.exp3(np.array([a, 0.0, 0.0])), np.zeros(3))  # noqa: E731
+    shift = lambda d: pin.SE3(np.eye(3), np.array([d, 0.0, 0.0]))  # noqa: E731
+    assert lm(turn(0.05)) == 0.0  # under the old mixed 2 cm threshold this damped
+    assert lm(shift(0.019)) == 0.0
+    gain = 1.0  # lm_damping * mean(w) with the defaults
+    assert lm(shift(0.03)) == pytest.approx(gain * (0.03**2 - 0.02**2), rel=1e-6)
+    assert lm(turn(0.2)) == pytest.approx(gain * (0.2**2 - 0.1**2), rel=1e-6)
+    both = turn(0.2) * shift(0.03)
+    assert lm(both) == pytest.approx(lm(turn(0.2)) + lm(shift(0.03)), rel=1e-3)
+    assert lm(turn(0.05), lm_angular_threshold=0.03) > 0.0
+    for bad in (-0.1, math.inf, math.nan):
+        with pytest.raises(dq.DualArmError, match="lm_angular_threshold"):
+            FramePoseTask(lm_angular_threshold=bad)
+        with pytest.raises(dq.DualArmError, match="'lm_threshold'"):
+            RelativePoseTask(lm_threshold=bad)
 
 
 def test_a_free_rotation_axis_takes_the_swing_alone(systems):

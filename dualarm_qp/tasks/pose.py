@@ -148,7 +148,7 @@ def pose_rows(
     T: np.ndarray, cur: np.ndarray, goal: np.ndarray, walk: bool, step_lin: float,
     step_ang: float, J: np.ndarray, twist: np.ndarray, use_twist: bool, history: np.ndarray,
     hist: int, nu_count: int, weight: float, active: bool, gain: float, lm_gain: float,
-    lm_threshold2: float, lm_axes: int, free_axis: int,
+    lm_lin2: float, lm_ang2: float, lm_axes: int, free_axis: int,
     E: np.ndarray, e: np.ndarray, Jl: np.ndarray, A: np.ndarray, b: np.ndarray,
 ) -> tuple[bool, float, float, float]:  # fmt: skip
     """One pose task's tick (see the module docstring): ``(arrived, lm, c, c_twist)``.
@@ -163,9 +163,10 @@ def pose_rows(
     with weights ``c`` and ``c_twist`` up to ``weight``, from ``history`` (2, 6 n + 6): row 0
     the previous M (flat, ``hist`` valid) and nu*, row 1 their previous differences
     (``nu_count`` valid for nu*). ``lm`` is the Levenberg-Marquardt damping,
-    ``lm_gain (|e|^2 - threshold^2)`` beyond the threshold, with the goal's error counting
-    while the target lags; ``|e|`` over the axes whose bit is set in ``lm_axes`` (bit i: axis i
-    weighted).
+    ``lm_gain (max(0, |e_lin|^2 - lm_lin2) + max(0, |e_ang|^2 - lm_ang2))``: each half of the
+    error against its own squared threshold (m^2, rad^2), with the goal's error counting
+    while the target lags; the norms over the axes whose bit is set in ``lm_axes`` (bit i:
+    axis i weighted).
 
     ``free_axis`` (0, 1, 2; -1: none) is a rotation axis the task leaves free (its weight 0,
     the others not), e.g. the roll of a spinning wrist: ``T`` is first turned about that axis
@@ -179,25 +180,34 @@ def pose_rows(
         T = _without_twist(T, cur, free_axis)
     inv_mul(cur, T, E)
     log6(E, e)
-    sq = 0.0
+    sq_lin = sq_ang = 0.0
     for i in range(6):
         if (lm_axes >> i) & 1:
-            sq += e[i] * e[i]
+            if i < 3:
+                sq_lin += e[i] * e[i]
+            else:
+                sq_ang += e[i] * e[i]
     if lagging:
         D = np.empty((4, 4))
         d = np.empty(6)
         inv_mul(goal, T, D)
         log6(D, d)
-        sd = 0.0
+        sd_lin = sd_ang = 0.0
         for i in range(6):
             if (lm_axes >> i) & 1:
-                sd += d[i] * d[i]
-        sq = max(sq, sd)
+                if i < 3:
+                    sd_lin += d[i] * d[i]
+                else:
+                    sd_ang += d[i] * d[i]
+        sq_lin = max(sq_lin, sd_lin)
+        sq_ang = max(sq_ang, sd_ang)
     if not active:
         A[:, :] = 0.0
         b[:] = 0.0
         return arrived, 0.0, 0.0, 0.0
-    lm = lm_gain * (sq - lm_threshold2) if sq > lm_threshold2 else 0.0
+    # Metres and radians each against their own threshold: a sum of both would let a
+    # rotation lag of a few tens of mrad (no length at all) count as centimetres.
+    lm = lm_gain * (max(0.0, sq_lin - lm_lin2) + max(0.0, sq_ang - lm_ang2))
     jlog6_from(e, Jl)
     n = J.shape[1]
     # M = Omega(R^T) J: each 3-row half of J turned into T's own axes.
@@ -406,9 +416,19 @@ class PoseTarget:
 class _PoseTask(Task):
     level = 2
 
-    def __init__(self, gain, weight, axis_weights, max_target_speed, lm_damping, lm_threshold=0.02):
+    def __init__(
+        self, gain, weight, axis_weights, max_target_speed, lm_damping, lm_threshold=0.02,
+        lm_angular_threshold=0.1,
+    ):  # fmt: skip
         super().__init__(weight)
+        thresholds = {"lm_threshold": lm_threshold, "lm_angular_threshold": lm_angular_threshold}
+        for arg, val in thresholds.items():
+            if not 0 <= val < math.inf:
+                raise DualArmError(
+                    f"{self.name}: argument '{arg}' must be finite and >= 0, got {val}"
+                )
         self.lm_threshold = float(lm_threshold)
+        self.lm_angular_threshold = float(lm_angular_threshold)
         if not lm_damping >= 0:
             raise DualArmError(f"{self.name}: argument 'lm_damping' must be >= 0, got {lm_damping}")
         self.lm_damping = float(lm_damping)
@@ -492,7 +512,8 @@ class _PoseTask(Task):
         arrived, self.lm, c, c_twist = pose_rows(
             T, tgt.cur_H, tgt.goal_H, walk, step_lin, step_ang, self._jacobian(kin),
             tgt._twist, use_twist, self._history, hist, nu_count, weight, self.active,
-            self.gain, self._lm_gain, self.lm_threshold**2, self._lm_axes, self._free_axis,
+            self.gain, self._lm_gain, self.lm_threshold**2, self.lm_angular_threshold**2,
+            self._lm_axes, self._free_axis,
             self.E, self.error, self._Jl, self.A, self.b,
         )  # fmt: skip
         if arrived:
@@ -555,12 +576,21 @@ class RelativePoseTask(_PoseTask):
             ``ctrl.last`` reports when the equality was not met.
         form: ``"exact"`` (default), ``"paper"`` (eq. 13 as printed) or ``"no_wrench"`` (JR0).
         max_target_speed: (m/s, rad/s) at which the tracked target follows a jumping goal.
-        lm_damping: Levenberg-Marquardt factor. Once ``|e|`` exceeds 2 cm (``lm_threshold``),
-            ``lm_damping * (|e|^2 - lm_threshold^2) * mean(w)`` is added to the diagonal of the
-            QP (``|e|`` over the axes of non-zero weight: an axis the task leaves free, such as
-            the roll of a spinning joint six, is no error to damp). A far or unreachable
-            target then gives damped motion instead of Gauss-Newton overshoot (bang-bang at the
-            velocity limits); tracking near the target is exact.
+        lm_damping: Levenberg-Marquardt factor: ``lm_damping * mean(w) * (max(0, |e_lin|^2 -
+            lm_threshold^2) + max(0, |e_ang|^2 - lm_angular_threshold^2))`` is added to the
+            diagonal of the QP (the norms over the axes of non-zero weight: an axis the task
+            leaves free, such as the roll of a spinning joint six, is no error to damp). A far
+            or unreachable target then gives damped motion instead of Gauss-Newton overshoot
+            (bang-bang at the velocity limits); tracking near the target is exact.
+        lm_threshold: m, the position error past which the damping starts (2 cm).
+        lm_angular_threshold: rad, the rotation error past which it starts (0.1 rad, 5.7 deg).
+            Each unit has its own threshold: a sum of metres and radians against 2 cm made a
+            20 mrad rotation lag count as a 2 cm miss, and the rocking of a teleoperated tool
+            (the bench's circle: a 30 mrad lag without feed-forward) damped the whole QP and
+            tripled A's end-effector error. 0.1 rad is the same 2 cm at 0.2 m, about a tool's
+            length from the wrist: a rotation error that moves a held object as far as the
+            linear threshold. Above both thresholds the damping is what it was (the same gain
+            per m^2 and rad^2).
 
     The target is ``2T3`` and the feed-forward ``twist = [d/dt 2p3*; 2w3*]`` in {2}.
     """
@@ -578,11 +608,16 @@ class RelativePoseTask(_PoseTask):
         form: str = "exact",
         max_target_speed: tuple[float, float] | None = (1.0, 3.0),
         lm_damping: float = 1.0,
+        lm_threshold: float = 0.02,
+        lm_angular_threshold: float = 0.1,
     ):
         self.hard = hard
         self.slack_penalty = float(slack_penalty)
         self.form = form
-        super().__init__(gain, weight, axis_weights, max_target_speed, lm_damping)
+        super().__init__(
+            gain, weight, axis_weights, max_target_speed, lm_damping, lm_threshold,
+            lm_angular_threshold,
+        )  # fmt: skip
 
     def row_weights(self, weight):
         return super().row_weights(weight) * (self.slack_penalty if self.hard else 1.0)
@@ -617,8 +652,13 @@ class FramePoseTask(_PoseTask):
         axis_weights=(1.0,) * 6,
         max_target_speed: tuple[float, float] | None = (1.0, 3.0),
         lm_damping: float = 1.0,
+        lm_threshold: float = 0.02,
+        lm_angular_threshold: float = 0.1,
     ):
-        super().__init__(gain, weight, axis_weights, max_target_speed, lm_damping)
+        super().__init__(
+            gain, weight, axis_weights, max_target_speed, lm_damping, lm_threshold,
+            lm_angular_threshold,
+        )  # fmt: skip
 
     def _pose(self, kin) -> np.ndarray:
         return kin.a.H_we
