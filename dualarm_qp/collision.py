@@ -274,6 +274,34 @@ class _Geom:
     robot: int  # 0 = A, 1 = B
     joint: int  # joint of the robot's own arm model; 0 = rigid with the base
     on_base: bool  # a base geometry (from base_urdf)
+    edge: bool = False  # a vertical edge of a base's box (see _box_edges)
+    edged: bool = False  # a base's box with edge geometries of its own
+
+
+def _box_edges(geom, placement: pin.SE3) -> list[tuple[pin.SE3, object]]:
+    """The four vertical edges of a base's box as segments (coal capsules of radius 0), or
+    none if the geometry is not a box standing upright in its base frame.
+
+    Why: two bases' boxes facing each other flat are at their closest along a whole face, and
+    coal's one witness point on it is a corner one tick and the other corner the next. One
+    damper row linearised there sees a base's yaw as free (it swings the witness corner away)
+    while it swings the other corner in: the QP took that yaw, the witness switched, the QP
+    yawed back, and the pair closed 2 cm a second through a row that was met every tick. The
+    distance between two disjoint convex footprints is always reached at a corner of one of
+    them, so one row per edge of each box against the other box bounds every corner's
+    approach, each a smooth distance; their minimum is the boxes' distance.
+    """
+    import coal
+
+    if not isinstance(geom, coal.Box):
+        return []
+    if abs(placement.rotation[2, 2]) < 1.0 - 1e-9:
+        return []
+    hx, hy, hz = (float(h) for h in geom.halfSide)
+    return [
+        (placement * pin.SE3(np.eye(3), np.array([sx * hx, sy * hy, 0.0])), coal.Capsule(0.0, hz))
+        for sx, sy in ((1, 1), (-1, 1), (-1, -1), (1, -1))
+    ]
 
 
 def _planar_pose(x: float, y: float, yaw: float) -> pin.SE3:
@@ -301,6 +329,11 @@ def _robot_scene(
             base_geom.addGeometryObject(
                 pin.GeometryObject(name, jb, fid, place * g.placement, g.geometry)
             )
+            for e, (pose, seg) in enumerate(_box_edges(g.geometry, g.placement)):
+                info[name].edged = True
+                ename = f"{name}#edge{e}"
+                info[ename] = _Geom(f"{prefix}.base", index, 0, True, edge=True)
+                base_geom.addGeometryObject(pin.GeometryObject(ename, jb, fid, place * pose, seg))
     arm = pin.Model(robot.model)
     for i in range(1, arm.njoints):
         arm.names[i] = f"{prefix}.{arm.names[i]}"
@@ -381,7 +414,8 @@ class CollisionModel:
         self.geoms = [info[o.name] for o in objs]
         self.names = [g.name for g in self.geoms]
         shapes = [_shape_of(o.geometry) for o in objs]
-        self.kinds = [s[0] for s in shapes]
+        # A box's edge rows (see _box_edges) are no shape to draw.
+        self.kinds = ["edge" if g.edge else s[0] for g, s in zip(self.geoms, shapes, strict=True)]
         self.sizes = [s[1] for s in shapes]
         self.radius = np.array([s[2] for s in shapes])
         self.center_local = np.array([s[3] for s in shapes]).reshape(n, 3)
@@ -647,11 +681,30 @@ def select_pairs(cm: CollisionModel) -> tuple[list[Pair], list[Pair], dict[str, 
     geoms = cm.geoms
     cand: list[tuple[int, int]] = []
     self_pairs: list[tuple[int, int]] = []
-    counts = {"all": 0, "rigid": 0, "allowed_pairs": 0, "adjacent": 0, "srdf": 0, "no_self": 0}
+    counts = {
+        "all": 0, "rigid": 0, "allowed_pairs": 0, "adjacent": 0, "srdf": 0, "no_self": 0,
+        "edges": 0,
+    }  # fmt: skip
     for i in range(cm.n_geom):
         for j in range(i + 1, cm.n_geom):
             counts["all"] += 1
             gi, gj = geoms[i], geoms[j]
+            if gi.edge or gj.edge:
+                # A base box's edges stand in for it against the other robot's base box only,
+                # and that box-box pair is replaced by them (see _box_edges).
+                other = gj if gi.edge else gi
+                if gi.robot == gj.robot or system.one_robot or other.edge or not other.on_base:
+                    continue
+                counts["all"] += 1
+                if cm.static[i] and cm.static[j]:
+                    counts["rigid"] += 1
+                else:
+                    cand.append((i, j))
+                continue
+            if gi.edged and gj.edged and gi.robot != gj.robot:
+                counts["all"] += 1
+                counts["rigid" if cm.static[i] and cm.static[j] else "edges"] += 1
+                continue
             if cm.static[i] and cm.static[j]:
                 counts["rigid"] += 1  # never move relative to each other
                 continue

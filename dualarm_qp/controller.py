@@ -66,6 +66,14 @@ from .tasks import (
 from .tick_motion import SCHEMES, TickMotion
 
 HIERARCHIES = ("weighted", "strict", "eq18")
+# m: a pair closer than d_s by more than this is a breach the tick reports (collision_breach).
+# The damper's rows are first order, so a pair settles on d_s to within microns; a millimetre
+# is a geometry the rows do not describe (see dualarm_qp.limits.collision).
+BREACH_TOLERANCE = 1e-3
+# A tick whose solve misses the deadline holds the last command, scaled by HOLD_DECAY per held
+# tick, for at most HOLD_TICKS ticks in a row; then it stops (see Controller._deadline_hold).
+HOLD_DECAY = 0.8
+HOLD_TICKS = 10
 
 
 @kernel
@@ -124,7 +132,8 @@ def _budget_from_env(dt: float):
 class StepInfo:
     """What the last ``step()`` did. Updated in place every tick."""
 
-    # ok | task_unmet | solver_failed | solver_timeout | plant_fault | hold | idle
+    # ok | task_unmet | collision_breach | deadline_hold | solver_failed | solver_timeout |
+    # plant_fault | hold | idle
     status: str = "idle"
     message: str = ""
     solver_ok: bool = True
@@ -147,6 +156,11 @@ class StepInfo:
     free: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=bool))
     box_valid: bool = False
     min_distance: float = math.inf  # m, closest collision pair the broad phase kept
+    # Ticks that found a pair closer than d_s by more than BREACH_TOLERANCE (collision_breach)
+    breaches: int = 0
+    # Ticks whose solve missed the deadline and held the last command, decaying (deadline_hold);
+    # not in ``failures``: the ones that stopped instead are (solver_timeout).
+    deadline_holds: int = 0
     collision: object = field(default=None, repr=False)  # the CollisionLimit, if any
     # The pose tasks: their errors are read from them on demand (they change only in a step).
     relative_task: object = field(default=None, repr=False)
@@ -321,6 +335,7 @@ class Controller:
         self.v_prev = np.zeros(nv)
         self._imposed: dict[int, float] = {}
         self._hold = False
+        self._held = 0  # ticks in a row that held the last command for a missed deadline
         self._vlo, self._vhi = system.velocity_limits()
         # ``last`` reads the command and the box in place: they describe the last tick until
         # the next one overwrites them, and copying them would cost every tick.
@@ -368,7 +383,7 @@ class Controller:
             self.collision.model.warm(self.kin)
         self.reset()
         info = self.last
-        info.ticks = info.failures = info.timeouts = 0
+        info.ticks = info.failures = info.timeouts = info.breaches = info.deadline_holds = 0
         info.status, info.message = "idle", ""
         if self.collision is not None:
             self.collision.forget()
@@ -454,6 +469,7 @@ class Controller:
             s.reset()
         self.v_prev[:] = 0.0
         self._hold = False
+        self._held = 0
         self._one_skip = 0
 
     def stop(self, q: np.ndarray, reason: str) -> np.ndarray:
@@ -528,6 +544,22 @@ class Controller:
             lo, hi = self._no_box if self.hierarchy == "eq18" else (prob.lo, prob.hi)
             if not clip_into(v, lo, hi, self.v):
                 v, status = None, f"{FAILED}: non-finite velocities"
+        if v is None and status.startswith(TIMEOUT):
+            note = self._deadline_hold()
+            for s in self._solvers.values():
+                s.reset()
+            if note is None:
+                info.deadline_holds += 1
+                k = self._held
+                msg = (
+                    f"{status}; holding the last command x{HOLD_DECAY}^{k} "
+                    f"({k} of {HOLD_TICKS} ticks)"
+                )
+                self._finish(info, "deadline_hold", msg, t0, solve_time, solved=False)
+                return self.v.copy()
+            status = f"{status}; {note}"
+        if v is not None:
+            self._held = 0
         if v is None:
             self._safe_stop()
             timeout = status.startswith(TIMEOUT)
@@ -767,6 +799,46 @@ class Controller:
         v[free] = x
         return v, OK
 
+    def _deadline_hold(self) -> str | None:
+        """A tick out of time holds the last command instead of stopping: ``v = HOLD_DECAY *
+        v_prev``, into ``self.v``; None if held, else why not (the caller stops).
+
+        A stop at 1 kHz is a velocity step, a jerk on a real arm, for what is mostly one late
+        tick; so a miss first decays the last command geometrically. Bounds: at most HOLD_TICKS
+        ticks in a row (then the safe stop, from a command already down to 0.8^10 = 11 %), and
+        over any number of held ticks the robot travels at most ``HOLD_DECAY / (1 -
+        HOLD_DECAY) = 4`` ticks' worth of the last command. Safety, re-checked on this tick's
+        own limits (computed before the solve): the held command is clipped into this tick's
+        box (joint position limits as velocity bounds at the current q, velocity and, if any,
+        acceleration limits), and it is held only if every inequality row (the collision
+        dampers) it meets no worse than zero velocity would; a row it would break means a stop.
+        With an acceleration limit the decay is at most ``a_max dt`` per tick.
+        """
+        if self.hierarchy == "eq18" or self._held >= HOLD_TICKS:
+            return f"deadline missed {HOLD_TICKS + 1} ticks in a row"
+        p = self.problem
+        v = self.v
+        np.multiply(self.v_prev, HOLD_DECAY, out=v)
+        if self.acceleration is not None:
+            step = self.acceleration.max_change(self.dt)
+            np.clip(v, self.v_prev - step, self.v_prev + step, out=v)
+        imposed = list(self._imposed)
+        kept = v[imposed].copy()
+        np.clip(v, p.lo, p.hi, out=v)
+        # An imposed velocity (an experiment, e.g. a spinning joint) decays with the rest
+        # rather than jumping back to its value; within the velocity limits.
+        v[imposed] = np.clip(kept, self._vlo[imposed], self._vhi[imposed])
+        if p.n_in:
+            Cv = p.C @ v
+            tol = 1e-9
+            lo, hi = np.minimum(p.cl, 0.0) - tol, np.maximum(p.cu, 0.0) + tol
+            bad = np.flatnonzero((Cv < lo) | (Cv > hi))
+            if bad.size:
+                v[:] = self.v_prev  # the stop decelerates from the command sent last
+                return f"the held command would break {bad.size} limit row(s)"
+        self._held += 1
+        return None
+
     def _safe_stop(self) -> None:
         """Zero velocity, or as close to it as the acceleration limit allows this tick."""
         if self.acceleration is None:
@@ -778,7 +850,9 @@ class Controller:
 
     def _finish(self, info: StepInfo, status, message, t0, solve_time, solved) -> None:
         rel = self.relative_task
-        info.solver_ok = status not in ("solver_failed", "solver_timeout", "plant_fault")
+        info.solver_ok = status not in (
+            "solver_failed", "solver_timeout", "plant_fault", "deadline_hold"
+        )  # fmt: skip
         info.solve_time = solve_time
         if solved and rel is not None and rel.active and self._l1 is not None:
             M, r, s = self._rel_view
@@ -805,8 +879,20 @@ class Controller:
             )
             message = "; ".join(m for m in (message, note) if m)
         info.box_valid = solved and self.hierarchy != "eq18"
-        if self.collision is not None:
-            info.min_distance = self.collision.min_distance
+        col = self.collision
+        if col is not None:
+            info.min_distance = col.min_distance
+            if solved and col.min_distance < col.config.d_s - BREACH_TOLERANCE:
+                # The solution's rows push the pair apart; the status says it is inside.
+                info.breaches += 1
+                pair = " - ".join(col.min_pair or ())
+                note = (
+                    f"collision breach: {pair} {col.min_distance * 1e3:.1f} mm apart, inside "
+                    f"d_s = {col.config.d_s * 1e3:.0f} mm; pushing apart"
+                )
+                message = "; ".join(m for m in (note, message) if m)
+                if status in ("ok", "task_unmet"):
+                    status = "collision_breach"
         info.status = status
         info.message = message
         self.v_prev[:] = self.v

@@ -15,8 +15,9 @@ velocity bit for bit (tested to 1e-9, measured exactly 0).
 
 Replays run without a tick deadline (``tick_budget = None``), as offline playback does, so
 that a slow machine does not change the answer; a tick the recording reports as
-``solver_timeout`` (the deadline ran out live) is replayed as a timeout too (its budget set to
-nothing), which takes the controller's own safe-stop path, warm starts dropped, as it did.
+``solver_timeout`` or ``deadline_hold`` (the deadline ran out live) is replayed as a timeout
+too (its budget set to nothing), which takes the controller's own hold or safe-stop path, warm
+starts dropped, as it did.
 
 Another base (``--base fixed`` for a session recorded on omni bases) changes the layout of q
 and v: ``q0`` and the velocities are matched by name, ``set_joint_velocity`` by the velocity's
@@ -375,7 +376,7 @@ def replay(
             elif the_plant.fault is not None:
                 fault = fault or the_plant.fault
                 v = ctrl.stop(q, the_plant.fault)
-            elif replay_timeouts and session.status[k] == "solver_timeout":
+            elif replay_timeouts and session.status[k] in ("solver_timeout", "deadline_hold"):
                 ctrl.tick_budget = 1e-12  # no time for any solve: the recorded safe stop
                 try:
                     v = ctrl.step(q)

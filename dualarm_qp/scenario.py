@@ -125,7 +125,10 @@ else:  # pragma: no cover
     import tomli as tomllib
 
 LIMIT_NAMES = ("joint_velocity", "base_velocity", "joint_position")
-STATUSES = ("ok", "task_unmet", "solver_failed", "solver_timeout", "hold", "idle", "plant_fault")
+STATUSES = (
+    "ok", "task_unmet", "solver_failed", "solver_timeout", "hold", "idle", "plant_fault",
+    "collision_breach", "deadline_hold",
+)  # fmt: skip
 _SEGMENTS: dict[str, type[Segment]] = {
     "hold": Hold,
     "line": Line,
@@ -266,6 +269,9 @@ class TickLog:
     v_measured: np.ndarray = field(default_factory=lambda: np.zeros((0, 0)))  # (N, nv) plant's
     saturations: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))  # (N,) so far
     internal_wrench: np.ndarray = field(default_factory=lambda: np.zeros((0, 6)))  # (N, 6) N, Nm
+    # (N,) m, the closest collision pair's distance (inf: none within reach, or no avoidance)
+    min_distance: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    security_distance: float = math.nan  # m, the collision limit's d_s (NaN: no avoidance)
 
     def save(self, path: str | Path) -> None:
         """Write the log to ``path`` as a compressed ``.npz`` (with ``statuses``, the names of
@@ -433,6 +439,8 @@ class Scenario:
         windows = self.velocity_windows()
         ref_mask = np.asarray(var.controller.reference.axis_weights[3:]) > 0
         log = _empty_log(n, nq, nv, names, vlo, vhi)
+        if ctrl.collision is not None:
+            log.security_distance = ctrl.collision.config.d_s
         plant = self.make_plant()
         wall0 = time.perf_counter()
         try:
@@ -500,7 +508,9 @@ class Scenario:
                 log.reference_position_error[k] = np.linalg.norm(kin.a.p_we - T02.translation)
                 e = pin.log3(T02.rotation.T @ kin.a.R_we)
                 log.reference_rotation_error[k] = np.linalg.norm(e[ref_mask])
-            log.status[k] = STATUSES.index(info.status) if info.status in STATUSES else 0
+            # A status this table does not know is no "ok": it is logged as a failed solve.
+            log.status[k] = STATUSES.index(info.status) if info.status in STATUSES else 2
+            log.min_distance[k] = info.min_distance
             log.solve_time[k] = info.solve_time
             log.tick_time[k] = info.tick_time
             for i in new:
@@ -552,6 +562,7 @@ def _empty_log(n, nq, nv, names, vlo, vhi) -> TickLog:
         v_measured=np.zeros((n, nv)),
         saturations=np.zeros(n, dtype=np.int64),
         internal_wrench=np.full((n, 6), np.nan),
+        min_distance=np.full(n, np.inf),
     )
 
 
@@ -604,6 +615,8 @@ def compute_metrics(
     dv = log.v_measured[1:] - log.v[:-1]
     w = log.internal_wrench[win]
     held = bool(w.size) and bool(np.isfinite(w).all())
+    dmin = log.min_distance[np.isfinite(log.min_distance)] if log.min_distance.size else None
+    d_s = log.security_distance
     f_int = np.linalg.norm(w[:, :3], axis=1) if held else None
     tau_int = np.linalg.norm(w[:, 3:], axis=1) if held else None
     return {
@@ -637,6 +650,13 @@ def compute_metrics(
         "task_unmet": counts.get("task_unmet", 0) > 0,
         "task_unmet_ticks": counts.get("task_unmet", 0),
         "solver_failures": counts.get("solver_failed", 0) + counts.get("solver_timeout", 0),
+        "deadline_holds": counts.get("deadline_hold", 0),
+        # The closest any collision pair came (None: none within d_i all run, or avoidance
+        # off), the ticks it was inside d_s by more than 0.1 mm (the damper settles on d_s to
+        # microns), and the ticks the controller reported as a breach (more than 1 mm).
+        "min_distance_mm": float(dmin.min() * 1e3) if dmin is not None and dmin.size else None,
+        "ticks_inside_d_s": int(np.sum(log.min_distance < d_s - 1e-4)) if d_s == d_s else 0,
+        "collision_breach_ticks": counts.get("collision_breach", 0),
         "base_a_travel_m": _travel(log.base_a),
         "base_b_travel_m": _travel(log.base_b),
         "base_a_yaw_change_deg": float(np.ptp(np.unwrap(log.base_a[:, 2])) * deg),

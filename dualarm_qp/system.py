@@ -421,6 +421,7 @@ class DualArmSystem:
                 f"rigid together, {c['adjacent']} adjacent, {c['srdf']} by the SRDF, "
                 f"{c['touching_at_rest']} touching at rest, {c['allowed_pairs']} by allowed_pairs"
                 + (f", {c['no_self']} self pairs off" if c["no_self"] else "")
+                + (f", {c['edges']} box pair(s) checked edge by edge" if c.get("edges") else "")
             )
         return "\n".join(lines)
 

@@ -10,6 +10,7 @@ import pinocchio as pin
 import pytest
 
 import dualarm_qp as dq
+from dualarm_qp.controller import HOLD_DECAY, HOLD_TICKS
 from dualarm_qp.limits.base import Limit
 from dualarm_qp.robot import BASE_TYPES
 from dualarm_qp.solvers import SOLVERS, DaqpSolver, ProxsuiteSolver, make_solver
@@ -183,17 +184,22 @@ def test_a_proven_infeasible_qp_is_not_sent_to_a_second_backend(systems, monkeyp
 
 
 def test_a_tick_whose_budget_is_spent_before_the_solve_commands_the_safe_stop(systems):
+    """Every tick out of time from the start: HOLD_TICKS ticks hold the last command (zero
+    here), reported as ``deadline_hold``; then each is a safe stop, ``solver_timeout``."""
     system = systems["dual_ur5_omni", "omni"]
     q = system.neutral()
     ctrl = dq.Controller(system, tick_budget=1e-7)  # gone before the rows are built
     T = system.relative_pose(q)
     ctrl.set_relative_target(pin.SE3(T.rotation, T.translation + np.array([0.05, 0, 0])))
-    for k in range(3):
+    for k in range(HOLD_TICKS + 3):
         v = ctrl.step(q)
-        assert ctrl.last.status == "solver_timeout" and not ctrl.last.solver_ok
+        held = k < HOLD_TICKS
+        assert ctrl.last.status == ("deadline_hold" if held else "solver_timeout")
+        assert not ctrl.last.solver_ok
         assert "budget spent before" in ctrl.last.message
         assert np.all(v == 0.0) and ctrl.last.iterations == 0  # no solve started
-        assert ctrl.last.timeouts == ctrl.last.failures == k + 1
+        assert ctrl.last.deadline_holds == min(k + 1, HOLD_TICKS)
+        assert ctrl.last.timeouts == ctrl.last.failures == max(0, k + 1 - HOLD_TICKS)
     # With the acceleration limit, the safe stop is the fastest allowed deceleration.
     ctrl = dq.Controller(system, tick_budget=None, acceleration_limit=True)
     ctrl.set_relative_target(pin.SE3(T.rotation, T.translation + np.array([0.2, 0, 0])))
@@ -203,10 +209,104 @@ def test_a_tick_whose_budget_is_spent_before_the_solve_commands_the_safe_stop(sy
     moving = np.abs(v).max()
     assert moving > 0.1
     ctrl.tick_budget = 1e-7
-    v2 = ctrl.step(q)
     step = ctrl.acceleration.max_change(ctrl.dt)
-    assert ctrl.last.status == "solver_timeout"
-    assert np.all(np.abs(v2 - v) <= step + 1e-12) and np.abs(v2).max() < moving
+    for k in range(HOLD_TICKS + 2):
+        v2 = ctrl.step(q)
+        late = "deadline_hold" if k < HOLD_TICKS else "solver_timeout"
+        assert ctrl.last.status == late
+        assert np.all(np.abs(v2 - v) <= step + 1e-12) and np.abs(v2).max() < np.abs(v).max()
+        q = system.integrate(q, v2, ctrl.dt)
+        v = v2
+
+
+def _moving(system, **kw):
+    """A controller driving B's tool 5 cm away for 40 ticks (no deadline), and its last q, v."""
+    ctrl = dq.Controller(system, tick_budget=None, **kw)
+    q = system.neutral()
+    T = system.relative_pose(q)
+    ctrl.set_relative_target(pin.SE3(T.rotation, T.translation + np.array([0.05, 0.03, 0])))
+    for _ in range(40):
+        v = ctrl.step(q)
+        q = system.integrate(q, v, ctrl.dt)
+    assert ctrl.last.status == "ok" and np.abs(v).max() > 0.05
+    return ctrl, q, v
+
+
+def test_a_missed_deadline_holds_the_last_command_decaying_then_resumes(systems):
+    """A forced miss (a budget no solve can meet: deterministic, no timing) holds the last
+    command scaled by HOLD_DECAY per tick, counted apart from the failures, never ``ok``; the
+    first tick with time again solves, and the hold count starts over."""
+    system = systems["dual_ur5_omni", "omni"]
+    ctrl, q, v = _moving(system)
+    ctrl.tick_budget = 1e-9
+    for k in range(1, 4):
+        q_before = q
+        v_k = ctrl.step(q)
+        info = ctrl.last
+        assert info.status == "deadline_hold" and not info.solver_ok
+        assert info.deadline_holds == k and info.failures == 0 and info.timeouts == 0
+        assert f"({k} of {HOLD_TICKS} ticks)" in info.message
+        np.testing.assert_allclose(v_k, HOLD_DECAY**k * v, rtol=0, atol=1e-12)
+        q = system.integrate(q_before, v_k, ctrl.dt)
+    ctrl.tick_budget = None
+    ctrl.step(q)
+    assert ctrl.last.status == "ok" and ctrl.last.deadline_holds == 3
+    ctrl.tick_budget = 1e-9
+    ctrl.step(q)
+    assert "(1 of" in ctrl.last.message  # a new run of misses
+    # Persisting misses: HOLD_TICKS holds in all, then stops.
+    for _ in range(HOLD_TICKS + 2):
+        v_k = ctrl.step(q)
+    assert ctrl.last.status == "solver_timeout" and np.all(v_k == 0.0)
+    assert f"missed {HOLD_TICKS + 1} ticks in a row" in ctrl.last.message
+    assert ctrl.last.deadline_holds == 3 + HOLD_TICKS
+
+
+def test_a_held_command_keeps_the_position_limits_of_its_own_tick(systems):
+    """The held command is clipped into this tick's box: a joint that reached its upper limit
+    is not driven past it by the command it had when it got there."""
+    system = systems["dual_ur5_omni", "fixed"]
+    ctrl, q, v = _moving(system)
+    j = int(np.argmax(np.abs(v)))
+    lo, hi = system.position_limits()
+    qj = system.velocity_names[j]
+    iq = system.position_names.index(qj)
+    q_at = q.copy()
+    q_at[iq] = hi[iq] if v[j] > 0 else lo[iq]  # at the limit the command moves toward
+    ctrl.tick_budget = 1e-9
+    v_h = ctrl.step(q_at)
+    assert ctrl.last.status == "deadline_hold"
+    assert abs(v_h[j]) <= 1e-12 < abs(v[j])  # the box at the limit allows no further motion
+    others = np.arange(system.nv) != j
+    np.testing.assert_allclose(v_h[others], HOLD_DECAY * v[others], rtol=0, atol=1e-9)
+
+
+def test_a_held_command_that_breaks_a_collision_row_is_a_stop(systems):
+    """Bases 25 mm apart (d_s 20 mm, damper allowing ~3 cm/s of approach) and a last command
+    driving B's base at A's at 0.3 m/s: holding it would break this tick's collision row, so
+    the missed tick stops instead, and says why."""
+    system = systems["dual_ur5_omni", "omni"]
+    ctrl = dq.Controller(system, tick_budget=None)
+    q = system.neutral()
+    ib = system.q_index_b[0]
+    q[ib : ib + 3] = (-0.765, 0.0, 0.0)  # B behind A: a 25 mm gap between the boxes
+    assert system.min_distance(q)[0] == pytest.approx(0.025, abs=1e-6)
+    ctrl.set_relative_target(system.relative_pose(q))
+    ctrl.set_reference_target(system.reference_pose(q))
+    ctrl.step(q)
+    assert ctrl.last.status == "ok"
+    vb = system.velocity_names.index("B.vx")
+    ctrl.v_prev[:] = 0.0
+    ctrl.v_prev[vb] = 0.3  # as if the last command drove B's base at A's
+    ctrl.tick_budget = 1e-9
+    v = ctrl.step(q)
+    assert ctrl.last.status == "solver_timeout" and np.all(v == 0.0)
+    assert "the held command would break" in ctrl.last.message
+    assert ctrl.last.deadline_holds == 0 and ctrl.last.failures == 1
+    # The same command driving B's base away is held.
+    ctrl.v_prev[vb] = -0.3
+    v = ctrl.step(q)
+    assert ctrl.last.status == "deadline_hold" and v[vb] == pytest.approx(-0.3 * HOLD_DECAY)
 
 
 def test_the_default_budget_scales_with_dt(systems, monkeypatch):
@@ -249,7 +349,8 @@ def test_a_capped_daqp_answer_is_never_commanded(systems, monkeypatch):
         solver=lambda n, ne, ni: DaqpSolver(n, ne, ni),
     )  # fmt: skip
     v = ctrl.step(q)
-    assert ctrl.last.status == "solver_timeout" and "iteration limit" in ctrl.last.message
+    # Out of iterations is out of time: the last command (zero, on a first tick) is held.
+    assert ctrl.last.status == "deadline_hold" and "iteration limit" in ctrl.last.message
     assert np.all(v == 0.0)
 
 

@@ -260,7 +260,7 @@ def test_shapes_for_the_viewer(systems):
     cm = collision_model(system)
     assert len(shapes) == cm.n_geom
     kinds = {s.kind for s in shapes}
-    assert kinds == {"cylinder", "box"}
+    assert kinds == {"cylinder", "box", "edge"}  # edge: a base box's corner rows, not drawn
     base_b = next(s for s in shapes if s.name == "B.base")
     assert base_b.kind == "box" and len(base_b.size) == 3
     # B's base sits at its placement (1.2, 0, yaw pi), box centre above the ground.

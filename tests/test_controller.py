@@ -412,7 +412,9 @@ def test_slow_solve_is_a_timeout_and_a_safe_stop(systems):
     ctrl = dq.Controller(system, solver=lambda n, ne, ni: Slow(n, ne, ni), solve_timeout=0.005)
     ctrl.set_relative_target(offset(system.relative_pose(system.neutral()), [0.05, 0, 0]))
     v = ctrl.step(system.neutral())
-    assert ctrl.last.status == "solver_timeout" and np.all(v == 0)
+    # A late solve is discarded: the last command (zero, on a first tick) is held, decaying.
+    assert ctrl.last.status == "deadline_hold" and np.all(v == 0)
+    assert ctrl.last.deadline_holds == 1 and not ctrl.last.solver_ok
 
 
 @pytest.mark.parametrize("base", BASE_TYPES)

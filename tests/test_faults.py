@@ -16,6 +16,7 @@ import pinocchio as pin
 import pytest
 
 import dualarm_qp as dq
+from dualarm_qp.controller import HOLD_DECAY, HOLD_TICKS
 from dualarm_qp.robot import BASE_TYPES
 from dualarm_qp.solvers import QPSolver, make_solver
 
@@ -127,16 +128,20 @@ def test_intermittent_timeouts_stop_safely_and_the_run_still_converges(systems):
     target = moved(system.relative_pose(q), dp=(0.04, -0.03, 0.0), axis=(0, 0, 1), angle=0.3)
     ctrl.set_relative_target(target)
     timeouts = 0
+    v_prev = np.zeros(system.nv)
     for k in range(400):
         mode[0] = "slow" if (k < 200 and k % 3 == 0) else None  # every third solve is slow
         v = ctrl.step(q)
         if mode[0] == "slow":
-            assert ctrl.last.status == "solver_timeout"
-        if ctrl.last.status == "solver_timeout":
+            assert ctrl.last.status == "deadline_hold"
+        if ctrl.last.status == "deadline_hold":
+            # One late tick between good ones: the last command held, decayed, not a stop.
             timeouts += 1
-            assert np.all(v == 0.0) and "timeout" in ctrl.last.message
+            assert np.all(np.abs(v) <= HOLD_DECAY * np.abs(v_prev) + 1e-12)
+            assert "timeout" in ctrl.last.message and "holding" in ctrl.last.message
         assert within_velocity_limits(system, v)
         q = system.integrate(q, v, 1e-2)
+        v_prev = v
     # Sleeps can only be longer than asked, so every slow solve timed out (on a loaded
     # machine an ordinary solve may time out too: that is a safe stop as well).
     assert timeouts >= len(range(0, 200, 3))
@@ -157,8 +162,9 @@ def test_timeout_with_acceleration_limit_decelerates_within_the_limit(systems):
     for k in range(60):
         mode[0] = "slow" if k >= 30 else None
         v = ctrl.step(q)
-        if k >= 30:
-            assert ctrl.last.status == "solver_timeout"
+        if k >= 30:  # held, decaying, for HOLD_TICKS ticks; then stopped
+            late = "deadline_hold" if k < 30 + HOLD_TICKS else "solver_timeout"
+            assert ctrl.last.status == late
         assert np.all(np.abs(v - v_prev) <= step + 1e-9)
         assert within_velocity_limits(system, v)
         q = system.integrate(q, v, 1e-2)

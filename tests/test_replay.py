@@ -68,9 +68,9 @@ def test_a_session_with_no_ticks(tmp_path):
 
 def test_a_recorded_timeout_is_replayed_as_one(omni):
     s = load_session(omni)
-    assert s.status[60] == "solver_timeout"
+    assert s.status[60] == "deadline_hold"  # one late tick holds the last command
     r = replay(s)
-    assert r.forced_timeouts == 1 and r.status[60] == "solver_timeout"
+    assert r.forced_timeouts == 1 and r.status[60] == "deadline_hold"
     # Without it the replay solves that tick, and differs from there on.
     r2 = replay(s, replay_timeouts=False)
     assert r2.status[60] == "ok" and r2.status_mismatches >= 1

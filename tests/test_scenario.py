@@ -233,6 +233,7 @@ def shipped_runs():
 def _clean(m):
     assert m["limit_violations"] == 0, m["violating_components"]
     assert m["solver_failures"] == 0, m["status_counts"]
+    assert m["collision_breach_ticks"] == 0, m["min_distance_mm"]
 
 
 def test_handover_omni(shipped_runs):
@@ -279,8 +280,13 @@ def test_diffdrive_turn(shipped_runs):
     assert m["base_a_yaw_change_deg"] > 45.0  # it had to turn
     assert m["relative_position_max_mm"] < 0.5
     # Backing through the turn with non-holonomic bases and collision avoidance on, A's
-    # end-effector follows the 1 m arc to within about 0.1 m (48 mm RMS at full length).
-    assert m["reference_position_max_mm"] < 150.0
+    # end-effector follows the 1 m arc to within about 0.2 m (88 mm RMS at full length): where
+    # the bases' boxes meet, B's base blocks A's turn. (Before the boxes were checked corner
+    # by corner, the bases drove 230 mm into each other here, every tick "ok", and A tracked
+    # to 48 mm RMS.)
+    assert m["reference_position_max_mm"] < 200.0
+    assert m["min_distance_mm"] >= 19.0 and m["ticks_inside_d_s"] == 0
+    assert m["collision_breach_ticks"] == 0
     # Non-holonomic: no sideways motion of either base.
     for base in (res.log.base_a, res.log.base_b):
         d = np.diff(base[:, :2], axis=0)

@@ -19,6 +19,7 @@ import numpy as np
 import pytest
 
 from dualarm_qp import network_protocol as proto
+from dualarm_qp.controller import HOLD_TICKS
 from dualarm_qp.errors import DualArmError
 from dualarm_qp.input_client import InputClient
 from dualarm_qp.teleop import TeleopOptions
@@ -236,10 +237,11 @@ def test_recorder_closed_and_plant_stopped_when_an_error_ends_the_loop():
 
 def test_solver_failures_never_end_the_loop():
     loop = make_loop()
-    loop.controller.tick_budget = 1e-12  # every solve out of time: a safe stop each tick
+    loop.controller.tick_budget = 1e-12  # every solve out of time: holds, then safe stops
     summary = loop.run(duration=0.3)
-    assert summary["ticks"] > 10
-    assert summary["controller"]["failures"] >= summary["ticks"] - 1
+    assert summary["ticks"] > 10 + HOLD_TICKS
+    assert loop.controller.last.deadline_holds == HOLD_TICKS
+    assert summary["controller"]["failures"] >= summary["ticks"] - 1 - HOLD_TICKS
     assert summary["controller"]["status"] == "solver_timeout"
 
 

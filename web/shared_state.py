@@ -39,6 +39,8 @@ STATUS_CODES = (
     "hold",
     "error",
     "plant_fault",
+    "collision_breach",
+    "deadline_hold",
 )
 HIERARCHIES = ("weighted", "strict")
 FORMS = ("exact", "paper", "no_wrench")
