@@ -142,6 +142,15 @@ class _GcWatch:
             self.longest = max(self.longest, dt)
 
 
+def _stops(r: dict) -> str:
+    """A row's safe stops (of which timeouts), and its deadline holds (the last command held,
+    decaying, instead of a stop: :meth:`~dualarm_qp.controller.Controller._deadline_hold`)."""
+    if "safe_stops" not in r:
+        return "-"
+    held = f", {r['deadline_holds']} held" if r.get("deadline_holds") else ""
+    return f"{r['safe_stops']} ({r['timeouts']}){held}"
+
+
 def _stats(name: str, ns: np.ndarray, **extra) -> dict:
     us = ns / 1e3
     row = {
@@ -180,7 +189,7 @@ def run(
                 if progress:
                     progress(f"worst case: {hierarchy} {solver}")
                 ns: list[int] = []
-                stops = timeouts = 0
+                stops = timeouts = holds = 0
                 frac = 0.0
                 blocks = 0
                 # A real loop freezes what start-up built: the collector never scans it.
@@ -211,12 +220,14 @@ def run(
                     gc_watch.on = False
                     stops += ctrl.last.failures
                     timeouts += ctrl.last.timeouts
+                    holds += ctrl.last.deadline_holds
                 gc.unfreeze()
                 rows.append(
                     _stats(
                         f"{hierarchy} {solver}", np.asarray(ns, dtype=np.int64),
                         hierarchy=hierarchy, solver=solver, safe_stops=int(stops),
-                        timeouts=int(timeouts), iteration_fraction=float(frac),
+                        timeouts=int(timeouts), deadline_holds=int(holds),
+                        iteration_fraction=float(frac),
                         net_blocks_per_tick=blocks / max(1, len(ns)),
                         first_tick_max_us=float(
                             np.asarray(ns, dtype=np.int64)[::ticks].max() / 1e3
@@ -270,11 +281,11 @@ def _print(result: dict) -> None:
         caption=f"{m['processor']}, {m['cpus']} CPUs, load {m['loadavg']}",
     )
     cols = ("row", "median µs", "p99 µs", "p99.9 µs", "max µs", "> 1 ms", "> 5 ms",
-            "safe stops (timeouts)", "cap used")  # fmt: skip
+            "safe stops (timeouts), holds", "cap used")  # fmt: skip
     for col in cols:
         t.add_column(col, justify="left" if col == "row" else "right")
     for r in [*result["rows"], result["floor"]]:
-        stops = f"{r['safe_stops']} ({r['timeouts']})" if "safe_stops" in r else "-"
+        stops = _stops(r)
         frac = f"{r['iteration_fraction']:.0%}" if "iteration_fraction" in r else "-"
         t.add_row(
             r["name"], f"{r['median_us']:.0f}", f"{r['p99_us']:.0f}", f"{r['p999_us']:.0f}",
@@ -303,11 +314,11 @@ def markdown(result: dict) -> str:
         "per row; " + machine_line(result["machine"]),
         "",
         "| row | median µs | p99 µs | p99.9 µs | max µs | ticks > 1 ms | ticks > 5 ms | "
-        "safe stops (timeouts) | most of a cap used |",
+        "safe stops (timeouts), holds | most of a cap used |",
         "|---|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for r in [*result["rows"], result["floor"]]:
-        stops = f"{r['safe_stops']} ({r['timeouts']})" if "safe_stops" in r else "-"
+        stops = _stops(r)
         frac = f"{r['iteration_fraction']:.0%}" if "iteration_fraction" in r else "-"
         out.append(
             f"| {r['name']} | {r['median_us']:.0f} | {r['p99_us']:.0f} | {r['p999_us']:.0f} | "
