@@ -687,11 +687,11 @@ def select_pairs(cm: CollisionModel) -> tuple[list[Pair], list[Pair], dict[str, 
     }  # fmt: skip
     for i in range(cm.n_geom):
         for j in range(i + 1, cm.n_geom):
-            counts["all"] += 1
             gi, gj = geoms[i], geoms[j]
             if gi.edge or gj.edge:
                 # A base box's edges stand in for it against the other robot's base box only,
-                # and that box-box pair is replaced by them (see _box_edges).
+                # and that box-box pair is replaced by them (see _box_edges); an edge is no
+                # pair with anything else, not even a counted one.
                 other = gj if gi.edge else gi
                 if gi.robot == gj.robot or system.one_robot or other.edge or not other.on_base:
                     continue
@@ -701,8 +701,8 @@ def select_pairs(cm: CollisionModel) -> tuple[list[Pair], list[Pair], dict[str, 
                 else:
                     cand.append((i, j))
                 continue
-            if gi.edged and gj.edged and gi.robot != gj.robot:
-                counts["all"] += 1
+            counts["all"] += 1
+            if gi.edged and gj.edged and gi.robot != gj.robot and not system.one_robot:
                 counts["rigid" if cm.static[i] and cm.static[j] else "edges"] += 1
                 continue
             if cm.static[i] and cm.static[j]:

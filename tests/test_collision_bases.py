@@ -132,7 +132,11 @@ def test_base_boxes_are_checked_edge_by_edge(diff):
     base_pairs = [p for p in cm.pairs if {p.name1, p.name2} == {"A.base", "B.base"}]
     assert len(base_pairs) == 8
     assert all(cm.geoms[p.g1].edge != cm.geoms[p.g2].edge for p in base_pairs)
-    assert cm.counts["edges"] == 1
+    c = cm.counts
+    assert c["edges"] == 1
+    dropped = ("rigid", "allowed_pairs", "adjacent", "srdf", "no_self", "edges", "touching_at_rest")
+    assert c["all"] - sum(c[k] for k in dropped) == c["checked"] == len(cm.pairs)
+    assert "1 box pair(s) checked edge by edge" in diff.describe()
     assert cm.kinds.count("edge") == 8  # four per box, no shape for a viewer to draw
     boxes = [g for g in range(cm.n_geom) if cm.kinds[g] == "box"]
     assert len(boxes) == 2
