@@ -519,6 +519,10 @@ def build_parser() -> argparse.ArgumentParser:
         help="ticks for --memory",
     )
     p.add_argument(
+        "--circle-ticks", type=int, default=4000,
+        help="ticks of the circle-tracking rows (A's end-effector error; 0: skip them)",
+    )  # fmt: skip
+    p.add_argument(
         "--worst",
         action="store_true",
         help="instead: the worst case on adversarial starts (interpenetrating arms, targets "
