@@ -186,9 +186,11 @@ class WebApp:
         from .scene import Scene
 
         check_host(self.host)  # before anything starts: a bad address is a clear error
-        entries, skipped = list_scenarios(self.system, self.scenario_folder)
-        for note in skipped:
-            log.info("scenario not listed: %s", note)
+        entries, broken, elsewhere = list_scenarios(self.system, self.scenario_folder)
+        for note in broken:
+            log.warning("scenario not listed: %s", note)
+        if elsewhere:  # the normal case for every preset: one quiet line, not one per file
+            log.debug("%d scenarios play on other presets: %s", len(elsewhere), elsewhere)
         settings = Settings(base=self._base or "preset")
         self.proc = ControlProcess(
             self.preset,

@@ -304,12 +304,17 @@ class Panel:
     def _build_plots(self, gui) -> None:
         t = np.zeros(2)
         z = np.zeros(2)
-        common = {"aspect": 2.2, "legend": {"show": True}}
+        # x is seconds since start, not a date (uPlot's default time axis read "1/1/70"); the
+        # y axis gets room for its numbers and its label, which were clipped at the top.
+        axes = ({"label": "t (s)"}, {"size": 56, "labelSize": 24})
+        common = {"aspect": 2.2, "legend": {"show": True}, "axes": axes}
+        x_scale = {"x": {"time": False}}
         with gui.add_folder("Plots"):
             self.plot_err = gui.add_uplot(
                 (t, z),
                 ({"label": "t (s)"}, {"label": "relative error (mm)", "stroke": "#1f9bb0"}),
                 title="Relative position error",
+                scales=x_scale,
                 **common,
             )
             self.plot_solve = gui.add_uplot(
@@ -320,6 +325,7 @@ class Panel:
                     {"label": "max (ms)", "stroke": "#e07020"},
                 ),
                 title="QP solve time per 100 ms",
+                scales=x_scale,
                 **common,
             )
             self.plot_vel = gui.add_uplot(
@@ -330,7 +336,7 @@ class Panel:
                     {"label": "limit", "stroke": "#999", "dash": (4.0, 4.0)},
                 ),
                 title="Largest joint velocity vs its limit",
-                scales={"y": {"auto": False, "range": (0.0, 110.0)}},
+                scales={**x_scale, "y": {"auto": False, "range": (0.0, 110.0)}},
                 **common,
             )
 

@@ -41,8 +41,12 @@ def _preset_path(file: Path, name: str) -> Path | None:
         return None
 
 
-def list_scenarios(system, folder: Path | None = None) -> tuple[list[ScenarioEntry], list[str]]:
-    """Entries playable on ``system``'s preset, and a note per file skipped (and why).
+def list_scenarios(
+    system, folder: Path | None = None
+) -> tuple[list[ScenarioEntry], list[str], list[str]]:
+    """Entries playable on ``system``'s preset, a note per file that could not be read (and
+    why), and the names of the files that play on another preset (not a problem: each preset
+    lists its own).
 
     Only the files' headers are read here (a TOML parse each), so the viewer starts fast; a
     file with a mistake further in is reported when it is played, never fatally.
@@ -56,17 +60,17 @@ def list_scenarios(system, folder: Path | None = None) -> tuple[list[ScenarioEnt
 
     folder = folder or scenarios_dir()
     ours = Path(system.source).resolve() if system.source else None
-    entries, skipped = [], []
+    entries, broken, elsewhere = [], [], []
     for path in sorted(Path(folder).glob("*.toml")):
         try:
             with open(path, "rb") as f:
                 data = tomllib.load(f)
         except Exception as exc:  # a broken shipped file must not take the viewer down
-            skipped.append(f"{path.name}: {exc}")
+            broken.append(f"{path.name}: {exc}")
             continue
         preset = _preset_path(path, str(data.get("system", "dual_ur5_omni")))
         if preset is None or preset != ours:
-            skipped.append(f"{path.name}: another preset ({data.get('system')})")
+            elsewhere.append(path.name)
             continue
         name = str(data.get("name", path.stem))
         variants = [str(v.get("name")) for v in data.get("variant", []) if isinstance(v, dict)]
@@ -82,7 +86,7 @@ def list_scenarios(system, folder: Path | None = None) -> tuple[list[ScenarioEnt
                     float(duration) if isinstance(duration, (int, float)) else 0.0,
                 )
             )
-    return entries, skipped
+    return entries, broken, elsewhere
 
 
 class ScenarioPlayer:

@@ -1,0 +1,48 @@
+"""The viewer's start-up notes and plots, without a server: what a first look shows."""
+
+from __future__ import annotations
+
+import contextlib
+
+from dualarm_qp.web.gui import Panel
+from dualarm_qp.web.scenarios import list_scenarios
+
+import dualarm_qp as dq
+from dualarm_qp.resources import scenarios_dir
+
+
+class _FakeGui:
+    def __init__(self):
+        self.plots = []
+
+    def add_folder(self, name):
+        return contextlib.nullcontext()
+
+    def add_uplot(self, data, series, **kw):
+        self.plots.append(kw)
+        return object()
+
+
+def test_plots_have_a_seconds_axis_not_a_date_axis():
+    gui = _FakeGui()
+    Panel._build_plots(Panel.__new__(Panel), gui)
+    assert len(gui.plots) == 3
+    for kw in gui.plots:
+        # uPlot's x scale is a time scale unless told otherwise: "1/1/70 12:00am" for t = 0.
+        assert kw["scales"]["x"]["time"] is False, kw["title"]
+        assert kw["axes"][0]["label"] == "t (s)"
+
+
+def test_scenarios_of_other_presets_are_not_reported_as_problems(tmp_path):
+    system = dq.load_system()
+    entries, broken, elsewhere = list_scenarios(system)
+    shipped = {p.name for p in scenarios_dir().glob("*.toml")}
+    assert broken == []  # every shipped file reads
+    assert {e.path.name for e in entries} | set(elsewhere) == shipped
+    assert "handover_pr2.toml" in elsewhere and "handover_omni.toml" not in elsewhere
+    # A file that does not parse is the one kind of note worth a warning.
+    (tmp_path / "bad.toml").write_text("dt = = 1")
+    (tmp_path / "pr2ish.toml").write_text('system = "pr2"\n')
+    entries, broken, elsewhere = list_scenarios(system, tmp_path)
+    assert entries == [] and elsewhere == ["pr2ish.toml"]
+    assert len(broken) == 1 and broken[0].startswith("bad.toml: ")
