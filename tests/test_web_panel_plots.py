@@ -46,3 +46,35 @@ def test_scenarios_of_other_presets_are_not_reported_as_problems(tmp_path):
     entries, broken, elsewhere = list_scenarios(system, tmp_path)
     assert entries == [] and elsewhere == ["pr2ish.toml"]
     assert len(broken) == 1 and broken[0].startswith("bad.toml: ")
+
+
+def _scaled(robot, k: float):
+    """The robot's arm model with every link k times as long (a small arm like an SO-101)."""
+    from types import SimpleNamespace
+
+    import pinocchio as pin
+
+    model = pin.Model(robot.model)
+    for i in range(1, model.njoints):
+        p = model.jointPlacements[i]
+        model.jointPlacements[i] = pin.SE3(p.rotation, k * p.translation)
+    for f in model.frames:
+        f.placement = pin.SE3(f.placement.rotation, k * f.placement.translation)
+    return SimpleNamespace(model=model, ee_id=robot.ee_id)
+
+
+def test_gizmos_scale_with_the_arms():
+    from types import SimpleNamespace
+
+    from dualarm_qp.web.scene import RELATIVE_GIZMO_SCALE, gizmo_scale
+
+    system = dq.load_system()
+    assert abs(gizmo_scale(system) - RELATIVE_GIZMO_SCALE) < 1e-3  # set for the UR5
+    small = SimpleNamespace(
+        robot_a=_scaled(system.robot_a, 0.4), robot_b=_scaled(system.robot_b, 0.4)
+    )
+    assert abs(gizmo_scale(small) - 0.4 * RELATIVE_GIZMO_SCALE) < 1e-3
+    tiny = SimpleNamespace(
+        robot_a=_scaled(system.robot_a, 0.01), robot_b=_scaled(system.robot_b, 0.01)
+    )
+    assert gizmo_scale(tiny) == 0.25 * RELATIVE_GIZMO_SCALE  # never too small to grab

@@ -19,6 +19,7 @@ test can find both by pixel colour).
 
 from __future__ import annotations
 
+import itertools
 import math
 import threading
 from functools import partial
@@ -37,7 +38,9 @@ TRAIL_COLORS = ((60, 70, 200), (200, 50, 130))  # distinct from the robots' own 
 BACKGROUND = np.array([245, 245, 245], dtype=float)
 TRAIL_POINTS = 240  # samples kept per trail
 TRAIL_SPACING = 0.01  # m between samples
-RELATIVE_GIZMO_SCALE = 0.22  # m, the arrows' length
+RELATIVE_GIZMO_SCALE = 0.22  # m, the arrows' length for a UR5-sized arm (see gizmo_scale)
+REFERENCE_GIZMO_SCALE = 0.16
+UR5_CHAIN_LENGTH = 1.1925  # m, chain_length() of the bundled UR5: the scales above were set there
 BASE_GIZMO_SCALE = 0.45
 
 
@@ -215,6 +218,27 @@ class RobotView:
         return np.concatenate(pts) @ R.T + p
 
 
+def chain_length(robot) -> float:
+    """Sum of the distances between consecutive joint origins from the arm root to the
+    end-effector (m): an upper bound of the arm's reach, the same at every configuration
+    (each pair sits on one rigid link)."""
+    import pinocchio as pin
+
+    model = robot.model
+    data = model.createData()
+    pin.framesForwardKinematics(model, data, pin.neutral(model))
+    pts = [data.oMi[i].translation for i in range(1, model.njoints)]
+    pts.append(data.oMf[robot.ee_id].translation)
+    return float(sum(np.linalg.norm(b - a) for a, b in itertools.pairwise(pts)))
+
+
+def gizmo_scale(system, base: float = RELATIVE_GIZMO_SCALE) -> float:
+    """A gizmo's arrow length for ``system``'s arms: ``base`` for a UR5, in proportion for
+    others (two SO-101s were dwarfed by UR5-sized gizmos), within [0.25, 2] x ``base``."""
+    reach = max(chain_length(system.robot_a), chain_length(system.robot_b))
+    return base * float(np.clip(reach / UR5_CHAIN_LENGTH, 0.25, 2.0))
+
+
 class Scene:
     """Everything in the 3D view, and the gizmos' handles for the GUI to wire up."""
 
@@ -252,11 +276,16 @@ class Scene:
             ]
         self.ee_a = sc.add_frame("/ee_a", axes_length=0.08, axes_radius=0.006)
         self.ee_b = sc.add_frame("/ee_b", axes_length=0.08, axes_radius=0.006)
+        self.relative_scale = gizmo_scale(system)
         self.relative_gizmo = sc.add_transform_controls(
-            "/ee_a/relative_target", scale=RELATIVE_GIZMO_SCALE, line_width=3.0, depth_test=False
+            "/ee_a/relative_target", scale=self.relative_scale, line_width=3.0, depth_test=False
         )
         self.reference_gizmo = sc.add_transform_controls(
-            "/reference_target", scale=0.16, line_width=2.0, opacity=0.7, depth_test=False
+            "/reference_target",
+            scale=gizmo_scale(system, REFERENCE_GIZMO_SCALE),
+            line_width=2.0,
+            opacity=0.7,
+            depth_test=False,
         )
         self.base_gizmos = []
         for tag, r in (("a", system.robot_a), ("b", system.robot_b)):
@@ -317,7 +346,8 @@ class Scene:
         with self.lock:
             pts = [r.world_points() for r in self.robots]
             if self._tool_b is not None:
-                pts.append(self._tool_b + RELATIVE_GIZMO_SCALE * np.vstack([np.eye(3), -np.eye(3)]))
+                arrows = self.relative_scale * np.vstack([np.eye(3), -np.eye(3)])
+                pts.append(self._tool_b + arrows)
         return np.concatenate(pts)
 
     def reset_trails(self, m: Mirror) -> None:
