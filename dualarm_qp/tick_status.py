@@ -10,7 +10,10 @@ counts every tick's outcome, so a line says ``ok`` only when no tick in its wind
 A tick's outcome is the controller's status (:class:`~dualarm_qp.controller.StepInfo`): ``ok``,
 ``task_unmet``, ``hold`` (the operator's hold) and ``idle`` are not safe stops; every other
 status (``solver_failed``, ``solver_timeout``, ``plant_fault``, a viewer's ``error``, and any
-status added later) is counted as one, by its name. Used by ``dualarm-qp teleop``'s status line
+status added later) is counted as one, by its name. Two statuses are neither ``ok`` nor a stop,
+and are counted and shown apart (:data:`DEGRADED`): ``deadline_hold`` (a missed deadline
+bridged by the decaying last command) and ``collision_breach`` (a pair deeper than 1 mm inside
+``d_s``). Used by ``dualarm-qp teleop``'s status line
 and by the viewer's control process (its panel's Tick and QP lines).
 """
 
@@ -19,6 +22,7 @@ from __future__ import annotations
 from collections import deque
 
 NOT_STOPS = frozenset({"ok", "task_unmet", "hold", "idle"})
+DEGRADED = frozenset({"deadline_hold", "collision_breach"})  # not ok, yet the robot moves on
 
 
 class TickWindow:
@@ -85,8 +89,8 @@ class TickWindow:
 
     @property
     def total_stops(self) -> int:
-        """Safe stops of every kind since the start."""
-        return sum(self.totals.values())
+        """Safe stops of every kind since the start (the :data:`DEGRADED` ticks not counted)."""
+        return sum(n for k, n in self.totals.items() if k not in DEGRADED)
 
     def ok(self, now: float) -> bool:
         """True when at least one tick ran in the window and none of them was a safe stop."""
@@ -95,12 +99,18 @@ class TickWindow:
 
     def verdict(self, now: float) -> str:
         """A few words: ``ok``, the last status when it is not a stop and none happened
-        (``hold``, ``task_unmet``, ``idle``), or ``STOP kind n[, kind n] (total N)`` for the
-        safe stops in the window, or ``no ticks`` when none ran in it."""
-        stops = self.stops(now)
+        (``hold``, ``task_unmet``, ``idle``), ``STOP kind n[, kind n] (total N)`` for the
+        safe stops in the window, ``WARN kind n`` for :data:`DEGRADED` ticks in it when no stop
+        was, or ``no ticks`` when none ran in it."""
+        events = self.stops(now)
+        stops = {k: n for k, n in events.items() if k not in DEGRADED}
+        degraded = {k: n for k, n in events.items() if k in DEGRADED}
         if stops:
             kinds = ", ".join(f"{k} {n}" for k, n in sorted(stops.items(), key=lambda x: -x[1]))
             return f"STOP {kinds} (total {self.total_stops})"
+        if degraded:
+            kinds = ", ".join(f"{k} {n}" for k, n in sorted(degraded.items(), key=lambda x: -x[1]))
+            return f"WARN {kinds} (stops total {self.total_stops})"
         if not self._times:
             return "no ticks"
         tail = f" (stops total {self.total_stops})" if self.total_stops else ""

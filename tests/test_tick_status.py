@@ -124,3 +124,16 @@ def test_the_viewer_panel_qp_line_never_says_ok_over_stops():
     line = qp_line(state(3, 26, "solver_timeout"), "ok")  # the last tick was ok
     assert "`ok`" not in line and "`solver_timeout`: 3 safe stops" in line and "26" in line
     assert qp_line(state(0, 26, "ok"), "ok").startswith("**QP** `ok`")
+
+
+def test_a_deadline_hold_is_not_ok_and_not_a_stop():
+    w = TickWindow(1.0)
+    w.add(0.0, "ok")
+    w.add(0.001, "deadline_hold")
+    w.add(0.002, "ok")
+    assert not w.ok(0.5)
+    assert w.verdict(0.5).startswith("WARN deadline_hold 1") and w.total_stops == 0
+    w.add(0.6, "solver_timeout")
+    assert w.verdict(0.7).startswith("STOP solver_timeout 1 (total 1)")
+    w.add(1.65, "ok")
+    assert w.verdict(1.7) == "ok (stops total 1)"  # both left the window; the total stays

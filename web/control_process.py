@@ -47,7 +47,7 @@ import numpy as np
 import pinocchio as pin
 
 from dualarm_qp.teleop import TeleopOptions
-from dualarm_qp.tick_status import TickWindow
+from dualarm_qp.tick_status import DEGRADED, TickWindow
 
 from .operator_io import DRAG_TARGETS
 from .shared_state import (
@@ -897,7 +897,10 @@ class ControlLoop:
                 set_text(s.error, self.error)
             s.rate_hz[()] = self.rate_hz
             s.overruns[()] = self.overruns
-            stops = self.window.stops(time.perf_counter())
+            events = self.window.stops(time.perf_counter())
+            # True stops first; the DEGRADED kinds (held or breached, not stopped) show only
+            # when no stop happened in the window.
+            stops = {k: n for k, n in events.items() if k not in DEGRADED} or events
             s.stops_window[()] = sum(stops.values())
             s.stops_total[()] = self.window.total_stops
             worst = max(stops, key=stops.get) if stops else "ok"

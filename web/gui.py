@@ -19,6 +19,7 @@ import numpy as np
 import viser
 
 from dualarm_qp import Controller
+from dualarm_qp.tick_status import DEGRADED
 
 from .control_process import RANGES, SPIN_RANGE, ControlProcess, Settings
 from .liveness import Liveness
@@ -655,6 +656,11 @@ def qp_line(f, status: str) -> str:
     if stops:
         k = int(f.stop_kind[()])
         kind = STATUS_CODES[k] if 0 <= k < len(STATUS_CODES) else "?"
+        if kind in DEGRADED:
+            return (
+                f"**QP** ⚠ `{kind}`: {stops} ticks in the last second, the robot moving on "
+                f"(safe stops {total}) · " + timing
+            )
         return (
             f"**QP** ⚠ `{kind}`: {stops} safe stops in the last second ({total} in total) · "
             + timing
