@@ -83,7 +83,7 @@ from .input_stream import (
     speed_limits,
 )
 from .teleop import TeleopOptions, apply_options, build_controller, session_meta
-from .tick_status import TickWindow
+from .tick_status import DEGRADED, TickWindow
 
 STATUS_PERIOD = 1.0  # s between status lines and "latency" events
 
@@ -427,7 +427,11 @@ class TeleopLoop:
                 "status": self.controller.last.status,
                 "failures": self.controller.last.failures,
                 "step_errors": self.step_errors,
-                "safe_stops": dict(self.window.totals),
+                # Counted by the tick window: the DEGRADED kinds (deadline_hold,
+                # collision_breach) are listed apart from the stops.
+                "safe_stops": {k: n for k, n in self.window.totals.items() if k not in DEGRADED},
+                "deadline_holds": self.controller.last.deadline_holds,
+                "collision_breaches": self.controller.last.breaches,
             },
             "plant_fault": self.plant.fault,
             "moved": moved,
