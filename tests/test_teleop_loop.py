@@ -360,14 +360,16 @@ def test_status_rate_at_440_ticks_per_second():
 
 
 def test_status_never_says_ok_after_a_safe_stop_in_its_window():
-    """Solver timeouts for 1.5 s (fake clock, 100 ticks/s), then good ticks: every line
-    with a timeout in its last second says STOP and counts it; ok only once a whole second
-    has passed without one. The summary counts the same stops."""
+    """Solver timeouts for 1.5 s (fake clock, 100 ticks/s), then good ticks: the first
+    HOLD_TICKS misses are bridged by the decaying last command (deadline_hold), the rest are
+    safe stops; every line with a stop in its last second says STOP and counts it; ok only
+    once a whole second has passed without one. The summary counts the same stops and holds."""
     loop = make_loop()
     try:
         dt = 0.01
         loop.controller.tick_budget = 1e-12  # every solve out of time: a safe stop
         bad = _status_lines(loop, [10.0 + k * dt for k in range(150)])
+        holds = HOLD_TICKS  # the controller's bound on held ticks in a row
         last_bad = 10.0 + 149 * dt
         loop.controller.tick_budget = None
         good = _status_lines(loop, [last_bad + k * dt for k in range(1, 300)])
@@ -379,11 +381,16 @@ def test_status_never_says_ok_after_a_safe_stop_in_its_window():
                 assert verdict.startswith("STOP solver_timeout"), line
                 assert "ok" not in verdict
             else:
-                assert verdict == "ok (stops total 150)", line
+                assert verdict == f"ok (stops total {150 - holds})", line
         assert " 100/s " in bad[0][1]
-        assert bad[0][1].rsplit(" | ", 1)[1] == "STOP solver_timeout 100 (total 101)"
+        # The first line comes after tick 101 (t = 11.00); its window holds the last 100,
+        # and the held ticks are the first `holds` of all 101 (t = 10.00 left the window).
+        assert bad[0][1].rsplit(" | ", 1)[1] == (
+            f"STOP solver_timeout {101 - holds} (total {101 - holds})"
+        )
         summary = loop.summary()
-        assert summary["controller"]["safe_stops"] == {"solver_timeout": 150}
+        assert summary["controller"]["safe_stops"] == {"solver_timeout": 150 - holds}
+        assert summary["controller"]["deadline_holds"] == holds
         assert summary["ticks"] == 449
     finally:
         loop.close()
