@@ -3,10 +3,12 @@
 Every control is shared by all clients (``server.gui``), so every browser sees and drives the
 same robot. Callbacks are ``async``: viser runs them in order on its event loop, so the phases
 of a drag (start, updates, end) and fast slider moves reach the control process in the order
-they were made. Each value is checked here before it is written to shared memory (and checked
-again by the control process): a value that is not a number, not finite, out of range or not
-one of a dropdown's options is logged, ignored, and the widget is put back to its last good
-value.
+they were made. Every control and gizmo is registered with the :class:`~.guard.PanelGuard`,
+which checks each raw value a browser sends before viser applies it (type, finiteness, range,
+options, pose shape, unit quaternion, workspace) and drops, counts and reverts the bad ones;
+so the callbacks here only ever see good values (and the control process checks again).
+Text from outside (device ids, file and joint names, error messages) is escaped before it
+goes into the panel's Markdown (:func:`~.markdown.escape`).
 """
 
 from __future__ import annotations
@@ -21,7 +23,9 @@ import viser
 from dualarm_qp import Controller
 
 from .control_process import RANGES, SPIN_RANGE, ControlProcess, Settings
+from .guard import PanelGuard, workspace_bounds
 from .liveness import Liveness
+from .markdown import escape
 from .scene import Scene, wxyz_yaw, yaw_wxyz
 from .shared_state import (
     BASE_CHOICES,
@@ -62,8 +66,16 @@ class Panel:
     refreshes the status text and plots from the published state."""
 
     def __init__(
-        self, server: viser.ViserServer, proc: ControlProcess, scene: Scene, entries, collision=None
+        self,
+        server: viser.ViserServer,
+        proc: ControlProcess,
+        scene: Scene,
+        entries,
+        collision=None,
+        guard: PanelGuard | None = None,
     ):
+        """``guard``: the gate the controls are registered with (default: a new one without
+        a token, installed on ``server``)."""
         self.collision = collision  # a CollisionView, or None
         self._has_collision = "collision" in inspect.signature(Controller).parameters
         self.server = server
@@ -71,6 +83,9 @@ class Panel:
         self.scene = scene
         self.entries = entries
         self.bad_inputs = 0
+        self.guard = guard if guard is not None else PanelGuard(server)
+        self.guard.on_drop = lambda label, reason: self.count_bad()
+        self.bounds = workspace_bounds(scene.system)
         self.dragging = dict.fromkeys(DRAG_KEYS, False)
         # Who drags each gizmo (a viser client id), and the liveness stamp last sent for it.
         self.drag_owner: dict[str, int | None] = dict.fromkeys(DRAG_KEYS)
@@ -103,48 +118,46 @@ class Panel:
         self._build_plots(gui)
         self._wire_gizmos(scene)
 
-    # -- validation ----------------------------------------------------------------------------
-    def reject(self, what: str, value) -> None:
-        """Log and count a value a browser sent that we do not accept."""
+    # -- validation: the guard checks, these wire what passed ---------------------------------
+    def count_bad(self) -> None:
+        """Count a value the guard dropped (also in the command block, for the loop's log)."""
         self.bad_inputs += 1
-        log.warning("ignored bad GUI value %r for %s", value, what)
         with self.proc.commands() as f:
             f.bad_input[()] += 1
 
+    def reject(self, what: str, value) -> None:
+        """Log and count a request that passed the guard but cannot be served now."""
+        log.warning("ignored bad GUI value %r for %s", value, what)
+        self.count_bad()
+
     def _number(self, handle, what: str, lo: float, hi: float, apply) -> None:
-        """Wire a numeric input: finite and within [lo, hi], else rejected and reverted."""
-        good = [handle.value]
+        """Wire a numeric input; the guard lets through only finite numbers in [lo, hi]."""
+        self.guard.number(handle, what, lo, hi)
 
         @handle.on_update
         async def _(event) -> None:
-            x = handle.value
-            ok = isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
-            if not ok or not lo <= x <= hi:
-                self.reject(what, x)
-                handle.value = good[0]
-                return
-            if x == good[0] and event.client is None:
-                return  # our own revert
-            good[0] = x
-            apply(float(x))
+            apply(float(handle.value))
 
     def _choice(self, handle, what: str, options, apply) -> None:
-        good = [handle.value]
+        """Wire a dropdown; the guard lets through only its options."""
+        self.guard.choice(handle, what, options)
 
         @handle.on_update
         async def _(event) -> None:
-            x = handle.value
-            if x not in options:
-                self.reject(what, x)
-                handle.value = good[0]
-                return
-            good[0] = x
-            apply(x)
+            apply(handle.value)
 
-    def _checkbox(self, handle, apply) -> None:
+    def _checkbox(self, handle, what: str, apply) -> None:
+        """Wire a checkbox; the guard lets through only real bools."""
+        self.guard.boolean(handle, what)
+
         @handle.on_update
         async def _(event) -> None:
-            apply(bool(handle.value))
+            apply(handle.value is True)
+
+    def _button(self, handle, what: str):
+        """Register a button with the guard (a click is ``true``); returns its on_click."""
+        self.guard.button(handle, what)
+        return handle.on_click
 
     # -- the panel -------------------------------------------------------------------------
     def _build_teleop(self, gui) -> None:
@@ -188,36 +201,37 @@ class Panel:
                 "Restart controller", hint="Start a new control process", visible=False
             )
 
-        @self.hold_button.on_click
+        @self._button(self.hold_button, self.hold_button.label)
         async def _(event) -> None:
             proc.hold(True)
 
-        @self.release_button.on_click
+        @self._button(self.release_button, self.release_button.label)
         async def _(event) -> None:
             proc.hold(False)
 
-        @self.record_button.on_click
+        @self._button(self.record_button, self.record_button.label)
         async def _(event) -> None:
             proc.toggle_recording()
 
-        @self.reset_button.on_click
+        @self._button(self.reset_button, self.reset_button.label)
         async def _(event) -> None:
             proc.reset()
             for box in self.base_boxes:
                 box.value = False
 
-        @self.restart_button.on_click
+        @self._button(self.restart_button, self.restart_button.label)
         async def _(event) -> None:
             log.info("restarting the control process")
             self._dead_reported = False
             self.proc.restart()
 
-        self._checkbox(self.reference_box, self._set_reference)
+        self._checkbox(self.reference_box, self.reference_box.label, self._set_reference)
         if self.collision is not None:
-            self._checkbox(self.collision_box, self.collision.set_visible)
+            self._checkbox(self.collision_box, self.collision_box.label, self.collision.set_visible)
         for i, box in enumerate(self.base_boxes):
-            self._checkbox(box, lambda on, i=i: proc.set_base(i, commanded=on))
-        self._number(self.spin, "spin (rev/s)", SPIN_RANGE[0], SPIN_RANGE[1], proc.set_spin)
+            self._checkbox(box, box.label, lambda on, i=i: proc.set_base(i, commanded=on))
+        lo, hi = max(SPIN_RANGE[0], self.spin.min), min(SPIN_RANGE[1], self.spin.max)
+        self._number(self.spin, self.spin.label, lo, hi, proc.set_spin)
 
     def _set_reference(self, on: bool) -> None:
         self.proc.set_reference_enabled(on)
@@ -233,7 +247,7 @@ class Panel:
             self.scenario_text = gui.add_markdown("")
         self._scenario_labels = labels
 
-        @self.play_button.on_click
+        @self._button(self.play_button, "Scenario play")
         async def _(event) -> None:
             label = self.scenario_menu.value
             if label not in self._scenario_labels or not self.entries:
@@ -241,16 +255,16 @@ class Panel:
                 return
             self.proc.scenario(self._scenario_labels.index(label), play=True)
 
-        @self.pause_button.on_click
+        @self._button(self.pause_button, "Scenario pause")
         async def _(event) -> None:
             m = self.proc.mirror
             self.proc.scenario(int(m.f.scenario_index[()]), play=False)
 
-        @self.stop_button.on_click
+        @self._button(self.stop_button, "Scenario stop")
         async def _(event) -> None:
             self.proc.scenario(-1, play=False)
 
-        self._choice(self.scenario_menu, "scenario", labels, lambda x: None)
+        self._choice(self.scenario_menu, "Scenario", labels, lambda x: None)
 
     def _build_controller(self, gui, s: Settings) -> None:
         proc = self.proc
@@ -284,21 +298,21 @@ class Panel:
                 )
         self.controls = {"hierarchy": hier, "form": form, "solver": solver, "base": base}
         self.controls.update(sliders)
-        self._choice(hier, "hierarchy", HIERARCHIES, lambda x: proc.update_settings(hierarchy=x))
+        self._choice(hier, "Hierarchy", HIERARCHIES, lambda x: proc.update_settings(hierarchy=x))
         self._choice(
             form,
-            "Jacobian form",
+            "Jacobian",
             FORM_LABELS,
             lambda x: proc.update_settings(form=FORMS[FORM_LABELS.index(x)]),
         )
-        self._choice(solver, "solver", solvers, lambda x: proc.update_settings(solver=x))
-        self._choice(base, "base type", BASE_CHOICES, lambda x: proc.update_settings(base=x))
-        self._checkbox(accel, lambda on: proc.update_settings(acceleration_limit=on))
-        self._checkbox(coll, lambda on: proc.update_settings(collision=on))
+        self._choice(solver, "Solver", solvers, lambda x: proc.update_settings(solver=x))
+        self._choice(base, "Base type", BASE_CHOICES, lambda x: proc.update_settings(base=x))
+        self._checkbox(accel, accel.label, lambda on: proc.update_settings(acceleration_limit=on))
+        self._checkbox(coll, coll.label, lambda on: proc.update_settings(collision=on))
         for name, handle in sliders.items():
             lo, hi, _ = RANGES[name]
             self._number(
-                handle, name, lo, hi, lambda x, name=name: proc.update_settings(**{name: x})
+                handle, handle.label, lo, hi, lambda x, name=name: proc.update_settings(**{name: x})
             )
 
     def _build_plots(self, gui) -> None:
@@ -338,19 +352,17 @@ class Panel:
     def _wire_gizmos(self, scene: Scene) -> None:
         proc = self.proc
 
-        def pose_handler(gizmo, key: str, send) -> None:
-            good = [np.r_[gizmo.position, gizmo.wxyz]]
+        guard, bounds = self.guard, self.bounds
+        guard.gizmo(scene.relative_gizmo, DRAG_LABELS[0], "relative", bounds)
+        guard.gizmo(scene.reference_gizmo, DRAG_LABELS[1], "world", bounds)
+        for i, gizmo in enumerate(scene.base_gizmos):
+            guard.gizmo(gizmo, DRAG_LABELS[2 + i], "base", bounds)
 
+        def pose_handler(gizmo, key: str, send) -> None:
             @gizmo.on_update
             async def _(event) -> None:
-                x = np.r_[gizmo.position, gizmo.wxyz]
                 self._drag_event(key, event)
-                if valid_pose7(x) and np.abs(x[:3]).max() < 100.0:
-                    good[0] = x
-                    send(x)
-                else:
-                    self.reject(f"{key} gizmo pose", x.tolist())
-                    gizmo.position, gizmo.wxyz = tuple(good[0][:3]), tuple(good[0][3:])
+                send(np.r_[gizmo.position, gizmo.wxyz])  # the guard checked it
                 if event.phase == "end":
                     self._drag_ended(key, event)
 
@@ -371,14 +383,11 @@ class Panel:
                 @gizmo.on_update
                 async def _(event) -> None:
                     self._drag_event(key, event)
-                    p, wxyz = np.asarray(gizmo.position), np.asarray(gizmo.wxyz)
-                    if not (np.all(np.isfinite(p)) and np.all(np.isfinite(wxyz))):
-                        self.reject(f"base {'AB'[i]} gizmo pose", [*p, *wxyz])
-                    else:
-                        goal = (float(p[0]), float(p[1]), wxyz_yaw(wxyz))
-                        if not self.base_boxes[i].value:
-                            self.base_boxes[i].value = True  # grabbing it commands the base
-                        proc.set_base(i, goal=goal, commanded=True)
+                    p, wxyz = gizmo.position, gizmo.wxyz  # the guard checked them
+                    goal = (float(p[0]), float(p[1]), wxyz_yaw(wxyz))
+                    if not self.base_boxes[i].value:
+                        self.base_boxes[i].value = True  # grabbing it commands the base
+                    proc.set_base(i, goal=goal, commanded=True)
                     if event.phase == "end":
                         self._drag_ended(key, event)
 
@@ -539,15 +548,15 @@ class Panel:
             )
             lines.append(
                 f"**Tick** {f.rate_hz[()]:.0f} Hz (target {f.rate_target[()]:.0f}) · "
-                f"period p50 {p50 * 1e3:.2f} ms, p99 {p99 * 1e3:.2f} ms · {m.text('sched')}"
+                f"period p50 {p50 * 1e3:.2f} ms, p99 {p99 * 1e3:.2f} ms · {escape(m.text('sched'))}"
             )
             fault = m.text("plant_fault")
-            plant = f"**Plant** {m.text('plant')} · {f.plant_rate[()]:.0f} Hz"
+            plant = f"**Plant** {escape(m.text('plant'))} · {f.plant_rate[()]:.0f} Hz"
             sat = int(f.saturations[()])
             plant += f" · ⚠ torque saturations {sat}" if sat else " · no torque saturation"
             lines.append(plant)
             if fault:
-                lines.append(f"### ⚠ Plant fault: {fault}")
+                lines.append(f"### ⚠ Plant fault: {escape(fault)}")
             lines.append(
                 f"**QP** `{status}` · solve {f.solve_time[()] * 1e3:.2f} ms · "
                 f"tick {f.tick_time[()] * 1e3:.2f} ms · failures {int(f.failures[()])}"
@@ -564,13 +573,13 @@ class Panel:
             nv = int(f.nv[()])
             active = [i for i in range(nv) if f.active[i]]
             names_now = _velocity_names(m, self.scene)
-            act = ", ".join(names_now[i] for i in active[:8]) or "none"
+            act = ", ".join(escape(names_now[i]) for i in active[:8]) or "none"
             if len(active) > 8:
                 act += f" (+{len(active) - 8})"
             lines.append(f"**Active limits** {act}")
             j = int(f.vel_ratio_index[()])
             jn = names_now[j] if 0 <= j < len(names_now) else "?"
-            lines.append(f"**Largest |v|/limit** {f.vel_ratio[()] * 100:.0f} % ({jn})")
+            lines.append(f"**Largest |v|/limit** {f.vel_ratio[()] * 100:.0f} % ({escape(jn)})")
             rows = int(f.collision_rows[()])
             if rows >= 0:
                 d = float(f.min_distance[()])
@@ -600,10 +609,13 @@ class Panel:
                 lines.append(io)
             err = m.text("error")
             if err:
-                lines.append(f"**Controller error** `{err}`")
+                lines.append(f"**Controller error** {escape(err)}")
+        guarded = self.guard.summary()
+        if guarded:
+            lines.append(guarded)
         text, t0 = self._notice
         if text and now - t0 < NOTICE_SECONDS:
-            lines.append(f"*{text}*")
+            lines.append(f"*{escape(text)}*")
         return "\n\n".join(lines)
 
     def _report_dead(self, what: str) -> None:
@@ -637,8 +649,9 @@ class Panel:
             else ("playing" if f.scenario_playing[()] else "paused")
         )
         self.scenario_text.content = (
-            f"**{e.label}** {state}: {f.scenario_time[()]:.1f} / {f.scenario_duration[()]:.1f} s"
-            + (f"\n\n{e.description}" if e.description else "")
+            f"**{escape(e.label)}** {state}: "
+            f"{f.scenario_time[()]:.1f} / {f.scenario_duration[()]:.1f} s"
+            + (f"\n\n{escape(e.description, limit=1000)}" if e.description else "")
         )
 
 
