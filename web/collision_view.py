@@ -14,6 +14,7 @@ import numpy as np
 import trimesh
 import viser
 
+from .markdown import escape
 from .scene import se3_wxyz
 from .shared_state import BASE_KINDS, Mirror
 
@@ -117,7 +118,8 @@ class CollisionView:
         if pairs:
             p = pairs[0]
             self.summary = (
-                f"**Closest pair** {p.name1} – {p.name2}: {p.distance * 1e3:.0f} mm "
+                f"**Closest pair** {escape(p.name1)} – {escape(p.name2)}: "
+                f"{p.distance * 1e3:.0f} mm "
                 f"({len(pairs)} within the influence distance)"
             )
         else:

@@ -157,14 +157,19 @@ class InputLink:
         """Two lines for the panel: who has each target, and the latency per stage."""
         if self.arbiter is None:
             return ""
+        from .markdown import escape
+
         parts = []
         for name, st in self.arbiter.status(now).items():
-            who = st.owner or "nobody"
+            # Device ids and reasons come off the network: literal text, never markup.
+            who = escape(st.owner or "nobody", limit=64)
             state = st.state if st.state != "external" else "drives it"
-            why = f" ({st.reason})" if st.reason and st.state == "hold" else ""
-            parts.append(f"{name}: {who} {state}{why}")
+            why = f" ({escape(st.reason, limit=120)})" if st.reason and st.state == "hold" else ""
+            parts.append(f"{escape(name)}: {who} {escape(state)}{why}")
         drops = sum(self.server.dropped.values())
-        head = f"**Inputs** {self.endpoint} · {self.server.accepted} accepted, {drops} dropped"
+        head = (
+            f"**Inputs** {escape(self.endpoint)} · {self.server.accepted} accepted, {drops} dropped"
+        )
         lat = []
         for stage, label in (("transport", "send→recv"), ("wait", "recv→tick"),
                              ("tick", "tick→plant")):  # fmt: skip
@@ -240,4 +245,6 @@ class SessionLink:
             return ""
         t = loop.sim_time - self.started
         mb = self.recorder.bytes_written / 1e6
-        return f"**⏺ Recording** {self.path} · {t:.1f} s · {mb:.1f} MB written"
+        from .markdown import escape
+
+        return f"**⏺ Recording** {escape(self.path)} · {t:.1f} s · {mb:.1f} MB written"
