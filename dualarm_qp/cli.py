@@ -302,7 +302,8 @@ def build_parser() -> argparse.ArgumentParser:
         "--host",
         default="127.0.0.1",
         help="address to serve on; a loopback address keeps the viewer to this machine, any "
-        "other (0.0.0.0: every interface) lets anyone who can reach the port move the robot",
+        "other (0.0.0.0: every interface) needs --token, and then anyone who can reach the "
+        "port and holds the token can move the robot",
     )
     p.add_argument(
         "--port",
@@ -332,8 +333,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--token",
         default=None,
-        help="the input stream's shared secret (default: $DUALARM_QP_TOKEN, else none: "
-        "loopback only)",
+        help="the shared secret of the viewer and the input stream (default: "
+        "$DUALARM_QP_TOKEN, else none: loopback only); with one, only a browser that opens "
+        "the printed URL (it carries the token) can move the robot",
     )
     p.add_argument(
         "--record",

@@ -7,6 +7,12 @@ a separate process (:mod:`.control_process`), so nothing here can delay a tick.
 
 Browsers come and go without touching the controller: the scene and GUI are server-wide, every
 client sees the same robot, and a client that connects late gets the current state.
+
+Who may move the robot: on a loopback address, any browser on this machine. Off loopback the
+viewer needs a shared token (``--token`` or ``$DUALARM_QP_TOKEN``, the input stream's) and
+refuses to start without one; the URL it prints carries the token to the browser's websocket,
+and a browser that connects without it sees the robot but cannot move anything
+(:class:`~.guard.PanelGuard` refuses and counts its messages).
 """
 
 from __future__ import annotations
@@ -51,7 +57,8 @@ def exposure_warning(host: str, port: int) -> str | None:
     where = "every interface" if host.strip() in ALL_INTERFACES else repr(host)
     return (
         f"warning: serving on {where}, not a loopback address: anyone who can reach port "
-        f"{port} can move the robot (--host 127.0.0.1 keeps it to this machine)"
+        f"{port} and holds the token can move the robot (--host 127.0.0.1 keeps it to this "
+        "machine)"
     )
 
 
@@ -123,7 +130,9 @@ class WebApp:
         record_folder: str | Path | None = None,
     ):
         """``input_port``: the device stream's port (0: any free one; None: no stream);
-        ``token``: its shared secret (needed off loopback; default ``$DUALARM_QP_TOKEN``);
+        ``token``: the shared secret of the viewer and the stream (needed off loopback, for
+        either; default ``$DUALARM_QP_TOKEN``): with one, a browser must present it to move
+        anything (:attr:`open_url` carries it);
         ``record``: a folder to record a session into from the start; ``record_folder``:
         where the panel's Record button puts sessions (default: ``record``, else
         ``runs/sessions``)."""
@@ -132,11 +141,14 @@ class WebApp:
         from dualarm_qp.plant import PLANTS
 
         self.io: dict = {"record": None}
+        secret = resolve_token(token, "argument '--token'")
+        # Before anything is bound: a viewer off loopback without a token is never started.
+        require_token_off_loopback(host, secret, "argument '--host'", "--token")
+        self.token = secret.decode() if secret is not None else None
         if input_port is not None:
             from dualarm_qp.network_protocol import check_port as check_zmq_port
 
             check_zmq_port(input_port, "argument '--input-port'", allow_zero=True)
-            secret = resolve_token(token, "argument '--token'")
             require_token_off_loopback(input_host, secret, "argument '--input-host'", "--token")
             self.io.update(
                 input_host=input_host,
@@ -160,9 +172,6 @@ class WebApp:
         self.preset = system
         self.system = dq.load_system(system, base=base)  # validates the preset, for the scene
         self.host = host
-        warning = exposure_warning(host, self.requested_port)
-        if warning:
-            log.warning(warning)
         self.rate = float(rate)
         self.priority = priority
         self.verbose = verbose
@@ -171,6 +180,7 @@ class WebApp:
         self.proc: ControlProcess | None = None
         self.scene = None
         self.panel = None
+        self.guard = None
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self.publish_count = 0
@@ -181,6 +191,7 @@ class WebApp:
         import viser
 
         from .camera import CameraFramer
+        from .guard import PanelGuard
         from .gui import Panel
         from .scenarios import list_scenarios
         from .scene import Scene
@@ -202,6 +213,13 @@ class WebApp:
         )
         self.proc.start()
         self.server = viser.ViserServer(host=self.host, port=self.requested_port, verbose=False)
+        # Bound now (viser binds in its constructor): only now is the warning true.
+        warning = exposure_warning(self.host, self.port)
+        if warning:
+            log.warning(warning)
+        # The gate goes in before any control exists: no message reaches viser unchecked.
+        self.guard = PanelGuard(self.server, token=self.token)
+        self.server.on_client_connect(self._greet)
         # A browser can ask viser for a public share link (a tunnel through viser's server);
         # its handler calls this method, looked up on the instance at call time. Refused: with
         # the link, anyone anywhere could move the robot, whatever --host says.
@@ -217,7 +235,9 @@ class WebApp:
             self.collision = CollisionView(self.server, self.preset)
         except ImportError as exc:
             log.info("no collision view: %s", exc)
-        self.panel = Panel(self.server, self.proc, self.scene, entries, self.collision)
+        self.panel = Panel(
+            self.server, self.proc, self.scene, entries, self.collision, guard=self.guard
+        )
         from .camera import FRONT_DIRECTION, VIEW_DIRECTION
 
         view = FRONT_DIRECTION if self.scene.system.one_robot else VIEW_DIRECTION
@@ -233,6 +253,22 @@ class WebApp:
             "the robot"
         )
 
+    def _greet(self, client) -> None:
+        """Tell a browser that connected without the token that it only watches."""
+        if self.guard is None or self.guard.authorized(client.client_id):
+            return
+        try:
+            client.add_notification(
+                title="View only",
+                body="This browser did not present the viewer's token: it sees the robot but "
+                "cannot move it. Open the URL the viewer printed (it carries the token).",
+                color="yellow",
+                with_close_button=True,
+                auto_close_seconds=None,
+            )
+        except Exception:  # a client that left mid-call is not our problem
+            pass
+
     @property
     def port(self) -> int:
         """The port viser actually bound (it moves up from the requested one if busy)."""
@@ -240,7 +276,16 @@ class WebApp:
 
     @property
     def url(self) -> str:
+        """The server's URL, without the token."""
         return viewer_url(self.host, self.port)
+
+    @property
+    def open_url(self) -> str:
+        """The URL to open in a browser: :attr:`url`, with the token (if any) for the
+        browser's websocket (:func:`~.guard.url_with_token`)."""
+        from .guard import url_with_token
+
+        return url_with_token(self.url, self.token)
 
     def wait_ready(self, timeout: float = 60.0) -> bool:
         return self.proc.wait_ready(timeout)
@@ -328,7 +373,8 @@ def main(args: argparse.Namespace) -> int:
     # Everything from start() on is inside the try: a Ctrl-C the moment the URL is printed
     # (or while starting) must still stop the control process and free the shared memory.
     try:
-        url = app.start()
+        app.start()
+        url = app.open_url
         started = True
         if app.requested_port and app.port != app.requested_port:
             print(

@@ -24,13 +24,29 @@ import zstandard
 
 
 class ViserClient:
-    """Connect to a running viser server at ``url`` (``http://`` or ``ws://``)."""
+    """Connect to a running viser server at ``url`` (``http://`` or ``ws://``; the viewer's
+    printed URL with ``?websocket=`` works too). ``token``: presented as ``?token=`` on the
+    websocket URL, as a browser opening the printed URL does."""
 
-    def __init__(self, url: str, timeout: float = 10.0, image_size: tuple[int, int] = (800, 600)):
+    def __init__(
+        self,
+        url: str,
+        timeout: float = 10.0,
+        image_size: tuple[int, int] = (800, 600),
+        token: str | None = None,
+    ):
+        import urllib.parse
+
         import viser
         from websockets.sync.client import connect
 
-        ws_url = url.replace("http://", "ws://").replace("https://", "wss://")
+        given = urllib.parse.parse_qs(urllib.parse.urlsplit(url).query).get("websocket")
+        ws_url = (
+            given[0] if given else url.replace("http://", "ws://").replace("https://", "wss://")
+        )
+        if token is not None:
+            base = ws_url.split("?", 1)[0].rstrip("/")
+            ws_url = f"{base}/?{urllib.parse.urlencode({'token': token})}"
         self.ws = connect(
             ws_url,
             subprotocols=[f"viser-v{viser.__version__}"],
