@@ -238,19 +238,23 @@ def test_exposure_warning_for_every_non_loopback_host(host, loopback):
         assert warning is None
     else:
         assert warning is not None and "\n" not in warning
-        assert "anyone who can reach port 8080 can move the robot" in warning
+        assert "anyone who can reach port 8080 and holds the token can move the robot" in warning
 
 
-def test_web_app_warns_once_for_a_public_host_without_binding_it(caplog):
+def test_web_app_off_loopback_needs_a_token_and_warns_only_once_bound(caplog, monkeypatch):
     from dualarm_qp.web.app import WebApp
 
+    from dualarm_qp.errors import DualArmError
+
+    monkeypatch.delenv("DUALARM_QP_TOKEN", raising=False)
     caplog.set_level(logging.WARNING, logger="dualarm_qp.web")
     WebApp(host="127.0.0.1", port=0, verbose=False)  # constructed only: nothing is bound
+    with pytest.raises(DualArmError, match="'--host'.*--token"):
+        WebApp(host="0.0.0.0", port=0, verbose=False)
+    app = WebApp(host="0.0.0.0", port=0, verbose=False, token="t")
+    # No warning yet: it is printed once the server is bound (in start()), so it never
+    # announces a server that failed to start.
     assert not caplog.records
-    app = WebApp(host="0.0.0.0", port=0, verbose=False)
-    warnings = [r.getMessage() for r in caplog.records]
-    assert len(warnings) == 1 and "every interface" in warnings[0]
-    assert "can move the robot" in warnings[0]
     assert app.server is None and app.proc is None  # still nothing started
 
 
@@ -273,7 +277,7 @@ def test_bad_port_and_host_are_clear_errors_before_anything_starts(capsys):
     )
     # 192.0.2.1 is TEST-NET-1: no machine has it, so it cannot be bound (viser would retry a
     # thousand ports and then wait for ever).
-    app = WebApp(host="192.0.2.1", port=0, verbose=False)
+    app = WebApp(host="192.0.2.1", port=0, verbose=False, token="t")  # off loopback: a token
     with pytest.raises(DualArmError, match="argument '--host': cannot serve on '192.0.2.1'"):
         app.start()
     assert app.proc is None and app.server is None

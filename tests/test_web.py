@@ -795,7 +795,10 @@ def test_bad_gui_values_are_ignored_with_a_log_line(app, client, caplog):
     client.set_value("Spin A's joint six (rev/s)", float("inf"))
     g = _state(app).f.rel_goal.copy()
     client.drag(REL, [([np.nan, 0.0, 0.0], [1.0, 0, 0, 0]), (g[:3], [0.0, 0, 0, 0])])
-    _wait(lambda: caplog.text.count("ignored bad GUI value") >= 5, 5.0, "five log lines")
+    # Dropped by the guard before viser applied them, each counted (tests/test_hostile_panel.py
+    # covers every class); the log has one line per burst, so at least one.
+    _wait(lambda: app.guard.dropped >= 6, 5.0, "six values dropped")
+    assert "ignored bad GUI value" in caplog.text
     time.sleep(0.3)
     assert app.proc.alive
     assert _state(app).f.tick[()] > tick0 + 100  # still ticking

@@ -109,7 +109,8 @@ def check_host(host: str) -> None:
 
 
 class WebApp:
-    """The whole viewer. ``start()`` returns the real URL (viser may move off a busy port)."""
+    """The whole viewer. ``start()`` returns the URL to open: the real one (viser may move off
+    a busy port), with the token if there is one (:attr:`open_url`)."""
 
     def __init__(
         self,
@@ -244,7 +245,7 @@ class WebApp:
         self.framer = CameraFramer(self.server, self.scene.framing_points, direction=view)
         self._thread = threading.Thread(target=self._publish_loop, name="publisher", daemon=True)
         self._thread.start()
-        return self.url
+        return self.open_url
 
     @staticmethod
     def _refuse_share_url(*args, **kwargs) -> None:
@@ -373,8 +374,7 @@ def main(args: argparse.Namespace) -> int:
     # Everything from start() on is inside the try: a Ctrl-C the moment the URL is printed
     # (or while starting) must still stop the control process and free the shared memory.
     try:
-        app.start()
-        url = app.open_url
+        url = app.start()
         started = True
         if app.requested_port and app.port != app.requested_port:
             print(
