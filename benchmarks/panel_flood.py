@@ -5,9 +5,9 @@ port, a token), waits until it is settled, then a separate process connects with
 sends ``--messages`` malformed values as fast as it can (a bool to the spin slider, None to
 the collision checkbox, 1e300 to a gizmo, an unknown id, an undecodable message, in turn),
 and a second one, without the token, as many valid ones. It prints the control loop's rate
-before and during the flood (ticks over wall time, from the state block), how long the viewer took to
-drop them all, the counts, and the gate's own cost per message (measured in-process on the
-same message kinds). Nothing may move: the script says whether q moved.
+before and during the flood (ticks over wall time, from the state block), how long the viewer
+took to drop them all, the counts, and the gate's own cost per message (measured in-process
+on the same message kinds). Nothing may move: the script says whether q moved.
 """
 
 from __future__ import annotations
@@ -93,8 +93,11 @@ def main() -> int:
         q0 = m.f.q[: int(m.f.nq[()])].copy()
         tick0, t0 = int(m.f.tick[()]), time.perf_counter()
         procs = [
-            subprocess.Popen([sys.executable, "-c", SENDER, app.url, tok, str(args.messages)],
-                             stdout=subprocess.PIPE, text=True)
+            subprocess.Popen(
+                [sys.executable, "-c", SENDER, app.url, tok, str(args.messages)],
+                stdout=subprocess.PIPE,
+                text=True,
+            )
             for tok in (token, "")
         ]
         target = 2 * args.messages
