@@ -7,7 +7,9 @@ the collision checkbox, 1e300 to a gizmo, an unknown id, an undecodable message,
 and a second one, without the token, as many valid ones. It prints the control loop's rate
 before and during the flood (ticks over wall time, from the state block), how long the viewer
 took to drop them all, the counts, and the gate's own cost per message (measured in-process
-on the same message kinds). Nothing may move: the script says whether q moved.
+on the same message kinds). A third client, with the token, presses Hold once 500 values
+have been dropped: the script gives the time until the control process has it. Nothing else
+may move: the script says whether q moved.
 """
 
 from __future__ import annotations
@@ -100,6 +102,17 @@ def main() -> int:
             )
             for tok in (token, "")
         ]
+        from dualarm_qp.web.client import ViserClient
+
+        operator = ViserClient(app.url, token=token)  # a third browser, pressing Hold mid-flood
+        operator.uuid("Hold (E-stop)")
+        while app.guard.dropped < 500 and time.perf_counter() - t0 < 120:
+            time.sleep(0.001)  # until the flood is well under way
+        t_hold = time.perf_counter()
+        operator.click("Hold (E-stop)")
+        while app.proc.read().f.hold[()] != 1 and time.perf_counter() - t_hold < 120:
+            time.sleep(0.001)
+        hold_s = time.perf_counter() - t_hold
         target = 2 * args.messages
         while time.perf_counter() - t0 < 120:
             counts, refused = app.guard.snapshot()
@@ -110,7 +123,9 @@ def main() -> int:
         m = app.proc.read()
         ticks = int(m.f.tick[()]) - tick0
         sent = [float(p.communicate(timeout=60)[0].split()[0]) for p in procs]
-        dq = float(np.abs(m.f.q[: q0.size] - q0).max())
+        dq = float(np.abs(m.f.q[: q0.size] - q0).max())  # with Hold on from mid-flood
+        operator.click("Release hold")
+        operator.close()
         counts, refused = app.guard.snapshot()
         out = {
             "messages": target,
@@ -120,6 +135,7 @@ def main() -> int:
             "loop_ticks_per_s_during": round(ticks / t_done, 1),
             "dropped": sum(counts.values()),
             "refused": sum(refused.values()),
+            "hold_during_flood_s": round(hold_s, 3),
             "max_abs_dq": dq,
             "gate_us_per_message": round(gate_cost(app), 2),
         }

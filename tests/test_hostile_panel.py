@@ -546,3 +546,30 @@ def test_the_panel_escapes_every_external_string(app):
         link.close()
     assert not UNESCAPED.search(lines) and "\\<script\\>" in lines
     assert "](" not in lines and "\\*\\*\\[a\\]\\(javascript" in lines
+
+
+@pytest.mark.browser
+def test_a_real_browser_moves_the_robot_only_from_the_printed_url(app):
+    """Chromium on the plain URL clicks Hold: refused, no hold. On the printed URL (the
+    token through viser's ?websocket= parameter): Hold and Release take effect."""
+    from dualarm_qp.web.screenshot import CHROMIUM, ViewerPage
+
+    if not Path(CHROMIUM).exists():
+        if os.environ.get("DUALARM_REQUIRE_BROWSER") == "1":
+            pytest.fail(f"{CHROMIUM} is missing and DUALARM_REQUIRE_BROWSER=1")
+        pytest.skip(f"{CHROMIUM} is missing")
+
+    def refused_updates() -> int:
+        return app.guard.snapshot()[1].get("GuiUpdateMessage", 0)
+
+    r0 = refused_updates()
+    with ViewerPage(app.url, timeout=90.0) as viewer:
+        viewer.page.get_by_text("Hold (E-stop)").click()
+        _wait(lambda: refused_updates() > r0, 30.0, "the click refused")
+        time.sleep(0.5)
+        assert snapshot(app)["hold"] == 0
+    with ViewerPage(app.open_url, timeout=90.0) as viewer:
+        viewer.page.get_by_text("Hold (E-stop)").click()
+        _wait(lambda: snapshot(app)["hold"] == 1, 30.0, "the hold applied")
+        viewer.page.get_by_text("Release hold").click()
+        _wait(lambda: snapshot(app)["hold"] == 0, 30.0, "the hold released")
