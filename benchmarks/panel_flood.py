@@ -7,7 +7,7 @@ the collision checkbox, 1e300 to a gizmo, an unknown id, an undecodable message,
 and a second one, without the token, as many valid ones. It prints the control loop's rate
 before and during the flood (ticks over wall time, from the state block), how long the viewer
 took to drop them all, the counts, and the gate's own cost per message (measured in-process
-on the same message kinds). A third client, with the token, presses Hold once 500 values
+on the same message kinds). A third client, with the token, presses Hold once 20 values
 have been dropped: the script gives the time until the control process has it. Nothing else
 may move: the script says whether q moved.
 """
@@ -41,10 +41,15 @@ SENDER = textwrap.dedent(
     if token is None:  # the unauthenticated sender sends valid values
         kinds = [("GuiUpdateMessage", dict(uuid=spin, updates={"value": 1.0}))]
     t0 = time.perf_counter()
-    for i in range(n):
-        t, f = kinds[i % len(kinds)]
-        c.send(t, **f)
-    print(time.perf_counter() - t0, flush=True)
+    sent = 0
+    try:
+        for i in range(n):
+            t, f = kinds[i % len(kinds)]
+            c.send(t, **f)
+            sent += 1
+    except Exception:  # the viewer cut us off
+        pass
+    print(time.perf_counter() - t0, sent, flush=True)
     time.sleep(1.0)
     c.close()
     """
@@ -106,35 +111,39 @@ def main() -> int:
 
         operator = ViserClient(app.url, token=token)  # a third browser, pressing Hold mid-flood
         operator.uuid("Hold (E-stop)")
-        while app.guard.dropped < 500 and time.perf_counter() - t0 < 120:
+        while app.guard.dropped < 20 and time.perf_counter() - t0 < 120:
             time.sleep(0.001)  # until the flood is well under way
         t_hold = time.perf_counter()
         operator.click("Hold (E-stop)")
         while app.proc.read().f.hold[()] != 1 and time.perf_counter() - t_hold < 120:
             time.sleep(0.001)
         hold_s = time.perf_counter() - t_hold
-        target = 2 * args.messages
-        while time.perf_counter() - t0 < 120:
+        answers = [p.communicate(timeout=120)[0].split() for p in procs]
+        seen, t_seen = -1, time.perf_counter()
+        while time.perf_counter() - t_seen < 1.0:  # until the counts stand still for 1 s
             counts, refused = app.guard.snapshot()
-            if sum(counts.values()) + sum(refused.values()) >= target:
-                break
+            n = sum(counts.values()) + sum(refused.values()) + app.guard.after_cut
+            if n != seen:
+                seen, t_seen = n, time.perf_counter()
             time.sleep(0.01)
-        t_done = time.perf_counter() - t0
+        t_done = t_seen - t0
         m = app.proc.read()
         ticks = int(m.f.tick[()]) - tick0
-        sent = [float(p.communicate(timeout=60)[0].split()[0]) for p in procs]
         dq = float(np.abs(m.f.q[: q0.size] - q0).max())  # with Hold on from mid-flood
         operator.click("Release hold")
         operator.close()
         counts, refused = app.guard.snapshot()
         out = {
-            "messages": target,
-            "send_s": [round(s, 3) for s in sent],
-            "all_dropped_after_s": round(t_done, 3),
+            "messages_offered": 2 * args.messages,
+            "sent_before_cut_off": [int(a[1]) for a in answers],
+            "send_s": [round(float(a[0]), 3) for a in answers],
+            "all_checked_after_s": round(t_done, 3),
             "loop_ticks_per_s_before": round(baseline, 1),
             "loop_ticks_per_s_during": round(ticks / t_done, 1),
             "dropped": sum(counts.values()),
             "refused": sum(refused.values()),
+            "disconnected": app.guard.disconnected,
+            "dropped_after_cut_off": app.guard.after_cut,
             "hold_during_flood_s": round(hold_s, 3),
             "max_abs_dq": dq,
             "gate_us_per_message": round(gate_cost(app), 2),

@@ -65,8 +65,9 @@ def _wait(pred, timeout=10.0, what="condition"):
     raise AssertionError(f"timed out waiting for {what}")
 
 
-def send(url: str, commands: list[dict], token: str | None = TOKEN) -> list[str]:
-    """Run the hostile browser with these commands; its answers ('ok' per command)."""
+def send(url: str, commands: list[dict], token: str | None = TOKEN, strict: bool = True) -> list:
+    """Run the hostile browser with these commands; its answers ('ok' per command, checked
+    unless not ``strict``: a browser the viewer cut off gets errors)."""
     lines = [json.dumps(c) for c in [*commands, {"op": "sleep", "seconds": 0.3}]]
     argv = [sys.executable, str(SENDER), url] + ([token] if token is not None else [])
     out = subprocess.run(
@@ -80,7 +81,8 @@ def send(url: str, commands: list[dict], token: str | None = TOKEN) -> list[str]
     answers = out.stdout.split("\n")
     assert out.returncode == 0, out.stderr[-2000:]
     assert answers[0] == "ready", out.stdout + out.stderr[-2000:]
-    assert answers[1 : 1 + len(lines)] == ["ok"] * len(lines), out.stdout
+    if strict:
+        assert answers[1 : 1 + len(lines)] == ["ok"] * len(lines), out.stdout
     return answers
 
 
@@ -348,6 +350,34 @@ def test_unknown_ids_other_properties_and_inert_controls_are_dropped(app):
     assert_unmoved(app, before)
 
 
+def test_a_hidden_gizmo_cannot_be_dragged(app):
+    before = snapshot(app)
+    key = ("A's world target", "hidden")
+    c0 = counts_now(app, [key])
+    g = [float(x) for x in before["ref_goal"]]
+    app.scene.reference_gizmo.visible = False  # as when its task is off
+    try:
+        send(
+            app.url,
+            [
+                {
+                    "op": "raw",
+                    "type": "TransformControlsDragStartMessage",
+                    "fields": {"name": REF, "owner": ""},
+                },
+                {
+                    "op": "raw",
+                    "type": "TransformControlsUpdateMessage",
+                    "fields": {"name": REF, "position": g[:3], "wxyz": g[3:], "owner": ""},
+                },
+            ],
+        )
+        expect_counts(app, c0, {key: 2})
+    finally:
+        app.scene.reference_gizmo.visible = True
+    assert_unmoved(app, before)
+
+
 def test_messages_viser_cannot_decode_are_dropped_and_the_browser_stays(app):
     """A None pose, a missing field, an unknown message type: viser's decoder raises on each
     (it used to close the connection with a traceback); now each is counted and dropped, and
@@ -357,14 +387,17 @@ def test_messages_viser_cannot_decode_are_dropped_and_the_browser_stays(app):
     last = ("Hold (E-stop)", "not a click")
     c0 = counts_now(app, [undecodable, last])
     gizmo = {"name": REL, "position": None, "wxyz": [1.0, 0.0, 0.0, 0.0], "owner": ""}
-    send(app.url, [
-        {"op": "raw", "type": "TransformControlsUpdateMessage", "fields": gizmo},
-        {"op": "raw", "type": "TransformControlsUpdateMessage", "fields": {"name": REL}},
-        {"op": "raw", "type": "GuiUpdateMessage", "fields": {"updates": {"value": 1.0}}},
-        {"op": "raw", "type": "NoSuchMessage", "fields": {"value": 1}},
-        {"op": "drag", "name": REL, "position": ["a", 0.0, 0.0], "wxyz": "wxyz"},
-        {"op": "set", "label": "Hold (E-stop)", "value": 0},
-    ])  # fmt: skip
+    send(
+        app.url,
+        [
+            {"op": "raw", "type": "TransformControlsUpdateMessage", "fields": gizmo},
+            {"op": "raw", "type": "TransformControlsUpdateMessage", "fields": {"name": REL}},
+            {"op": "raw", "type": "GuiUpdateMessage", "fields": {"updates": {"value": 1.0}}},
+            {"op": "raw", "type": "NoSuchMessage", "fields": {"value": 1}},
+            {"op": "drag", "name": REL, "position": ["a", 0.0, 0.0], "wxyz": "wxyz"},
+            {"op": "set", "label": "Hold (E-stop)", "value": 0},
+        ],
+    )
     expect_counts(app, c0, {undecodable: 5, last: 1})
     assert_unmoved(app, before)
 
@@ -457,6 +490,27 @@ def test_a_browser_without_the_token_cannot_move_anything(app, token):
     time.sleep(0.5)
     assert_unmoved(app, before)
     assert app.server._share_tunnel is None
+
+
+def test_a_flooding_browser_is_disconnected(app):
+    """Without the token, REFUSE_LIMIT messages; with it, DROP_LIMIT bad values in a second:
+    cut off (each message costs the event loop that serves every browser's Hold)."""
+    from dualarm_qp.web.guard import DROP_LIMIT, REFUSE_LIMIT
+
+    before = snapshot(app)
+    spin = "Spin A's joint six (rev/s)"
+    d0 = app.guard.disconnected
+    send(
+        app.url,
+        [{"op": "set", "label": spin, "value": 1.0}] * (2 * REFUSE_LIMIT),
+        token=None,
+        strict=False,
+    )
+    _wait(lambda: app.guard.disconnected == d0 + 1, 10.0, "the refused browser cut off")
+    send(app.url, [{"op": "set", "label": spin, "value": True}] * (3 * DROP_LIMIT), strict=False)
+    _wait(lambda: app.guard.disconnected == d0 + 2, 10.0, "the flooding browser cut off")
+    assert_unmoved(app, before)
+    assert "flooding browsers disconnected" in app.guard.summary()
 
 
 def test_a_browser_with_the_token_moves_the_robot(app):

@@ -20,6 +20,10 @@ the raw message:
   control and reason (:attr:`counts`), logged once per burst, and the sender's widget is put
   back to the last good value (the server's, which the drop left untouched).
 
+A browser that floods (:data:`REFUSE_LIMIT` messages without the token, or
+:data:`DROP_LIMIT` bad values within a second) is disconnected: each of its messages costs
+viser's event loop, which also carries the other browsers' Hold button.
+
 Everything here runs on viser's event loop, in the order the messages arrived, and costs a
 few microseconds per message.
 """
@@ -48,6 +52,12 @@ FLOOR_CENTRE = (0.6, 0.0)
 BASE_Z = 0.5  # m: how far a planar base gizmo may sit off the floor
 PASSIVE = frozenset({"ViewerCameraMessage", "GetRenderResponseMessage"})  # nothing moves
 TOKEN_PARAM = "token"
+# A browser without the token that sends this many messages other than its camera, or one with
+# it that sends this many bad values within a second, is disconnected: every message costs
+# viser's event loop (decode, dispatch) before the gate sees it, and that loop also serves the
+# other browsers' Hold button. A real browser sends no bad values, and 20-60 drags a second.
+REFUSE_LIMIT = 20
+DROP_LIMIT = 50  # bad values per second
 RAW_CHECKED = frozenset({"TransformControlsUpdateMessage"})  # checked as sent, not as decoded
 
 
@@ -221,6 +231,11 @@ class PanelGuard:
         self._authorized: dict[int, bool] = {}
         self._last_log: dict[str, float] = {}
         self._quiet: collections.Counter[str] = collections.Counter()
+        self._refused_by: collections.Counter[int] = collections.Counter()
+        self._drops_by: dict[int, collections.deque] = {}
+        self.disconnected = 0  # browsers cut off for flooding
+        self._cut: set[int] = set()
+        self.after_cut = 0  # messages of disconnected browsers, dropped unchecked
         ws = getattr(server, "_websock_server", None)
         inner = getattr(ws, "_handle_incoming_message", None)
         live = getattr(ws, "_live_connections", None)
@@ -287,12 +302,21 @@ class PanelGuard:
 
     # -- the gate ------------------------------------------------------------------------------
     async def _gate(self, client_id, message) -> None:
+        if client_id in self._cut:
+            # Cut off: its backlog (sent before the close reached it) is dropped at the least
+            # cost, without a check, a log line or a revert.
+            with self._lock:
+                self.after_cut += 1
+            return
         kind = type(message).__name__
         if isinstance(message, Undecodable):
             kind = "undecodable message"
         if kind not in PASSIVE and not self.authorized(client_id):
             with self._lock:
                 self.refused[kind] += 1
+            self._refused_by[client_id] += 1
+            if self._refused_by[client_id] >= REFUSE_LIMIT:
+                self._disconnect(client_id, f"{REFUSE_LIMIT} messages without the token")
             self._log(
                 "refused",
                 f"refused a {kind} from a browser without the token (client {client_id})",
@@ -303,6 +327,13 @@ class PanelGuard:
             label, reason = why
             with self._lock:
                 self.counts[(label, reason)] += 1
+            recent = self._drops_by.setdefault(client_id, collections.deque())
+            now = self.clock()
+            recent.append(now)
+            while recent and now - recent[0] > 1.0:
+                recent.popleft()
+            if len(recent) >= DROP_LIMIT:
+                self._disconnect(client_id, f"{DROP_LIMIT} bad values within a second")
             self._log(
                 "dropped",
                 f"ignored bad GUI value for {label}: {reason} ({_short(message)}); "
@@ -345,14 +376,38 @@ class PanelGuard:
                 why = ctl.check(sent.get("position"), sent.get("wxyz"))
             else:
                 why = ctl.check(message.position, message.wxyz)
+            why = why or _inert(ctl.handle)
             return (ctl.label, why) if why else None
         if kind in ("TransformControlsDragStartMessage", "TransformControlsDragEndMessage"):
-            if message.name not in self._gizmos:
+            ctl = self._gizmos.get(message.name)
+            if ctl is None:
                 return ("an unknown gizmo", "unknown id")
-            return None
+            # An end always passes: a drag whose gizmo was hidden meanwhile must still end.
+            why = _inert(ctl.handle) if kind == "TransformControlsDragStartMessage" else None
+            return (ctl.label, why) if why else None
         if kind in ("FileTransferStartUpload", "FileTransferPart", "SceneNodeDragMessage"):
             return ("an unknown control", "unknown id")  # the panel has none of these
         return None
+
+    def _disconnect(self, client_id, why: str) -> None:
+        """Close a flooding browser's websocket (its queued messages are still checked)."""
+        import asyncio
+
+        conn = self._ws._live_connections.get(client_id)
+        if conn is None or client_id in self._cut:
+            return
+        self._cut.add(client_id)
+        with self._lock:
+            self.disconnected += 1
+        log.warning("disconnected browser %s: %s", client_id, why)
+        asyncio.get_running_loop().create_task(conn.close(1008, why))
+        if len(self._drops_by) > 1000 or len(self._refused_by) > 1000:  # forget the gone ones
+            live = self._ws._live_connections
+            self._drops_by = {k: v for k, v in self._drops_by.items() if k in live}
+            self._refused_by = collections.Counter(
+                {k: v for k, v in self._refused_by.items() if k in live}
+            )
+            self._cut = {k for k in self._cut if k in live}  # (ids are never reused)
 
     def _revert(self, message) -> None:
         """Put the sender's widget back: send the server's value (the last good one)."""
@@ -399,6 +454,7 @@ class PanelGuard:
         counts, refused = self.snapshot()
         if not counts and not refused:
             return ""
+        cut = self.disconnected
         parts = []
         if counts:
             top = sorted(counts.items(), key=lambda kv: -kv[1])
@@ -409,6 +465,8 @@ class PanelGuard:
         if refused:
             n = sum(refused.values())
             parts.append(f"**⚠ Refused** {n} messages from browsers without the token")
+        if cut:
+            parts.append(f"{cut} flooding browsers disconnected")
         return " · ".join(parts)
 
 
