@@ -384,8 +384,9 @@ def test_messages_viser_cannot_decode_are_dropped_and_the_browser_stays(app):
     the same connection's next message still arrives (the last, counted as a bad value)."""
     before = snapshot(app)
     undecodable = ("a message", "undecodable")
+    malformed = ("a message", "malformed")
     last = ("Hold (E-stop)", "not a click")
-    c0 = counts_now(app, [undecodable, last])
+    c0 = counts_now(app, [undecodable, malformed, last])
     gizmo = {"name": REL, "position": None, "wxyz": [1.0, 0.0, 0.0, 0.0], "owner": ""}
     send(
         app.url,
@@ -394,11 +395,12 @@ def test_messages_viser_cannot_decode_are_dropped_and_the_browser_stays(app):
             {"op": "raw", "type": "TransformControlsUpdateMessage", "fields": {"name": REL}},
             {"op": "raw", "type": "GuiUpdateMessage", "fields": {"updates": {"value": 1.0}}},
             {"op": "raw", "type": "NoSuchMessage", "fields": {"value": 1}},
+            {"op": "raw", "type": "GuiUpdateMessage", "fields": {"uuid": [1], "updates": {}}},
             {"op": "drag", "name": REL, "position": ["a", 0.0, 0.0], "wxyz": "wxyz"},
             {"op": "set", "label": "Hold (E-stop)", "value": 0},
         ],
     )
-    expect_counts(app, c0, {undecodable: 5, last: 1})
+    expect_counts(app, c0, {undecodable: 5, malformed: 1, last: 1})
     assert_unmoved(app, before)
 
 

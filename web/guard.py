@@ -322,7 +322,10 @@ class PanelGuard:
                 f"refused a {kind} from a browser without the token (client {client_id})",
             )
             return
-        why = self._check(kind, message)
+        try:
+            why = self._check(kind, message)
+        except Exception as exc:  # e.g. a list for an id (unhashable): malformed, not a crash
+            why = ("a message", f"malformed ({type(exc).__name__})")
         if why is not None:
             label, reason = why
             with self._lock:
