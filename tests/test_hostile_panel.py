@@ -620,6 +620,7 @@ def test_a_real_browser_moves_the_robot_only_from_the_printed_url(app):
 
     r0 = refused_updates()
     with ViewerPage(app.url, timeout=90.0) as viewer:
+        viewer.page.get_by_text("View only").wait_for()  # it is told it only watches
         viewer.page.get_by_text("Hold (E-stop)").click()
         _wait(lambda: refused_updates() > r0, 30.0, "the click refused")
         time.sleep(0.5)
@@ -627,5 +628,6 @@ def test_a_real_browser_moves_the_robot_only_from_the_printed_url(app):
     with ViewerPage(app.open_url, timeout=90.0) as viewer:
         viewer.page.get_by_text("Hold (E-stop)").click()
         _wait(lambda: snapshot(app)["hold"] == 1, 30.0, "the hold applied")
+        assert viewer.page.get_by_text("View only").count() == 0
         viewer.page.get_by_text("Release hold").click()
         _wait(lambda: snapshot(app)["hold"] == 0, 30.0, "the hold released")
