@@ -381,6 +381,14 @@ def main(args: argparse.Namespace) -> int:
                 f"dualarm-qp web: port {app.requested_port} is busy; using {app.port}", flush=True
             )
         print(f"dualarm-qp web: open {url}  (Ctrl-C stops)", flush=True)
+        if app.token is not None and app.host.strip() in ALL_INTERFACES:
+            # The page hands its ?websocket= address to the browser verbatim: both must name
+            # an address of this machine that the other machine can reach.
+            print(
+                "dualarm-qp web: from another machine, put this machine's address in place of "
+                "'localhost', in both places of that URL",
+                flush=True,
+            )
         if not app.wait_ready(60.0):
             log.error("the control process did not start: %s", app.proc.read().text("error"))
         while not stop.wait(0.5):
