@@ -7,6 +7,12 @@ a separate process (:mod:`.control_process`), so nothing here can delay a tick.
 
 Browsers come and go without touching the controller: the scene and GUI are server-wide, every
 client sees the same robot, and a client that connects late gets the current state.
+
+Who may move the robot: on a loopback address, any browser on this machine. Off loopback the
+viewer needs a shared token (``--token`` or ``$DUALARM_QP_TOKEN``, the input stream's) and
+refuses to start without one; the URL it prints carries the token to the browser's websocket,
+and a browser that connects without it sees the robot but cannot move anything
+(:class:`~.guard.PanelGuard` refuses and counts its messages).
 """
 
 from __future__ import annotations
@@ -51,7 +57,8 @@ def exposure_warning(host: str, port: int) -> str | None:
     where = "every interface" if host.strip() in ALL_INTERFACES else repr(host)
     return (
         f"warning: serving on {where}, not a loopback address: anyone who can reach port "
-        f"{port} can move the robot (--host 127.0.0.1 keeps it to this machine)"
+        f"{port} and holds the token can move the robot (--host 127.0.0.1 keeps it to this "
+        "machine)"
     )
 
 
@@ -102,7 +109,8 @@ def check_host(host: str) -> None:
 
 
 class WebApp:
-    """The whole viewer. ``start()`` returns the real URL (viser may move off a busy port)."""
+    """The whole viewer. ``start()`` returns the URL to open: the real one (viser may move off
+    a busy port), with the token if there is one (:attr:`open_url`)."""
 
     def __init__(
         self,
@@ -123,7 +131,9 @@ class WebApp:
         record_folder: str | Path | None = None,
     ):
         """``input_port``: the device stream's port (0: any free one; None: no stream);
-        ``token``: its shared secret (needed off loopback; default ``$DUALARM_QP_TOKEN``);
+        ``token``: the shared secret of the viewer and the stream (needed off loopback, for
+        either; default ``$DUALARM_QP_TOKEN``): with one, a browser must present it to move
+        anything (:attr:`open_url` carries it);
         ``record``: a folder to record a session into from the start; ``record_folder``:
         where the panel's Record button puts sessions (default: ``record``, else
         ``runs/sessions``)."""
@@ -132,11 +142,14 @@ class WebApp:
         from dualarm_qp.plant import PLANTS
 
         self.io: dict = {"record": None}
+        secret = resolve_token(token, "argument '--token'")
+        # Before anything is bound: a viewer off loopback without a token is never started.
+        require_token_off_loopback(host, secret, "argument '--host'", "--token")
+        self.token = secret.decode() if secret is not None else None
         if input_port is not None:
             from dualarm_qp.network_protocol import check_port as check_zmq_port
 
             check_zmq_port(input_port, "argument '--input-port'", allow_zero=True)
-            secret = resolve_token(token, "argument '--token'")
             require_token_off_loopback(input_host, secret, "argument '--input-host'", "--token")
             self.io.update(
                 input_host=input_host,
@@ -160,9 +173,6 @@ class WebApp:
         self.preset = system
         self.system = dq.load_system(system, base=base)  # validates the preset, for the scene
         self.host = host
-        warning = exposure_warning(host, self.requested_port)
-        if warning:
-            log.warning(warning)
         self.rate = float(rate)
         self.priority = priority
         self.verbose = verbose
@@ -171,6 +181,7 @@ class WebApp:
         self.proc: ControlProcess | None = None
         self.scene = None
         self.panel = None
+        self.guard = None
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self.publish_count = 0
@@ -181,6 +192,7 @@ class WebApp:
         import viser
 
         from .camera import CameraFramer
+        from .guard import PanelGuard
         from .gui import Panel
         from .scenarios import list_scenarios
         from .scene import Scene
@@ -204,6 +216,13 @@ class WebApp:
         )
         self.proc.start()
         self.server = viser.ViserServer(host=self.host, port=self.requested_port, verbose=False)
+        # Bound now (viser binds in its constructor): only now is the warning true.
+        warning = exposure_warning(self.host, self.port)
+        if warning:
+            log.warning(warning)
+        # The gate goes in before any control exists: no message reaches viser unchecked.
+        self.guard = PanelGuard(self.server, token=self.token)
+        self.server.on_client_connect(self._greet)
         # A browser can ask viser for a public share link (a tunnel through viser's server);
         # its handler calls this method, looked up on the instance at call time. Refused: with
         # the link, anyone anywhere could move the robot, whatever --host says.
@@ -219,14 +238,16 @@ class WebApp:
             self.collision = CollisionView(self.server, self.preset)
         except ImportError as exc:
             log.info("no collision view: %s", exc)
-        self.panel = Panel(self.server, self.proc, self.scene, entries, self.collision)
+        self.panel = Panel(
+            self.server, self.proc, self.scene, entries, self.collision, guard=self.guard
+        )
         from .camera import FRONT_DIRECTION, VIEW_DIRECTION
 
         view = FRONT_DIRECTION if self.scene.system.one_robot else VIEW_DIRECTION
         self.framer = CameraFramer(self.server, self.scene.framing_points, direction=view)
         self._thread = threading.Thread(target=self._publish_loop, name="publisher", daemon=True)
         self._thread.start()
-        return self.url
+        return self.open_url
 
     @staticmethod
     def _refuse_share_url(*args, **kwargs) -> None:
@@ -235,6 +256,22 @@ class WebApp:
             "the robot"
         )
 
+    def _greet(self, client) -> None:
+        """Tell a browser that connected without the token that it only watches."""
+        if self.guard is None or self.guard.authorized(client.client_id):
+            return
+        try:
+            client.add_notification(
+                title="View only",
+                body="This browser did not present the viewer's token: it sees the robot but "
+                "cannot move it. Open the URL the viewer printed (it carries the token).",
+                color="yellow",
+                with_close_button=True,
+                auto_close_seconds=None,
+            )
+        except Exception:  # a client that left mid-call is not our problem
+            pass
+
     @property
     def port(self) -> int:
         """The port viser actually bound (it moves up from the requested one if busy)."""
@@ -242,7 +279,16 @@ class WebApp:
 
     @property
     def url(self) -> str:
+        """The server's URL, without the token."""
         return viewer_url(self.host, self.port)
+
+    @property
+    def open_url(self) -> str:
+        """The URL to open in a browser: :attr:`url`, with the token (if any) for the
+        browser's websocket (:func:`~.guard.url_with_token`)."""
+        from .guard import url_with_token
+
+        return url_with_token(self.url, self.token)
 
     def wait_ready(self, timeout: float = 60.0) -> bool:
         return self.proc.wait_ready(timeout)
@@ -337,6 +383,14 @@ def main(args: argparse.Namespace) -> int:
                 f"dualarm-qp web: port {app.requested_port} is busy; using {app.port}", flush=True
             )
         print(f"dualarm-qp web: open {url}  (Ctrl-C stops)", flush=True)
+        if app.token is not None and app.host.strip() in ALL_INTERFACES:
+            # The page hands its ?websocket= address to the browser verbatim: both must name
+            # an address of this machine that the other machine can reach.
+            print(
+                "dualarm-qp web: from another machine, put this machine's address in place of "
+                "'localhost', in both places of that URL",
+                flush=True,
+            )
         if not app.wait_ready(60.0):
             log.error("the control process did not start: %s", app.proc.read().text("error"))
         while not stop.wait(0.5):
