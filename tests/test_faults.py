@@ -381,12 +381,17 @@ def test_reset_mid_drag_holds_the_current_pose(systems):
     dt = 1e-2
     ctrl = dq.Controller(system, dt=dt)
     q = system.neutral()
-    q, _ = drag(ctrl, system, q, system.relative_pose(q), (0.2, 0.0, 0.0), 5, dt, False)
+    start = system.relative_pose(q)
+    q, _ = drag(ctrl, system, q, start, (0.2, 0.0, 0.0), 5, dt, False)
     here = system.relative_pose(q)
+    moved_by = np.linalg.norm(here.translation - start.translation)
+    assert moved_by > 4e-3  # the drag moved the tool (measured 4.6 mm): a reset can be told apart
     ctrl.reset()
     for _ in range(100):
         q = system.integrate(q, ctrl.step(q), dt)
-    assert np.linalg.norm(system.relative_pose(q).translation - here.translation) < 5e-3
+    # A correct reset drifts 2.5e-9 m; one that goes back to the pre-drag target (4.6 mm) or
+    # on to the last dragged one (5.4 mm) is off by the drag's scale. 10 um sits between.
+    assert np.linalg.norm(system.relative_pose(q).translation - here.translation) < 1e-5
 
 
 @pytest.mark.parametrize(("primary", "fallback"), [("daqp", "proxsuite"), ("proxsuite", "daqp")])

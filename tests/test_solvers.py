@@ -64,6 +64,13 @@ def test_warm_start_reuses_the_workspace():
     H, g, lo, hi, *_ = random_qp(rng)
     s = make_solver("proxsuite", 8)
     x1, _ = s.solve(H, g, lo, hi)
+    workspace = s._qp
     x2, _ = s.solve(H, g + 1e-3, lo, hi)  # a neighbouring tick
     assert np.abs(x1 - x2).max() < 1e-2
-    assert s._qp is not None  # kept, not rebuilt
+    assert s._qp is workspace  # kept, not rebuilt
+    # And used: started from x1, the neighbouring QP takes fewer iterations than a cold solve
+    # of it (measured 4 against 8); a solver that resets before every solve takes the same.
+    cold = make_solver("proxsuite", 8)
+    x3, _ = cold.solve(H, g + 1e-3, lo, hi)
+    assert np.abs(x2 - x3).max() < 1e-6
+    assert s.iterations < cold.iterations, (s.iterations, cold.iterations)
