@@ -47,7 +47,12 @@ def test_circle_tracking_with_feed_forward_is_sub_millimetre(systems, hierarchy,
         errors.append(np.linalg.norm(p_now - p1))
         reach = max(reach, np.linalg.norm(p_now - T0.translation))
     rms = np.sqrt(np.mean(np.square(errors)))
-    assert rms < 1e-3, f"RMS {rms * 1e3:.3f} mm"
+    # Measured (mm, fixed/omni): weighted 0.00020/0.00019 with the shipped second-order tick
+    # motion, 0.043/0.055 with first-order rows; strict 0.078/0.035, where its levels, not the
+    # tick motion, set the error (first-order rows: 0.066/0.043). Each bound sits a few times
+    # above its figure and, for weighted, well below the first-order rows'.
+    bound = 5e-6 if hierarchy == "weighted" else 2e-4
+    assert rms < bound, f"RMS {rms * 1e3:.5f} mm"
     # And it really went round the circle (diameter 0.2 m), not a trivially-passing static run.
     assert reach > 0.19
 

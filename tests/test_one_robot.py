@@ -72,6 +72,12 @@ def test_every_form_against_finite_differences_and_zero_shared_columns(name, bas
         assert np.abs(s.reference_jacobian(s.neutral())[:, shared]).max() > 0.1
 
 
+# The circle's RMS error, measured: at most 1.2e-4 mm over the presets, hierarchies and solvers
+# with the shipped second-order tick motion, 0.0117-0.0126 mm with first-order rows. 2 um is
+# well above the first and well below the second.
+CIRCLE_RMS = 2e-6
+
+
 def _circle(system, hierarchy="weighted", solver="daqp", ticks=2000, dt=1e-3):
     ctrl = dq.Controller(system, dt=dt, hierarchy=hierarchy, solver=solver)
     q = system.neutral()
@@ -102,14 +108,14 @@ def _circle(system, hierarchy="weighted", solver="daqp", ticks=2000, dt=1e-3):
 @pytest.mark.parametrize("name", ONE)
 def test_a_relative_circle_is_tracked_under_a_millimetre(name):
     rms, bad = _circle(_system(name))
-    assert rms < 1e-3 and bad == 0, (rms, bad)
+    assert rms < CIRCLE_RMS and bad == 0, (rms, bad)
 
 
 @pytest.mark.parametrize("hierarchy", ["weighted", "strict"])
 @pytest.mark.parametrize("solver", SOLVERS)
 def test_every_hierarchy_and_solver(bimanual, hierarchy, solver):
     rms, bad = _circle(bimanual, hierarchy, solver, ticks=900)
-    assert rms < 1e-3 and bad == 0, (rms, bad)
+    assert rms < CIRCLE_RMS and bad == 0, (rms, bad)
 
 
 @pytest.mark.parametrize("name", ONE)

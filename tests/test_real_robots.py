@@ -99,7 +99,9 @@ def _circle(system, ticks=2500, dt=1e-3):
 @pytest.mark.parametrize("preset", REAL)
 def test_a_relative_circle_is_tracked_under_a_millimetre(real, preset):
     rms, vbad, qbad = _circle(real[preset, "omni"])
-    assert rms < 1e-3 and vbad == 0 and qbad == 0, (rms, vbad, qbad)
+    # Measured: 8.4e-5 mm (both presets) with the shipped second-order tick motion, 0.0122 mm
+    # with first-order rows; 2 um is well above the one and well below the other.
+    assert rms < 2e-6 and vbad == 0 and qbad == 0, (rms, vbad, qbad)
 
 
 def _through_the_wrist(system):

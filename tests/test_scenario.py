@@ -230,6 +230,32 @@ def shipped_runs():
     return get
 
 
+# Bounds on the runs above (at SHORT's dt), from the measured figures (mm; each run
+# of this file at 0fd913d, and again with TickMotion.weight forced to 0):
+#   relative max, shipped second-order tick motion / first-order rows:
+#     handover_omni 0.0012 / 0.026, handover_panda_ur5 0.00047 / 0.012,
+#     handover_bimanual 0.0041 / 0.024, handover_pr2 0.00027 / 0.016, diffdrive_turn 0.025 / 0.088
+#   reference max (the tick motion does not change it): 49.9, 19.2, 14.5, 9.8, 107.5.
+# Each relative bound sits 2-11x above its figure and at least 2x below the first-order rows'
+# (a lost second-order tick motion fails); each reference bound 20% above its figure (the
+# reference task trades against the relative one and the posture: a fifth worse is a
+# regression to look at, not noise, as these runs are deterministic without a tick budget).
+RELATIVE_MAX_MM = {
+    "handover_omni": 0.006,
+    "handover_panda_ur5": 0.003,
+    "handover_bimanual": 0.01,
+    "handover_pr2": 0.003,
+    "diffdrive_turn": 0.05,
+}
+REFERENCE_MAX_MM = {
+    "handover_omni": 60.0,
+    "handover_panda_ur5": 23.0,
+    "handover_bimanual": 17.5,
+    "handover_pr2": 12.0,
+    "diffdrive_turn": 130.0,
+}
+
+
 def _clean(m):
     assert m["limit_violations"] == 0, m["violating_components"]
     assert m["solver_failures"] == 0, m["status_counts"]
@@ -238,9 +264,9 @@ def _clean(m):
 def test_handover_omni(shipped_runs):
     m = shipped_runs("handover_omni")["default"].metrics
     _clean(m)
-    assert m["relative_position_max_mm"] < 0.5
+    assert m["relative_position_max_mm"] < RELATIVE_MAX_MM["handover_omni"]
     assert m["base_a_travel_m"] > 0.5 and m["base_b_travel_m"] > 0.5  # both bases drove
-    assert m["reference_position_max_mm"] < 80.0
+    assert m["reference_position_max_mm"] < REFERENCE_MAX_MM["handover_omni"]
 
 
 def test_handover_panda_ur5(shipped_runs):
@@ -250,9 +276,9 @@ def test_handover_panda_ur5(shipped_runs):
         pytest.skip("example-robot-data is missing: pip install 'dualarm-qp[robots]'")
     m = shipped_runs("handover_panda_ur5")["default"].metrics
     _clean(m)
-    assert m["relative_position_max_mm"] < 0.5
+    assert m["relative_position_max_mm"] < RELATIVE_MAX_MM["handover_panda_ur5"]
     assert m["base_a_travel_m"] > 0.2 and m["base_b_travel_m"] > 0.2  # both bases drove
-    assert m["reference_position_max_mm"] < 50.0
+    assert m["reference_position_max_mm"] < REFERENCE_MAX_MM["handover_panda_ur5"]
 
 
 @pytest.mark.parametrize("name", ["handover_bimanual", "handover_pr2"])
@@ -264,9 +290,9 @@ def test_one_robot_hand_overs(shipped_runs, name):
     res = shipped_runs(name)["default"]
     m = res.metrics
     _clean(m)
-    assert m["relative_position_max_mm"] < 0.5 and m["task_unmet_ticks"] == 0
+    assert m["relative_position_max_mm"] < RELATIVE_MAX_MM[name] and m["task_unmet_ticks"] == 0
     assert m["base_a_travel_m"] > 0.3  # the shared base carried A's end-effector
-    assert m["reference_position_max_mm"] < 30.0
+    assert m["reference_position_max_mm"] < REFERENCE_MAX_MM[name]
     q = res.log.q
     lift = 3  # [base x, y, yaw, torso lift, ...]
     assert q[:, lift].max() - q[:, lift].min() > 0.02  # and the lift moved
@@ -277,10 +303,10 @@ def test_diffdrive_turn(shipped_runs):
     m = res.metrics
     _clean(m)
     assert m["base_a_yaw_change_deg"] > 45.0  # it had to turn
-    assert m["relative_position_max_mm"] < 0.5
+    assert m["relative_position_max_mm"] < RELATIVE_MAX_MM["diffdrive_turn"]
     # Backing through the turn with non-holonomic bases and collision avoidance on, A's
     # end-effector follows the 1 m arc to within about 0.1 m (48 mm RMS at full length).
-    assert m["reference_position_max_mm"] < 150.0
+    assert m["reference_position_max_mm"] < REFERENCE_MAX_MM["diffdrive_turn"]
     # Non-holonomic: no sideways motion of either base.
     for base in (res.log.base_a, res.log.base_b):
         d = np.diff(base[:, :2], axis=0)
