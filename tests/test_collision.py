@@ -383,12 +383,12 @@ def test_other_backends_keep_the_distance(systems, solver):
     assert d.min() >= D_S - TOL
 
 
-# -- integration the lead wires in (controller.py, system.py); these run once it is merged ------
-@pytest.mark.skipif(not _WIRED, reason="Controller(collision=...) not wired in controller.py yet")
+# -- integration (controller.py, system.py): wired, so a renamed API fails here, not skips ------
 @pytest.mark.parametrize("base", BASE_TYPES)
 def test_default_controller_avoids_collisions(systems, base):
     system = systems[("dual_ur5_omni", base)]
     target = _target(system, "tool_behind_wrist")
+    assert _WIRED, "Controller has no 'collision' argument"
     ctrl = dq.Controller(system, dt=1e-2)
     assert sum(isinstance(lim, CollisionLimit) for lim in ctrl.limits) == 1
     d, _, _ = _run(system, ctrl, target, ticks=150)
@@ -400,9 +400,6 @@ def test_default_controller_avoids_collisions(systems, base):
     assert d_off.min() <= 0.0
 
 
-@pytest.mark.skipif(
-    not hasattr(dq.DualArmSystem, "min_distance"), reason="system.min_distance not wired yet"
-)
 def test_system_min_distance_delegates(systems):
     system = systems[("dual_ur5_omni", "omni")]
     q = system.neutral()

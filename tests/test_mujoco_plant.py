@@ -17,20 +17,22 @@ from dualarm_qp.scenario import STATUSES, Scenario
 mujoco = pytest.importorskip("mujoco", reason="the MuJoCo plant needs the sim extra (mujoco)")
 from dualarm_qp.mujoco_plant import MujocoPlant  # noqa: E402
 
-AVAILABLE = [p["name"] for p in dq.preset_info() if p["available"]]
-MISSING = [p["name"] for p in dq.preset_info() if not p["available"]]
+PRESETS = {p["name"]: p for p in dq.preset_info()}
 
 
 def _hand_poses(plant):
     return plant._site_pose("A")[0], plant._site_pose("B")[0]
 
 
-@pytest.mark.parametrize("preset", AVAILABLE)
+@pytest.mark.parametrize("preset", sorted(PRESETS))
 def test_every_preset_builds_with_the_controllers_kinematics(preset):
     """Every preset loads (DAE meshes too: the plant needs none), and MuJoCo puts both end
-    points where Pinocchio does, for every base type, to machine precision."""
+    points where Pinocchio does, for every base type, to machine precision. A preset whose
+    extra is not installed is skipped, named in the test log."""
     rng = np.random.default_rng(7)
-    info = next(p for p in dq.preset_info() if p["name"] == preset)
+    info = PRESETS[preset]
+    if not info["available"]:
+        pytest.skip(f"preset {preset!r} needs the {info['extra']!r} extra")
     for base in BASE_TYPES if not info["one_robot"] else (None,):
         system = dq.load_system(preset, base=base)
         plant = MujocoPlant(system, dt=0.002)
@@ -44,11 +46,6 @@ def test_every_preset_builds_with_the_controllers_kinematics(preset):
             q_read, v_read, _ = plant.read()
             assert np.allclose(q_read, q, atol=1e-12) and not v_read.any()
         assert worst < 1e-9, (preset, base, worst)
-
-
-def test_missing_presets_are_named():
-    # Not a check of the machine: a reminder in the test log of what did not run above.
-    assert all(isinstance(n, str) for n in MISSING)
 
 
 @pytest.mark.parametrize("base", BASE_TYPES)
@@ -156,7 +153,7 @@ def test_divergence_is_a_fault_and_the_loop_stops_safely():
     ctrl.set_relative_target(system.relative_pose(q))
     v = ctrl.stop(q, plant.fault)
     assert not v.any() and ctrl.last.status == "plant_fault" and "diverged" in ctrl.last.message
-    assert STATUSES.index("plant_fault") >= 0
+    assert "plant_fault" in STATUSES
 
 
 def test_one_robot_shares_its_trunk():
@@ -291,11 +288,18 @@ def test_held_box_with_the_controller_off_is_squeezed():
 
 
 def test_held_box_on_the_move():
-    """held_box_mobile, 4 s (the bases drive from 1 s): with Psi the box is barely squeezed
-    (measured 0.02 N RMS over this window, 0.13 N over 10 s), without Psi more."""
+    """held_box_mobile, 4 s (the bases drive from 1 s): the box is barely squeezed, with Psi
+    or without. Measured over this window: 0.017 N RMS with Psi, 0.025 N without; relative
+    position RMS 0.012 mm with, 0.0071 mm without. So this window does not show Psi's
+    benefit (0.13 N over 10 s with Psi); the wrong Jacobian's cost is shown where it is
+    large (tests/test_tick_motion.py: 1000x the error without Psi, and the viewer's spin in
+    tests/test_web.py)."""
     sc = Scenario.load(scenarios_dir() / "held_box_mobile.toml")
     runs = dataclasses.replace(sc, duration=4.0).run().runs
     w, wo = runs["with_psi"].metrics, runs["without_psi"].metrics
-    assert w["base_a_travel_m"] > 0.3
-    assert w["internal_force_rms_n"] < 1.0
-    assert wo["internal_force_rms_n"] > w["internal_force_rms_n"]
+    assert w["base_a_travel_m"] > 0.3 and wo["base_a_travel_m"] > 0.3
+    for m in (w, wo):
+        # About 3-4x the larger measured figure of the two (0.025 N, 0.012 mm): the old bound
+        # (1 N, 60x) let a hand-over lose most of its accuracy unnoticed.
+        assert m["internal_force_rms_n"] < 0.08, m["internal_force_rms_n"]
+        assert m["relative_position_rms_mm"] < 0.05, m["relative_position_rms_mm"]

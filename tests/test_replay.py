@@ -112,7 +112,10 @@ def test_replay_on_mujoco_runs_and_reports_the_difference(omni):
     r = replay(s, plant="mujoco")
     assert r.plant == "mujoco" and r.ticks == 300 and r.plant_fault is None
     assert np.isfinite(r.v).all()
-    assert 0.0 < r.max_dv < 10.0  # physics is not the kinematic integral, but close to it
+    # Physics is not the kinematic integral, but close to it: measured 0.076 rad/s, where the
+    # velocity caps allow up to 6.3 (a replay that lost the recorded state or fought the
+    # plant would get there). 0.3 is 4x the figure and 20x below the most possible.
+    assert 0.0 < r.max_dv < 0.3, r.max_dv
     assert np.nanmax(r.relative_error) < 0.05  # m: the arms still track the targets
     assert np.isfinite(r.v_measured[1:]).all()  # MuJoCo measures its joint velocities
     assert f"{r.max_dv:.3e}" in r.report()

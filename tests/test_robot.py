@@ -36,9 +36,23 @@ def test_diff_drive_never_moves_sideways(rng):
             lateral = -np.sin(mid) * d[0] + np.cos(mid) * d[1]
             assert abs(lateral) < 1e-12
         q = q_next
-    # Velocity Jacobian of the base: no column moves the arm root sideways at the base.
-    JbA, _ = system.base_jacobians(q)
-    assert JbA.shape == (6, 2)
+    # Velocity Jacobian of the base: no column moves the base's own point (q_base[:2], where
+    # the arm root's velocity is carried back to by the column's yaw rate) sideways, and the
+    # forward column drives it along its heading at unit speed.
+    kin = system.update(q, system.new_kinematics())
+    JbA, JbB = system.base_jacobians(q)
+    for J, qs, root in (
+        (JbA, system.q_base_a, kin.a.H_w1[:3, 3]),
+        (JbB, system.q_base_b, kin.b.H_w1[:3, 3]),
+    ):
+        assert J.shape == (6, 2)
+        x, y, yaw = q[qs]
+        heading, left = np.array([np.cos(yaw), np.sin(yaw)]), np.array([-np.sin(yaw), np.cos(yaw)])
+        for col in J.T:
+            p_dot, w = col[:3], col[3:]
+            at_base = p_dot + np.cross(w, np.r_[x, y, root[2]] - root)
+            assert abs(at_base[:2] @ left) < 1e-12 and abs(at_base[2]) < 1e-12
+        assert np.isclose(J[:3, 0][:2] @ heading, 1.0) and np.isclose(J[5, 1], 1.0)
 
 
 def test_omni_velocity_is_in_the_base_frame():

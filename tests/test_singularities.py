@@ -280,11 +280,14 @@ def test_collinear_arms_approach_the_singularity_from_bent_elbows(collinear_pres
     assert rec["rel"][-1] < 1e-3
 
 
+# Strict, so that a fix shows as XPASS (a failure) and this mark is taken off. Measured at
+# 0fd913d: chatter up to 5.7 rad/s on 244 of 300 ticks from tick 56, the same with first-order
+# tick motion (206 ticks): the tick motion is not the cause; the damping at the singularity is.
 @pytest.mark.xfail(
-    strict=False,
+    strict=True,
     reason="BUG: at dt=1e-2, with both arms stretched collinear and the tools asked 5 cm "
     "closer, joints 1 and 6 of both arms chatter at +-2.8 rad/s every tick (bang-bang); the "
-    "LM damping removes it in some runs but not reliably",
+    "LM damping does not remove it",
 )
 def test_collinear_arms_do_not_chatter_at_100_hz(collinear_preset):
     system = dq.load_system(collinear_preset, base="fixed")

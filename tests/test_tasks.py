@@ -196,13 +196,24 @@ def test_target_rate_limit_follows_the_geodesic():
     goal = pin.SE3(pin.exp3(np.array([0, 0, 1.0])), np.array([1.0, 0, 0]))
     t.start_at(start)
     t.set(goal, None)
-    steps = 0
+    xi = pin.log6(start.actInv(goal)).vector  # the screw from start to goal
+    steps, s_prev, prev = 0, 0.0, start
     while t.advance(0.01):
         steps += 1
-        d = pin.log6(t.current.actInv(goal)).vector
-        assert np.linalg.norm(d[:3]) >= 0  # still on the way
-    # 1 m of screw motion at <= 0.5 m/s (and 1 rad at <= 1 rad/s) takes at least 2 s.
-    assert steps >= 199
+        # On the geodesic: start * exp(s xi), s growing from 0 to 1 ...
+        d = pin.log6(start.actInv(t.current)).vector
+        s = float(d @ xi / (xi @ xi))
+        assert s_prev < s < 1.0 and np.allclose(d, s * xi, atol=1e-9), (steps, s, d)
+        # ... by at most 5 mm and 0.01 rad of screw motion per 10 ms step.
+        step = pin.log6(prev.actInv(t.current)).vector
+        assert (
+            np.linalg.norm(step[:3]) <= 0.005 + 1e-12 and np.linalg.norm(step[3:]) <= 0.01 + 1e-12
+        )
+        s_prev, prev = s, t.current
+    # The screw's linear part (1.04 m here) at 5 mm a step sets the count, not its 1 rad at
+    # 0.01 rad a step: ceil(1.04 / 0.005) steps, the last one arriving (measured 208).
+    need = max(np.linalg.norm(xi[:3]) / 0.005, np.linalg.norm(xi[3:]) / 0.01)
+    assert steps == int(np.ceil(need)) - 1, (steps, need)
     assert np.allclose(t.current.homogeneous, goal.homogeneous)
 
 
