@@ -58,10 +58,10 @@ unit_vectors = st.lists(st.floats(-1.0, 1.0), min_size=3, max_size=3).filter(
 
 
 @st.composite
-def configurations(draw, system):
+def configurations(draw, system, kinds=("inside", "on", "outside")):
     """(q, kind): arm joints inside, on, or slightly outside their limits; bases anywhere."""
     lo, hi = system.position_limits()
-    kind = draw(st.sampled_from(["inside", "on", "outside"]))
+    kind = draw(st.sampled_from(kinds))
     q = system.neutral()
     arm = np.flatnonzero(np.isfinite(lo))
     u = np.array(draw(st.lists(unit, min_size=len(arm), max_size=len(arm))))
@@ -96,16 +96,16 @@ def poses_near(draw, T: pin.SE3):
 
 
 @st.composite
-def scenarios(draw, systems, hierarchy):
+def scenarios(draw, systems, hierarchy, kinds=("inside", "on", "outside"), acceleration=None):
     key = draw(st.sampled_from(KEYS))
     system = systems[key]
-    q, kind = draw(configurations(system))
+    q, kind = draw(configurations(system, kinds))
     ctrl = dq.Controller(
         system,
         dt=draw(st.sampled_from([1e-3, 5e-3, 1e-2])),
         hierarchy=hierarchy,
         solver=draw(st.sampled_from(SOLVERS)),
-        acceleration_limit=draw(st.booleans()),
+        acceleration_limit=draw(st.booleans()) if acceleration is None else acceleration,
         # Random configurations are often in self-collision; the collision limit is
         # tested on its own (tests/test_collision.py, tests/test_faults.py).
         collision=False,
@@ -125,7 +125,10 @@ def scenarios(draw, systems, hierarchy):
     return key, system, ctrl, q, kind, imposed
 
 
-def run_and_check(system, ctrl, q, kind, imposed, ticks=25):
+def run_and_check(system, ctrl, q, kind, imposed, ticks=25, back_in=False):
+    """Run ``ticks`` ticks from ``q`` checking the properties; True if the "back inside" one
+    was checked (an outside start without the acceleration limit; ``back_in`` runs the ticks
+    it needs)."""
     lo, hi = system.position_limits()
     vlo, vhi = system.velocity_limits()
     free_v = np.ones(system.nv, dtype=bool)
@@ -140,7 +143,16 @@ def run_and_check(system, ctrl, q, kind, imposed, ticks=25):
         free_q[j] = False
     outside0 = np.maximum(np.maximum(lo - q, q - hi), 0.0)
     outside = outside0.copy()
-    for _ in range(ticks):
+    # From outside, each tick corrects the whole violation, capped at the velocity limit: back
+    # in after ``due`` ticks at the slowest joint's limit (one more for rounding). The
+    # acceleration limit, when drawn, slows the first ticks, and the check is skipped.
+    need = outside0[free_q].max() / vhi[np.isfinite(vhi)].min()
+    due = int(np.ceil(need / ctrl.dt)) + 1
+    check = kind == "outside" and ctrl.acceleration is None
+    if check and back_in:
+        ticks = max(ticks, due + 3)
+    checked = False
+    for k in range(ticks):
         v = ctrl.step(q)
         assert ctrl.last.status not in ("solver_failed", "solver_timeout"), ctrl.last.message
         assert v.shape == (system.nv,)
@@ -151,13 +163,11 @@ def run_and_check(system, ctrl, q, kind, imposed, ticks=25):
         # Inside stays inside; outside never moves further out.
         assert np.all(now[free_q] <= outside[free_q] + POSITION_TOL)
         outside = np.minimum(outside, now)
-    if kind == "outside":
-        # Full correction at up to the velocity limit: back in once there was time to get
-        # there (the acceleration limit, when drawn, may slow the first ticks).
-        need = outside0[free_q].max() / vhi[np.isfinite(vhi)].min()
-        if need + 0.2 < ticks * ctrl.dt and ctrl.acceleration is None:
-            assert np.all(outside[free_q] <= POSITION_TOL)
-    return q
+        if check and k + 1 >= due:
+            # A correction of only part of the violation per tick (the gain's) is still out.
+            assert np.all(now[free_q] <= POSITION_TOL), (k, due, now[free_q].max())
+            checked = True
+    return checked
 
 
 @pytest.mark.parametrize("hierarchy", ["weighted"])
@@ -249,3 +259,17 @@ def test_target_rotated_by_exactly_pi_is_finite(systems):
             q = system.integrate(q, v, 1e-2)
             errs.append(ctrl.last.relative_rotation_error)
         assert errs[-1] < errs[0] - 1.0, (axis, errs[0], errs[-1])
+
+
+# The draws above start outside their limits in a third of the examples, and their 25 ticks
+# rarely give the time to get back (measured: the check ran in 1 of 50 weighted and 0 of 50
+# strict examples). These start outside by construction, without the acceleration limit, and
+# run the ticks the return needs, so every example checks it.
+@pytest.mark.parametrize("hierarchy", ["weighted", "strict"])
+@SETTINGS
+@given(data=st.data())
+def test_random_starts_outside_come_back_inside(systems, hierarchy, data):
+    _, system, ctrl, q, kind, imposed = data.draw(
+        scenarios(systems, hierarchy, kinds=("outside",), acceleration=False)
+    )
+    assert run_and_check(system, ctrl, q, kind, imposed, back_in=True)

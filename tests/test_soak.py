@@ -22,6 +22,20 @@ def test_short_soak_is_clean():
     assert r.max_velocity_excess <= 0.0 and r.max_position_excess <= 1e-12
 
 
+@pytest.mark.parametrize("base", BASE_TYPES)
+def test_a_short_soak_of_every_base_type(base):
+    """The soak in the default suite: 2000 ticks at 100 Hz (20 s of random teleop, about 2 s
+    of CPU) per base type; the 100k-tick runs with memory tracing are marked slow
+    (docs/development.md says where they run). At 100 Hz the random operator drives some
+    joints into their velocity limits: with the joint velocity limit removed this run counts
+    11 (fixed) and 17 (omni) violations, where 400 ticks at 1 kHz count none."""
+    r = soak.run(base, ticks=2000, warmup=0, dt=1e-2, trace_memory=False, seed=1)
+    assert r.violations == 0, r
+    assert r.nonfinite_velocities == 0
+    assert sum(r.statuses.values()) == 2000
+    assert not {"solver_failed", "solver_timeout"} & set(r.statuses), r.statuses
+
+
 def test_soak_catches_a_controller_that_breaks_a_limit():
     class Overdriven(dq.Controller):
         def step(self, q):
