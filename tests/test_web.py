@@ -796,9 +796,9 @@ def test_bad_gui_values_are_ignored_with_a_log_line(app, client, caplog):
     g = _state(app).f.rel_goal.copy()
     client.drag(REL, [([np.nan, 0.0, 0.0], [1.0, 0, 0, 0]), (g[:3], [0.0, 0, 0, 0])])
     _wait(lambda: caplog.text.count("ignored bad GUI value") >= 5, 5.0, "five log lines")
-    time.sleep(0.3)
     assert app.proc.alive
-    assert _state(app).f.tick[()] > tick0 + 100  # still ticking
+    # Still ticking: waited for, not timed (100 ticks are 0.1 s at 1 kHz when it keeps up).
+    _wait(lambda: _state(app).f.tick[()] > tick0 + 100, 10.0, "100 more ticks")
     assert app.proc.settings.rel_gain == gain0
     assert app.proc.settings.hierarchy == "weighted"
     assert _state(app).f.spin[()] == 0.0
@@ -920,18 +920,32 @@ def test_second_browser_sees_the_same_robot_and_disconnects_harmlessly(app, clie
     finally:
         other.close()
     tick = _state(app).f.tick[()]
-    time.sleep(0.5)
-    assert _state(app).f.tick[()] > tick + 100  # the controller did not notice the goodbye
+    # The controller did not notice the goodbye: it goes on ticking (waited for, not timed).
+    _wait(lambda: _state(app).f.tick[()] > tick + 100, 10.0, "100 more ticks")
+    assert app.proc.alive
     client.click("Release hold")
     _wait(lambda: _state(app).f.hold[()] == 0, 5.0, "release")
 
 
-def test_killed_control_process_is_reported_and_restartable(app, client):
+def test_killed_control_process_is_reported_and_restartable(app, client, monkeypatch):
     _fresh(app, client)
+    refreshes = []  # (time, says it stopped) of each status refresh of the panel
+    status_text = app.panel.status_text
+
+    def recorded(m, now):
+        text = status_text(m, now)
+        refreshes.append((now, "Control process stopped" in text))
+        return text
+
+    monkeypatch.setattr(app.panel, "status_text", recorded)
     os.kill(app.proc.process.pid, signal.SIGKILL)
-    t0 = time.monotonic()
+    _wait(lambda: not app.proc.alive, 10.0, "the process to be gone")
+    t_dead = time.monotonic()
     client.wait_text("Control process stopped", timeout=10.0)
-    assert time.monotonic() - t0 < 10.0
+    # Said by the first status refresh (every 0.2 s) begun after the process was gone:
+    # counted in refreshes, not timed.
+    after = [said for now, said in refreshes if now > t_dead]
+    assert after and after[0], refreshes[-5:]
     with urllib.request.urlopen(app.url, timeout=5) as r:  # the viewer still serves
         assert r.status == 200
     dead_pid = app.proc.process.pid

@@ -73,6 +73,7 @@ def _to_page(cam, box, points) -> np.ndarray:
 
 
 def test_page_loads_and_both_robots_are_visible(app, tmp_path):
+    tick0 = app.proc.read().f.tick[()]
     with ViewerPage(app.url, 1200, 800, timeout=PAGE_TIMEOUT) as view:
         img = view.wait_drawn(pixels=2000)
         view.screenshot(tmp_path / "viewer.png")
@@ -88,9 +89,10 @@ def test_page_loads_and_both_robots_are_visible(app, tmp_path):
         cols = np.arange(scene.shape[1])[None, :]
         mask_a, mask_b = robot_masks(scene)
         assert (cols * mask_a).sum() / mask_a.sum() < (cols * mask_b).sum() / mask_b.sum()
-    # The controller kept ticking with the browser connected.
-    m = app.proc.read()
-    assert m.f.tick[()] > 0 and app.proc.alive
+        # The controller kept ticking with the browser connected: the count grows past its
+        # value before the page opened (the fixture's start guarantees only that it is > 0).
+        _wait(lambda: app.proc.read().f.tick[()] > tick0 + 10, 30, f"ticks past {tick0}")
+    assert app.proc.alive
 
 
 def test_phone_sized_viewer_frames_both_robots_clear_of_the_panel(app, tmp_path):
@@ -231,6 +233,7 @@ def test_vendor_robots_are_drawn_from_their_meshes(preset, tmp_path):
     a.start()
     try:
         assert a.wait_ready(90), a.proc.read().text("error")
+        tick0 = a.proc.read().f.tick[()]
         with ViewerPage(a.url, 1200, 800, timeout=PAGE_TIMEOUT) as view:
             img = view.wait_drawn(pixels=2000)
             view.screenshot(tmp_path / f"{preset}.png")
@@ -242,6 +245,8 @@ def test_vendor_robots_are_drawn_from_their_meshes(preset, tmp_path):
                 cols = np.arange(scene.shape[1])[None, :]
                 mask_a, mask_b = robot_masks(scene)
                 assert (cols * mask_a).sum() / mask_a.sum() < (cols * mask_b).sum() / mask_b.sum()
-        assert a.proc.read().f.tick[()] > 0 and a.proc.alive
+            # Still ticking with the page open: past the count from before it opened.
+            _wait(lambda: a.proc.read().f.tick[()] > tick0 + 10, 30, f"ticks past {tick0}")
+        assert a.proc.alive
     finally:
         a.stop()
