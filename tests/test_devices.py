@@ -193,9 +193,24 @@ def test_spacemouse_cli_end_to_end_through_a_real_server(monkeypatch, capsys):
         dict(path=b"/dev/hidraw-test", vendor_id=0x256F, product_id=0xC635, usage_page=1, usage=8),
     ]
     monkeypatch.setitem(sys.modules, "hid", fake)
+    # The run ends on an event, not a fixed length that races the script on a loaded machine:
+    # once the script has played and five messages went out after it (--duration: a bound).
+    real_run = spacemouse.run
+
+    def run_until_played(client, mouse, read, out=print, rate=50.0, duration=None, **_):
+        sent_after, twist = [0], client.twist
+
+        def counting(**m):
+            sent_after[0] += not dev.script
+            return twist(**m)
+
+        client.twist = counting
+        return real_run(client, mouse, read, out, rate, duration, lambda: sent_after[0] >= 5)
+
+    monkeypatch.setattr(spacemouse, "run", run_until_played)
     with InputServer(port=0) as server, polling(server) as msgs:
-        code = cli.main(["device", "spacemouse", "--port", str(server.port), "--duration", "2.0"])
-        assert code == 0 and dev.closed
+        code = cli.main(["device", "spacemouse", "--port", str(server.port), "--duration", "30"])
+        assert code == 0 and dev.closed and not dev.script
     out = capsys.readouterr().out
     assert "relative: engaged" in out and "mode: reference" in out
     assert len(msgs) > 20 and {m.device for m in msgs} == {"spacemouse"}

@@ -270,14 +270,30 @@ def test_twist_moves_while_engaged_and_deadman_release_holds(loop):
 def test_stale_input_holds_and_says_so():
     loop = make_loop(stale=0.2)
     server = loop.server
+
+    def run_from(msgs, n):
+        """``n`` ticks timed from the arrival of ``msgs`` (their ``received`` stamp), not by the
+        wall clock: a round trip to the sender process that takes longer than ``stale`` on a
+        loaded machine cannot make the device stale between its messages."""
+        t0 = msgs[-1].received
+        x0, worst = ee(loop), 0.0
+        for k in range(n):
+            loop.step(messages=msgs if k == 0 else [], now=t0 + k * loop.dt)
+            worst = max(worst, float(np.abs(ee(loop) - x0).max()))
+        return worst
+
     try:
         with sender(server) as send:
             rel0 = rel(loop)
             send(op="pose", device="vr", target="relative", values=pose(), clutch=True)
-            run(loop, 5, receive(server, 1))
+            run_from(receive(server, 1), 5)
             send(op="pose", device="vr", target="relative", values=pose(x=0.02), clutch=True)
-            run(loop, 5, receive(server, 1))
-            time.sleep(0.5)  # longer than stale: nothing arrives meanwhile
+            last = receive(server, 1)
+            run_from(last, 5)
+            # Longer than stale after the last message (a lower bound: later is as good), with
+            # nothing arriving meanwhile; the clock stays the real one from here on.
+            while time.monotonic() < last[-1].received + 0.5:
+                time.sleep(0.05)
             loop.step(messages=[])
             st = status(loop, "relative")
             assert st.state == "hold" and st.reason.startswith("stale: nothing from vr for")
@@ -286,7 +302,7 @@ def test_stale_input_holds_and_says_so():
             np.testing.assert_allclose(rel(loop) - rel0, [0.02, 0, 0], atol=1e-4)
             # The tracking comes back with the device elsewhere: anchored again, no jump.
             send(op="pose", device="vr", target="relative", values=pose(x=0.4), clutch=True)
-            jump = run(loop, 3, receive(server, 1))
+            jump = run_from(receive(server, 1), 3)
             assert jump < 1e-6
             assert status(loop, "relative").state == "following"
     finally:

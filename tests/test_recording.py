@@ -212,7 +212,7 @@ def test_a_write_failure_stops_recording_and_says_why(tmp_path):
 def test_a_killed_session_is_readable_with_at_most_a_chunk_lost(tmp_path):
     """A recording subprocess at 100 Hz of wall time (1 s chunks, the default), killed with
     SIGKILL in the middle of its third chunk: every tick of the whole chunks reads back, and
-    less than a second of ticks is lost."""
+    at most the chunk being written and the ticks after it are lost."""
     d = tmp_path / "killed"
     script = Path(session_script.__file__)
     proc = subprocess.Popen(
@@ -243,16 +243,22 @@ def test_a_killed_session_is_readable_with_at_most_a_chunk_lost(tmp_path):
     lines += rest.splitlines()
     assert proc.returncode == -signal.SIGKILL, err
     assert seen_two is not None, f"the recorder never wrote two chunks: {err}"
-    last_k, last_wall, _ = lines[-1].split()
+    last_k = lines[-1].split()[0]
     done = int(last_k) + 1  # ticks the loop had completed when it was killed
 
     s = load_session(d)
     assert not s.closed
     assert any("not closed" in n for n in s.notes)
     assert s.chunks >= 2 and s.ticks >= 100
+    # At most the chunk the writer thread had in hand and the ticks after it are lost (the
+    # documented bound: chunk_seconds plus the writer's time), counted in the child's own
+    # reports (tick, wall, chunks handed to the writer), not against a wall-clock window.
+    rows = [(int(r.split()[0]), int(r.split()[2])) for r in lines]
+    queued = rows[-1][1]
+    since = next(k for k, c in rows if c == queued - 1)  # the chunk before it was handed over
+    assert s.chunks >= queued - 1, (s.chunks, queued)
     lost_ticks = done - s.ticks
-    lost_wall = float(last_wall) - float(s.wall[-1])
-    assert 0 <= lost_ticks and lost_wall < 1.0, (lost_ticks, lost_wall)
+    assert 0 <= lost_ticks <= done - since, (lost_ticks, done, since)
     assert f"{s.ticks} ticks" in s.describe()
     # And what was kept replays exactly.
     r = replay(s)

@@ -367,8 +367,10 @@ def test_teleop_cli_duration_headless_with_a_device(tmp_path):
     with teleop_process("--duration", "4", "--input-port", "0", "--base", "fixed") as (p, lines):
         port = _ready_port(lines)
         with InputClient(port=port, device="cli-test") as c:
-            end = time.monotonic() + 3.0
-            while time.monotonic() < end:
+            # Sends for as long as the run lasts, however late the client got going: the run's
+            # end is the event, not a window that races it (bounded all the same).
+            end = time.monotonic() + 60.0
+            while p.poll() is None and time.monotonic() < end:
                 c.twist("relative", [0.02, 0, 0, 0, 0, 0])
                 time.sleep(0.01)
         assert p.wait(timeout=60) == 0, p.stderr.read()
@@ -493,11 +495,26 @@ def test_teleop_cli_records_a_session_that_replays_bit_for_bit(tmp_path):
                 k += 1
                 time.sleep(0.01)
         assert p.wait(timeout=60) == 0, p.stderr.read()
+        summary = json.loads(next(x for x in _rest(lines) if x.startswith("summary: "))[9:])
     session = load_session(out)
-    assert session.closed and len(session.t) > 1000
+    # Every tick the loop ran is in the session (how many there were in 3 s depends on the
+    # machine: 642 of 3000 in one run on this shared 2-core machine).
+    assert session.closed and len(session.t) == summary["ticks"] > 100
     assert {m["target"] for m in (i.msg for i in session.inputs)} == {"relative", "reference"}
     result = replay(session)
     assert result.max_dv <= 1e-9, result.report()
-    assert np.abs(session.v).max() > 1e-3  # the device moved the robot: v was not all zero
+    # The device moved the target as it asked: twist mode moves it by twist * dt per tick, so
+    # over the ticks that had relative input, 3 cm/s (and 0.2 rad/s) of them; the commanded v
+    # was not all zero.
+    ticks = [i.tick for i in session.inputs if i.msg["target"] == "relative"]
+    asked = 0.03 * session.dt * (max(ticks) - min(ticks))
+    moved = np.linalg.norm(session.relative_target[-1, :3, 3] - session.relative_target[0, :3, 3])
+    assert 0.5 * asked < moved < 1.05 * asked + 1e-3, (moved, asked)
+    assert np.abs(session.v).max() > 1e-3
+    # The export reproduces the recorded targets at every tick, as a scenario of the same length.
     export = export_scenario(session, tmp_path / "demo.toml")
-    assert (tmp_path / "demo.toml").exists() and export is not None
+    assert set(export.deviation) == {"relative", "reference"}
+    assert all(dp <= 1e-4 + 1e-12 and dr <= 1e-4 + 1e-12 for dp, dr in export.deviation.values())
+    from dualarm_qp.scenario import load_scenario
+
+    assert load_scenario(export.path).ticks == session.ticks
