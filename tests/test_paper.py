@@ -52,12 +52,15 @@ def test_trend_with_and_without_psi(outputs):
     # At rest essentially exact; at 3 rev/s (first-order rows: 0.74 mm max) well under.
     assert rows[0]["max_mm_with_psi"] < 1e-4
     assert rows[3]["max_mm_with_psi"] < 0.05
-    # Without Psi: the error grows with the spin, by orders of magnitude ...
+    # Without Psi: the error grows with the spin, by more than an order of magnitude ...
     wo = [rows[s]["rms_mm_without_psi"] for s in (0, 1, 3)]
     assert wo[0] < wo[1] < wo[2]
-    # Measured 28x over this 2.5 s window (51x over the full 10 s). The JR0 loop's path is
-    # chaotic: it was 34x before the reference task's free roll stopped flipping at half a
-    # turn (tasks/pose.py), and the bound was 30x; it is 20x now, with the figure here.
+    # Measured at 0fd913d: 1.14, 9.5, 32.2 mm, 28x from rest to 3 rev/s over this 2.5 s window
+    # (51x over the full 10 s; at rest the wrong JR0 still errs as A's end-effector draws).
+    # What this guards: a spin that does not reach the JR0 loop leaves the ratio near 1 (a JR0
+    # that became JR is the next check's). The JR0 path is chaotic (34x before the reference
+    # task's free roll stopped flipping at half a turn, tasks/pose.py), so the bound is 20x:
+    # 20 times the no-growth ratio, 30% under the figure.
     assert wo[2] > 20 * wo[0]
     # ... and stays orders of magnitude above the with-Psi error whenever A's end-effector
     # spins: the second-order rows cannot make up for a wrong Jacobian.
