@@ -397,8 +397,11 @@ def test_loop_spin_with_and_without_psi(loop):
         assert lp.imposed[lp.spin_index] and abs(lp.ctrl.v[lp.spin_index]) > 6.0
         worst[form] = max(errs)
         proc.set_spin(0.0)
+    # Measured at 0fd913d (the same in repeated runs: the loop is stepped, not timed): worst
+    # 3.2 mm with the exact JR, 61 mm with JR0, 19x. Bounds: 1 cm, 3x the exact figure and
+    # 6x below JR0's (a Psi lost from the exact form fails it), and 10x between the two.
     assert worst["exact"] < 0.01, worst
-    assert worst["no_wrench"] > 3 * worst["exact"], worst
+    assert worst["no_wrench"] > 10 * worst["exact"], worst
 
 
 def test_loop_caps_the_target_speed_of_a_fast_drag(loop):
