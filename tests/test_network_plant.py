@@ -166,6 +166,9 @@ def test_a_scenario_runs_over_the_network(tmp_path):
     assert moved > 0.05  # the bases and arms really moved the robot
     assert np.abs(log.v_measured).max() > 0.01
     w = log.t >= 0.2
+    # Load sets these (measured 1.4 and 4.3 mm at a load average of 12); 3 cm is about half
+    # of what the targets travel (5.8 cm relative, 10 cm reference), which a plant that
+    # applied nothing would be off by at the end of the lines.
     assert log.relative_position_error[w].max() < 3e-2
     assert log.reference_position_error[w].max() < 3e-2
     kin = dataclasses.replace(sc, plant="kinematic", plant_options={}).run().log
@@ -176,10 +179,17 @@ def test_a_scenario_runs_over_the_network(tmp_path):
     bad = {k: n for k, n in counters["dropped"].items() if n and k != "stale"}
     assert not bad, bad
     assert counters["applied"] > 200
-    assert np.allclose(counters["q"], log.q[-1], atol=0.05)
+    # The driver's q is the last state the loop read plus what it integrated since: measured
+    # 6.9e-4 rad apart (load 12), with the robot settled on held targets; 5e-3 is 7x that.
+    assert np.allclose(counters["q"], log.q[-1], atol=5e-3)
     stats = plant.stats()
-    assert stats["round_trips"] > 100 and 0 < stats["round_trip_ms"]["p50"] < 1e3
-    assert 0 < plant.rate_hz < 5000  # the driver publishes at ~1 kHz (its pace varies here)
+    # Round trips at loopback: measured p50 4.6 ms, p99 21 ms at load 12 (the driver's period
+    # is 1 ms, the loop's 5 ms); a plant that reads old states from a queue would grow them
+    # without bound. 50 ms is 10x the median.
+    assert stats["round_trips"] > 100 and 0 < stats["round_trip_ms"]["p50"] < 50.0
+    # The driver publishes at 1 kHz, slowed by load (measured 733 Hz at 12): a plant counting
+    # states twice would read over 1.5 kHz, one losing most of them under 200 Hz.
+    assert 200 < plant.rate_hz < 1500, plant.rate_hz
 
 
 def test_killing_the_driver_trips_the_watchdog_and_the_safe_stop(tmp_path):
@@ -203,7 +213,9 @@ def test_killing_the_driver_trips_the_watchdog_and_the_safe_stop(tmp_path):
             after = 0  # ticks since the fault
             t_end = time.monotonic() + 20.0
             k = 0
+            t_start = window = None  # this tick's start; the detecting and previous ticks' span
             while time.monotonic() < t_end and after < 5:
+                t_prev, t_start = t_start, time.monotonic()
                 t = k * sc.dt
                 q, _, _ = plant.read()
                 ctrl.set_relative_target(*rel.sample(t))
@@ -217,16 +229,20 @@ def test_killing_the_driver_trips_the_watchdog_and_the_safe_stop(tmp_path):
                     driver.proc.send_signal(signal.SIGKILL)
                     t_kill = time.monotonic()
                 if plant.fault is not None:
-                    t_fault = t_fault or time.monotonic()
+                    if t_fault is None:
+                        t_fault = time.monotonic()
+                        window = t_fault - t_prev
                     after += 1
         finally:
             plant.close()
     assert t_kill is not None and t_fault is not None, "the watchdog never fired"
-    # A mechanism bound, not a benchmark: fired after the watchdog time, within a second of it.
-    assert t_fault - t_kill < 0.25 + 1.0
+    assert t_fault > t_kill
     assert "no valid state" in plant.fault and "(watchdog 250 ms)" in plant.fault
     silent_ms = float(plant.fault.split(" for ")[1].split(" ms")[0])
-    assert silent_ms > 250
+    # Fired on the first check past the watchdog time, counted in ticks, not against a
+    # wall-clock window: the previous tick's check saw less than 250 ms of silence, so the
+    # silence reported is at most 250 ms plus the span of that tick and this one.
+    assert 250 < silent_ms < 250 + 1e3 * window, (silent_ms, window)
     assert "plant_fault" not in statuses[:60], plant.fault
     first = statuses.index("plant_fault")
     assert set(statuses[first:]) == {"plant_fault"}
