@@ -717,21 +717,38 @@ def test_drag_that_pauses_a_second_midway_raises_no_warning(app, client):
     """A pointer held still sends no update; the browser is still there (it answers the
     viewer's websocket pings), so nothing is lost and nothing is said."""
     _fresh(app, client)
+    # A 3 s hold rather than the default 1 s: the pings (every 0.1 s) keep the browser live
+    # either way, and 30 ping periods leave room for a loaded machine's late pongs.
+    client.set_value("Lost input hold (s)", 3.0)
+    _wait(lambda: app.proc.settings.stale_timeout == 3.0, 5.0, "the 3 s hold")
     m = _state(app)
     g, notices = m.f.rel_goal.copy(), m.f.notice_id[()]
-    client.drag_start(REL)
-    for k in range(1, 6):
-        client.drag_update(REL, g[:3] + np.array([0.004 * k, 0, 0]), g[3:])
-        time.sleep(0.05)
-    t_end = time.monotonic() + 1.5  # held still for longer than the lost-input hold (1 s)
-    while time.monotonic() < t_end:
-        assert _state(app).f.stale[()] == 0
-        time.sleep(0.02)
-    final = g[:3] + np.array([0.04, 0, 0])
-    for k in range(6, 11):
-        client.drag_update(REL, g[:3] + np.array([0.004 * k, 0, 0]), g[3:])
-        time.sleep(0.05)
-    client.drag_end(REL)
+    try:
+        client.drag_start(REL)
+        for k in range(1, 6):
+            client.drag_update(REL, g[:3] + np.array([0.004 * k, 0, 0]), g[3:])
+            time.sleep(0.05)
+        # Held still for longer than the hold, and until the viewer has heard ten pongs since
+        # (events, not a window: a slow machine only makes the wait longer; bounded).
+        liveness = app.panel.liveness
+        t_still, heard, last = time.monotonic(), 0, None
+        t_end = t_still + 60.0
+        while time.monotonic() < t_end:
+            assert _state(app).f.stale[()] == 0
+            now_heard = max(liveness._last.values(), default=None)
+            heard, last = heard + (now_heard != last), now_heard
+            if heard > 10 and time.monotonic() - t_still > 3.5:
+                break
+            time.sleep(0.02)
+        assert heard > 10, heard
+        final = g[:3] + np.array([0.04, 0, 0])
+        for k in range(6, 11):
+            client.drag_update(REL, g[:3] + np.array([0.004 * k, 0, 0]), g[3:])
+            time.sleep(0.05)
+        client.drag_end(REL)
+    finally:
+        client.set_value("Lost input hold (s)", 1.0)
+    _wait(lambda: app.proc.settings.stale_timeout == 1.0, 5.0, "the default hold")
     _wait(lambda: np.allclose(_state(app).f.rel_goal[:3], final, atol=1e-9), 5.0, "final goal")
     m = _state(app)
     assert m.f.stale[()] == 0
