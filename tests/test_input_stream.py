@@ -804,8 +804,18 @@ def test_the_reference_client_drives_a_real_teleop_loop(server_token, client_tok
     if client_token:
         env[proto.TOKEN_ENV] = client_token
     proc = subprocess.Popen([sys.executable, "-c", reference_client()], env=env, cwd=ROOT)
+
+    def stop_after_the_client():
+        # The loop ends on the client's exit (however late it started), once its input has
+        # gone stale: 0.5 s past the 0.2 s stale is a lower bound, later is as good.
+        with contextlib.suppress(subprocess.TimeoutExpired):
+            proc.wait(timeout=60)
+        time.sleep(0.5)
+        loop.stop()
+
+    threading.Thread(target=stop_after_the_client, daemon=True).start()
     try:
-        summary = loop.run(duration=4.0)  # real time: the client streams meanwhile
+        summary = loop.run(duration=90.0)  # real time, the client streaming meanwhile; a bound
         assert proc.wait(timeout=60) == 0
     finally:
         if proc.poll() is None:
