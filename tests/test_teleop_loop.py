@@ -504,12 +504,13 @@ def test_teleop_cli_records_a_session_that_replays_bit_for_bit(tmp_path):
     result = replay(session)
     assert result.max_dv <= 1e-9, result.report()
     # The device moved the target as it asked: twist mode moves it by twist * dt per tick, so
-    # over the ticks that had relative input, 3 cm/s (and 0.2 rad/s) of them; the commanded v
-    # was not all zero.
+    # over the ticks that had relative input, 3 cm/s (and 0.2 rad/s) of them, and after the
+    # last message until the 0.2 s stale hold (at most 200 ticks: 6 mm); measured 59.7 mm
+    # against 53.6 + 6. The commanded v was not all zero.
     ticks = [i.tick for i in session.inputs if i.msg["target"] == "relative"]
     asked = 0.03 * session.dt * (max(ticks) - min(ticks))
     moved = np.linalg.norm(session.relative_target[-1, :3, 3] - session.relative_target[0, :3, 3])
-    assert 0.5 * asked < moved < 1.05 * asked + 1e-3, (moved, asked)
+    assert 0.5 * asked < moved < asked + 0.03 * 0.2 + 1e-3, (moved, asked)
     assert np.abs(session.v).max() > 1e-3
     # The export reproduces the recorded targets at every tick, as a scenario of the same length.
     export = export_scenario(session, tmp_path / "demo.toml")
