@@ -468,8 +468,10 @@ def test_teleop_cli_duration_headless_with_a_device(tmp_path):
     with teleop_process("--duration", "4", "--input-port", "0", "--base", "fixed") as (p, lines):
         port = _ready_port(lines)
         with InputClient(port=port, device="cli-test") as c:
-            end = time.monotonic() + 3.0
-            while time.monotonic() < end:
+            # Sends for as long as the run lasts, however late the client got going: the run's
+            # end is the event, not a window that races it (bounded all the same).
+            end = time.monotonic() + 60.0
+            while p.poll() is None and time.monotonic() < end:
                 c.twist("relative", [0.02, 0, 0, 0, 0, 0])
                 time.sleep(0.01)
         assert p.wait(timeout=60) == 0, p.stderr.read()
@@ -595,17 +597,33 @@ def test_teleop_cli_records_a_session_that_replays_bit_for_bit(tmp_path):
                 time.sleep(0.01)
         assert p.wait(timeout=60) == 0, p.stderr.read()
         said = _rest(lines)
+    summary = json.loads(next(x for x in said if x.startswith("summary: "))[9:])
     # Where the session went, said at the start and again after the summary.
     assert f"teleop: recording into {out}" in [x.strip() for x in said], said
     assert said[-1].strip() == f"teleop: session recorded in {out}", said[-2:]
     session = load_session(out)
-    assert session.closed and len(session.t) > 1000
+    # Every tick the loop ran is in the session (how many there were in 3 s depends on the
+    # machine: 642 of 3000 in one run on this shared 2-core machine).
+    assert session.closed and len(session.t) == summary["ticks"] > 100
     assert {m["target"] for m in (i.msg for i in session.inputs)} == {"relative", "reference"}
     result = replay(session)
     assert result.max_dv <= 1e-9, result.report()
-    assert np.abs(session.v).max() > 1e-3  # the device moved the robot: v was not all zero
+    # The device moved the target as it asked: twist mode moves it by twist * dt per tick, so
+    # over the ticks that had relative input, 3 cm/s (and 0.2 rad/s) of them, and after the
+    # last message until the 0.2 s stale hold (at most 200 ticks: 6 mm); measured 59.7 mm
+    # against 53.6 + 6. The commanded v was not all zero.
+    ticks = [i.tick for i in session.inputs if i.msg["target"] == "relative"]
+    asked = 0.03 * session.dt * (max(ticks) - min(ticks))
+    moved = np.linalg.norm(session.relative_target[-1, :3, 3] - session.relative_target[0, :3, 3])
+    assert 0.5 * asked < moved < asked + 0.03 * 0.2 + 1e-3, (moved, asked)
+    assert np.abs(session.v).max() > 1e-3
+    # The export reproduces the recorded targets at every tick, as a scenario of the same length.
     export = export_scenario(session, tmp_path / "demo.toml")
-    assert (tmp_path / "demo.toml").exists() and export is not None
+    assert set(export.deviation) == {"relative", "reference"}
+    assert all(dp <= 1e-4 + 1e-12 and dr <= 1e-4 + 1e-12 for dp, dr in export.deviation.values())
+    from dualarm_qp.scenario import load_scenario
+
+    assert load_scenario(export.path).ticks == session.ticks
 
 
 def test_a_busy_input_port_names_the_usual_holder():

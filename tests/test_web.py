@@ -397,8 +397,11 @@ def test_loop_spin_with_and_without_psi(loop):
         assert lp.imposed[lp.spin_index] and abs(lp.ctrl.v[lp.spin_index]) > 6.0
         worst[form] = max(errs)
         proc.set_spin(0.0)
+    # Measured at 0fd913d (the same in repeated runs: the loop is stepped, not timed): worst
+    # 3.2 mm with the exact JR, 61 mm with JR0, 19x. Bounds: 1 cm, 3x the exact figure and
+    # 6x below JR0's (a Psi lost from the exact form fails it), and 10x between the two.
     assert worst["exact"] < 0.01, worst
-    assert worst["no_wrench"] > 3 * worst["exact"], worst
+    assert worst["no_wrench"] > 10 * worst["exact"], worst
 
 
 def test_loop_caps_the_target_speed_of_a_fast_drag(loop):
@@ -714,21 +717,38 @@ def test_drag_that_pauses_a_second_midway_raises_no_warning(app, client):
     """A pointer held still sends no update; the browser is still there (it answers the
     viewer's websocket pings), so nothing is lost and nothing is said."""
     _fresh(app, client)
+    # A 3 s hold rather than the default 1 s: the pings (every 0.1 s) keep the browser live
+    # either way, and 30 ping periods leave room for a loaded machine's late pongs.
+    client.set_value("Lost input hold (s)", 3.0)
+    _wait(lambda: app.proc.settings.stale_timeout == 3.0, 5.0, "the 3 s hold")
     m = _state(app)
     g, notices = m.f.rel_goal.copy(), m.f.notice_id[()]
-    client.drag_start(REL)
-    for k in range(1, 6):
-        client.drag_update(REL, g[:3] + np.array([0.004 * k, 0, 0]), g[3:])
-        time.sleep(0.05)
-    t_end = time.monotonic() + 1.5  # held still for longer than the lost-input hold (1 s)
-    while time.monotonic() < t_end:
-        assert _state(app).f.stale[()] == 0
-        time.sleep(0.02)
-    final = g[:3] + np.array([0.04, 0, 0])
-    for k in range(6, 11):
-        client.drag_update(REL, g[:3] + np.array([0.004 * k, 0, 0]), g[3:])
-        time.sleep(0.05)
-    client.drag_end(REL)
+    try:
+        client.drag_start(REL)
+        for k in range(1, 6):
+            client.drag_update(REL, g[:3] + np.array([0.004 * k, 0, 0]), g[3:])
+            time.sleep(0.05)
+        # Held still for longer than the hold, and until the viewer has heard ten pongs since
+        # (events, not a window: a slow machine only makes the wait longer; bounded).
+        liveness = app.panel.liveness
+        t_still, heard, last = time.monotonic(), 0, None
+        t_end = t_still + 60.0
+        while time.monotonic() < t_end:
+            assert _state(app).f.stale[()] == 0
+            now_heard = max(liveness._last.values(), default=None)
+            heard, last = heard + (now_heard != last), now_heard
+            if heard > 10 and time.monotonic() - t_still > 3.5:
+                break
+            time.sleep(0.02)
+        assert heard > 10, heard
+        final = g[:3] + np.array([0.04, 0, 0])
+        for k in range(6, 11):
+            client.drag_update(REL, g[:3] + np.array([0.004 * k, 0, 0]), g[3:])
+            time.sleep(0.05)
+        client.drag_end(REL)
+    finally:
+        client.set_value("Lost input hold (s)", 1.0)
+    _wait(lambda: app.proc.settings.stale_timeout == 1.0, 5.0, "the default hold")
     _wait(lambda: np.allclose(_state(app).f.rel_goal[:3], final, atol=1e-9), 5.0, "final goal")
     m = _state(app)
     assert m.f.stale[()] == 0
@@ -799,9 +819,9 @@ def test_bad_gui_values_are_ignored_with_a_log_line(app, client, caplog):
     # covers every class); the log has one line per burst, so at least one.
     _wait(lambda: app.guard.dropped >= 6, 5.0, "six values dropped")
     assert "ignored bad GUI value" in caplog.text
-    time.sleep(0.3)
     assert app.proc.alive
-    assert _state(app).f.tick[()] > tick0 + 100  # still ticking
+    # Still ticking: waited for, not timed (100 ticks are 0.1 s at 1 kHz when it keeps up).
+    _wait(lambda: _state(app).f.tick[()] > tick0 + 100, 10.0, "100 more ticks")
     assert app.proc.settings.rel_gain == gain0
     assert app.proc.settings.hierarchy == "weighted"
     assert _state(app).f.spin[()] == 0.0
@@ -923,18 +943,32 @@ def test_second_browser_sees_the_same_robot_and_disconnects_harmlessly(app, clie
     finally:
         other.close()
     tick = _state(app).f.tick[()]
-    time.sleep(0.5)
-    assert _state(app).f.tick[()] > tick + 100  # the controller did not notice the goodbye
+    # The controller did not notice the goodbye: it goes on ticking (waited for, not timed).
+    _wait(lambda: _state(app).f.tick[()] > tick + 100, 10.0, "100 more ticks")
+    assert app.proc.alive
     client.click("Release hold")
     _wait(lambda: _state(app).f.hold[()] == 0, 5.0, "release")
 
 
-def test_killed_control_process_is_reported_and_restartable(app, client):
+def test_killed_control_process_is_reported_and_restartable(app, client, monkeypatch):
     _fresh(app, client)
+    refreshes = []  # (time, says it stopped) of each status refresh of the panel
+    status_text = app.panel.status_text
+
+    def recorded(m, now):
+        text = status_text(m, now)
+        refreshes.append((now, "Control process stopped" in text))
+        return text
+
+    monkeypatch.setattr(app.panel, "status_text", recorded)
     os.kill(app.proc.process.pid, signal.SIGKILL)
-    t0 = time.monotonic()
+    _wait(lambda: not app.proc.alive, 10.0, "the process to be gone")
+    t_dead = time.monotonic()
     client.wait_text("Control process stopped", timeout=10.0)
-    assert time.monotonic() - t0 < 10.0
+    # Said by the first status refresh (every 0.2 s) begun after the process was gone:
+    # counted in refreshes, not timed.
+    after = [said for now, said in refreshes if now > t_dead]
+    assert after and after[0], refreshes[-5:]
     with urllib.request.urlopen(app.url, timeout=5) as r:  # the viewer still serves
         assert r.status == 200
     dead_pid = app.proc.process.pid
