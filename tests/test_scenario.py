@@ -238,7 +238,9 @@ def shipped_runs():
 #   relative max, shipped second-order tick motion / first-order rows:
 #     handover_omni 0.0012 / 0.026, handover_panda_ur5 0.00047 / 0.012,
 #     handover_bimanual 0.0041 / 0.024, handover_pr2 0.00027 / 0.016, diffdrive_turn 0.025 / 0.088
-#   reference max (the tick motion does not change it): 49.9, 19.2, 14.5, 9.8, 107.5.
+#   reference max (the tick motion does not change it): 49.9, 19.2, 14.5, 9.8, 107.5; since the
+#     bases' boxes are checked edge by edge (B's base now blocks A's turn instead of being
+#     driven through), diffdrive_turn's is 176.4.
 # Each relative bound sits 2-11x above its figure and at least 2x below the first-order rows'
 # (a lost second-order tick motion fails); each reference bound 20% above its figure (the
 # reference task trades against the relative one and the posture: a fifth worse is a
@@ -255,7 +257,7 @@ REFERENCE_MAX_MM = {
     "handover_panda_ur5": 23.0,
     "handover_bimanual": 17.5,
     "handover_pr2": 12.0,
-    "diffdrive_turn": 130.0,
+    "diffdrive_turn": 212.0,
 }
 
 
@@ -309,7 +311,7 @@ def test_diffdrive_turn(shipped_runs):
     assert m["base_a_yaw_change_deg"] > 45.0  # it had to turn
     assert m["relative_position_max_mm"] < RELATIVE_MAX_MM["diffdrive_turn"]
     # Backing through the turn with non-holonomic bases and collision avoidance on, A's
-    # end-effector follows the 1 m arc to within about 0.2 m (88 mm RMS at full length): where
+    # end-effector follows the 1 m arc to within 0.18 m (88 mm RMS at full length): where
     # the bases' boxes meet, B's base blocks A's turn. (Before the boxes were checked corner
     # by corner, the bases drove 230 mm into each other here, every tick "ok", and A tracked
     # to 48 mm RMS.)
