@@ -40,7 +40,7 @@ SESSION = 4242
 # What each kind is (all would move the robot if applied: clutch and deadman down, a pose):
 KINDS = {
     "small": "16 bytes of garbage, no MAC",
-    "oversized": "a 1 MB input map, correctly signed (over ZeroMQ's MAXMSGSIZE: disconnected)",
+    "oversized": "a signed input map just under 1 MiB (over MAXMSGSIZE: disconnected)",
     "large": "an 8 kB input map, correctly signed (over the budget's max_bytes: size)",
     "slow": "1 MB of nested msgpack arrays, signed (the issue's slow-to-decode payload)",
     "slow_small": "2 kB: an array of 2000 nils, signed (over max_array_len: decode)",
@@ -87,7 +87,7 @@ def build(kind: str, seq: int, token: str | None) -> list[bytes]:
     if kind == "small":
         return [os.urandom(16), b""]
     if kind == "oversized":
-        return signed(pack(_map(seq, pad="x" * MB)))
+        return signed(pack(_map(seq, pad="x" * (MB - 1024))))
     if kind == "large":
         return signed(pack(_map(seq, pad="x" * 8192)))
     if kind == "slow":
@@ -103,7 +103,7 @@ def build(kind: str, seq: int, token: str | None) -> list[bytes]:
     if kind == "mac":
         return signed(pack(_map(seq)), key="someone-else")
     if kind == "mac_big":
-        return signed(pack(_map(seq, pad="x" * MB)), key="someone-else")
+        return signed(pack(_map(seq, pad="x" * (MB - 1024))), key="someone-else")
     if kind == "frames3":
         return [*signed(pack(_map(seq))), b"extra"]
     if kind == "frames1":
