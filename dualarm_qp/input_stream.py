@@ -455,22 +455,26 @@ class InputServer:
                 for k in quiet:
                     del self._devices[k]
             d = self._devices[msg.device] = _Device(msg.session)
-        elif msg.session != d.session:
+        last = d.seq
+        if msg.session != d.session:
             if now - d.last <= self.takeover:
                 raise Dropped(
                     "session",
                     f"device {msg.device!r}: another session while its current one is live "
                     f"(a new session takes over after {self.takeover:g} s of silence)",
                 )
+            last = d.retired.get(msg.session, -1)  # a session back resumes after its own seq
+        if msg.seq == last:
+            raise Dropped("duplicate", f"device {msg.device!r}: seq {msg.seq} again")
+        if msg.seq < last:
+            raise Dropped("out_of_order", f"device {msg.device!r}: seq {msg.seq} after {last}")
+        if msg.session != d.session:  # only an accepted message switches the session
             d.retired.pop(d.session, None)
             d.retired[d.session] = d.seq
+            d.retired.pop(msg.session, None)
             if len(d.retired) > 8:
                 del d.retired[next(iter(d.retired))]
-            d.session, d.seq = msg.session, d.retired.pop(msg.session, -1)
-        if msg.seq == d.seq:
-            raise Dropped("duplicate", f"device {msg.device!r}: seq {msg.seq} again")
-        if msg.seq < d.seq:
-            raise Dropped("out_of_order", f"device {msg.device!r}: seq {msg.seq} after {d.seq}")
+            d.session = msg.session
         d.seq = msg.seq
         d.last = now
         d.accepted += 1

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import math
 import os
 import queue
 import re
@@ -418,3 +419,114 @@ def test_teleop_refuses_out_of_range_stale_and_max_age(flag, value):
     assert proc.returncode != 0
     assert f"argument '{flag}' must be a number of seconds in" in err, err
     assert "Traceback" not in err
+
+
+# -- the pieces, without processes --------------------------------------------------------------
+class _Sink:
+    """A socket that keeps what is sent (frames made by the real client, no network)."""
+
+    def __init__(self):
+        self.sent: list[list[bytes]] = []
+
+    def send_multipart(self, frames, flags=0):
+        self.sent.append(list(frames))
+
+
+def _frames(device: str = "hand", **kw) -> list[list[bytes]]:
+    from dualarm_qp.input_client import InputClient
+
+    sink = _Sink()
+    c = InputClient(device=device, socket=sink)
+    for _ in range(kw.get("n", 1)):
+        c.pose("relative", FAR, clutch=False)
+    return sink.sent
+
+
+def test_check_depth_bounds_nesting_without_recursion():
+    from dualarm_qp.message_budget import check_depth
+    from dualarm_qp.network_protocol import Dropped
+
+    check_depth({"a": [1, [2, {"b": 3}]]}, 4)
+    with pytest.raises(Dropped) as e:
+        check_depth({"a": [[[[1]]]]}, 4)
+    assert e.value.reason == "depth"
+    deep: list = []
+    for _ in range(100_000):  # far past Python's recursion limit
+        deep = [deep]
+    with pytest.raises(Dropped):
+        check_depth(deep, 4)
+
+
+def test_an_over_long_multipart_message_is_dropped_and_the_next_one_read():
+    import zmq
+
+    from dualarm_qp.message_budget import INPUT_BUDGET, BudgetedSocket
+
+    ctx = zmq.Context()
+    try:
+        pull, push = ctx.socket(zmq.PULL), ctx.socket(zmq.PUSH)
+        pull.bind("inproc://budget")
+        push.connect("inproc://budget")
+        push.send_multipart([b"a"] * 50)  # 50 frames
+        push.send_multipart([b"x" * 4096, b""])  # a frame over max_bytes
+        push.send_multipart([b"ok", b""])
+        time.sleep(0.05)
+        drops = []
+        got = list(BudgetedSocket(pull, zmq, INPUT_BUDGET, drops.append).drain(until=None))
+        assert got == [[b"ok", b""]]
+        assert [d.reason for d in drops] == ["frames", "size"]
+    finally:
+        ctx.destroy(linger=0)
+
+
+def test_sessions_are_taken_over_only_after_silence_and_old_seqs_stay_old():
+    from dualarm_qp.input_stream import InputServer
+
+    with InputServer(port=0, stale=0.2) as server:
+        live = _frames(n=3)
+        wall = time.time()
+        assert server.accept(live[0], now=10.0, now_wall=wall) is not None
+        forged = _frames()[0]  # the same id, a new session
+        assert server.accept(forged, now=10.1, now_wall=wall) is None
+        assert server.last_drop.reason == "session"
+        assert server.accept(live[1], now=10.15, now_wall=wall) is not None  # not locked out
+        # Silent for longer than the takeover time: a restarted device takes the id over ...
+        assert server.accept(forged, now=10.5, now_wall=wall) is not None
+        # ... and the old session, back after the new one went silent, resumes after its seq:
+        assert server.accept(live[0], now=11.0, now_wall=wall) is None
+        assert server.last_drop.reason == "out_of_order"
+        assert server.devices(now=11.0)["hand"]["seq"] == 0  # a drop switched no session
+        assert server.accept(live[2], now=11.1, now_wall=wall) is not None
+        # The age window, both ways (the sender's clock 2 s behind, or ahead):
+        late = _frames(device="late")[0]
+        assert server.accept(late, now=12.0, now_wall=wall + 2.0) is None
+        assert server.accept(late, now=12.0, now_wall=wall - 2.0) is None
+        assert server.dropped["stale"] == 2
+
+
+def test_an_accepted_message_carries_only_its_known_fields():
+    from dualarm_qp.input_stream import KNOWN_FIELDS, parse_input
+
+    m = {"type": "input", "version": 1, "session": 1, "seq": 0, "stamp": time.time(),
+         "device": "d", "target": "relative", "pose": FAR, "clutch": True, "deadman": True,
+         "note": "x" * 200, "pad": [[[1]]]}  # fmt: skip
+    msg = parse_input(m)
+    assert set(msg.raw) <= KNOWN_FIELDS and msg.unknown == 2
+    assert msg.raw["pose"] == list(msg.pose) and msg.raw["frame"] == "parent"
+
+
+@pytest.mark.parametrize(
+    "kw, what",
+    [
+        (dict(stale=1e300), "argument 'stale'"),
+        (dict(stale=math.nan), "argument 'stale'"),
+        (dict(max_age=1e9), "argument 'max_age'"),
+        (dict(max_age=0), "argument 'max_age'"),
+    ],
+)
+def test_the_server_refuses_unbounded_times(kw, what):
+    from dualarm_qp.errors import DualArmError
+    from dualarm_qp.input_stream import InputServer
+
+    with pytest.raises(DualArmError, match=what):
+        InputServer(port=0, **kw)
