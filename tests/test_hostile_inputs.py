@@ -408,6 +408,40 @@ def test_ctrl_c_and_duration_still_stop_teleop_under_a_flood():
             proc.wait(timeout=10)
 
 
+def test_teleop_record_survives_deep_and_padded_inputs(tmp_path):
+    """Items 6/7: `teleop --record` with inputs nested 1000 deep (dropped, ``depth``) and
+    accepted inputs padded with an unknown field (recorded without it) ends by itself, exit 0,
+    with its summary."""
+    from dualarm_qp.recording import load_session
+
+    out = tmp_path / "rec"
+    proc = _teleop("--duration", "12", "--record", str(out))
+    try:
+        lines = Lines(proc)
+        _, m = lines.until(r"input on tcp://127\.0\.0\.1:(\d+)")
+        send = Sender(int(m.group(1)))
+        try:
+            send(op="capture", device="none")  # up
+            time.sleep(0.5)  # connected
+            send(op="send", kind="extra", count=40)
+            send(op="send", kind="deep", count=40)
+            _, m = lines.until(r"^summary: (.*)$", timeout=60)
+            assert proc.wait(timeout=60) == 0
+        finally:
+            send.close()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(timeout=10)
+    summary = json.loads(m.group(1))
+    assert summary["inputs"]["dropped"]["depth"] > 0
+    assert summary["inputs"]["accepted"] > 0
+    session = load_session(out)
+    extra = [i.msg for i in session.inputs if i.msg.get("device") == "extra"]
+    assert len(extra) == summary["inputs"]["accepted"]
+    assert all("note" not in m and "pad" not in m for m in extra)
+
+
 @pytest.mark.parametrize(
     "flag, value",
     [("--stale", "1e300"), ("--stale", "0"), ("--max-age", "1e9"), ("--max-age", "nan")],
