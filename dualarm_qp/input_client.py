@@ -11,7 +11,8 @@ and bridges use.
         dev.release("relative")                          # clutch off: the target holds
 
 Each client is one device: one session (random, new per client object, so a restarted
-adapter is a new session the server accepts from seq 0) and one sequence. The socket is a PUB
+adapter is a new session the server takes over from seq 0 once the old one has been silent
+for half a second) and one sequence. The socket is a PUB
 that *connects* to the server's SUB: it never blocks, and drops what it sends while no server
 listens (including the first messages, until ZeroMQ has connected: send a stream, not a single
 message). Several clients may share one socket (``socket=``), e.g. a bridge for two hands.
