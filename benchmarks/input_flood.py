@@ -100,6 +100,39 @@ def loop_main(rate: float, out: str) -> None:
                                 "package": where}))  # fmt: skip
 
 
+def poll_cost(seconds: float, kinds: list[str]) -> dict:
+    """What the viewer's control loop pays per tick: ``InputServer.poll()`` (its call, once a
+    tick) timed every 1 ms under the flood, in this process."""
+    from dualarm_qp.input_stream import InputServer
+
+    env = dict(os.environ)
+    env.pop("DUALARM_QP_TOKEN", None)
+    with InputServer(port=0, token=TOKEN) as server:
+        sender = subprocess.Popen(
+            [sys.executable, str(SENDER), str(server.port), TOKEN],
+            stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True, env=env,
+        )  # fmt: skip
+        sender.stdin.write(json.dumps(dict(op="flood", kinds=kinds, seconds=seconds)) + "\n")
+        sender.stdin.flush()
+        costs = []
+        end = time.monotonic() + seconds + 1.0
+        while time.monotonic() < end:
+            t = time.perf_counter()
+            server.poll()
+            costs.append(time.perf_counter() - t)
+            time.sleep(1e-3)
+        sender.stdin.close()
+        sender.wait(timeout=60)
+        c = np.array(costs) * 1e3
+        return {
+            "polls": len(c),
+            "p50_ms": float(np.percentile(c, 50)),
+            "p99_ms": float(np.percentile(c, 99)),
+            "max_ms": float(c.max()),
+            "dropped": server.drop_counts(),
+        }
+
+
 def _lines(proc) -> queue.Queue:
     q: queue.Queue = queue.Queue()
     threading.Thread(target=lambda: [q.put(x) for x in proc.stdout], daemon=True).start()
@@ -189,13 +222,22 @@ def main() -> None:
         help="comma-separated kinds of tests/hostile_sender.py ('' : no flood, the baseline)",
     )
     p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.add_argument(
+        "--poll-only",
+        action="store_true",
+        help="time InputServer.poll() under the flood instead (the viewer's per-tick call)",
+    )
     p.add_argument("--loop", action="store_true", help=argparse.SUPPRESS)
     p.add_argument("--out", default=None, help=argparse.SUPPRESS)
     a = p.parse_args()
     if a.loop:
         loop_main(a.rate, a.out)
         return
-    r = drive(a.seconds, a.rate, [k for k in a.kinds.split(",") if k])
+    kinds = [k for k in a.kinds.split(",") if k]
+    if a.poll_only:
+        print(json.dumps(poll_cost(a.seconds, kinds)))
+        return
+    r = drive(a.seconds, a.rate, kinds)
     if a.json:
         print(json.dumps(r))
         return
