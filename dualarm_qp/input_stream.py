@@ -411,18 +411,30 @@ class InputServer:
         """Drain messages as they arrive until the monotonic time ``until`` (the next tick's
         deadline), then return the accepted ones: each is stamped when it arrived, not when
         the tick starts, so the transport and the wait for the tick are measured apart. Past
-        ``until``, one non-blocking :meth:`poll`."""
+        ``until``, one non-blocking :meth:`poll`. Draining costs at most the budget's
+        ``wait_seconds`` per call: under a flood the rest of the wait is a sleep, so the loop's
+        thread stays a sleeper the scheduler wakes on time, and the receive queue (``RCVHWM``)
+        pushes back on the flooders."""
         zmq = self._zmq
+        spend = self.budget.wait_seconds
+        t = _clock()
         out = self.poll()
+        busy = _clock() - t
         while len(out) < self.max_per_poll:
-            left = until - _clock()
+            t = _clock()
+            left = until - t
             if left <= 0:
+                break
+            if busy >= spend:
+                time.sleep(left)
                 break
             # ZeroMQ's FD signals edges, not levels: sleep on it only once EVENTS says nothing
             # is waiting (a select with a float timeout: zmq's own poll has whole ms only).
             if not self._sock.getsockopt(zmq.EVENTS) & zmq.POLLIN:
                 select.select([self._fd], [], [], left)
-            out += self.poll(until=until)
+                t = _clock()
+            out += self.poll(until=min(until, t + spend - busy))
+            busy += _clock() - t
         return out
 
     def accept(self, frames: list[bytes], now: float, now_wall: float) -> InputMessage | None:

@@ -46,6 +46,8 @@ class MessageBudget:
     sending more is disconnected by ZeroMQ and reconnects; nothing reaches the receiver);
     ``frames``: the frame count of a valid message; ``hwm``: ``ZMQ_RCVHWM``;
     ``max_per_poll`` and ``poll_seconds``: what one drain takes at most (messages, s);
+    ``wait_seconds``: what draining may cost in one wait for a tick's deadline (s; the input
+    stream's :meth:`~dualarm_qp.input_stream.InputServer.wait`), the rest of it a sleep;
     ``max_str_len`` ... ``max_depth``: the decoder's limits (a map holding a list is depth 2).
     """
 
@@ -55,6 +57,7 @@ class MessageBudget:
     hwm: int = 64
     max_per_poll: int = 256
     poll_seconds: float = 3e-4
+    wait_seconds: float = 4e-4
     max_str_len: int = 256
     max_bin_len: int = 64
     max_array_len: int = 64
@@ -71,10 +74,10 @@ class MessageBudget:
                 raise DualArmError(f"MessageBudget '{name}' must be a positive integer: {value!r}")
         if self.transport_bytes < self.max_bytes:
             raise DualArmError("MessageBudget 'transport_bytes' must be at least 'max_bytes'")
-        if not 0.0 < self.poll_seconds <= 1.0:
-            raise DualArmError(
-                f"MessageBudget 'poll_seconds' must be in (0, 1] s: {self.poll_seconds!r}"
-            )
+        for name in ("poll_seconds", "wait_seconds"):
+            value = getattr(self, name)
+            if not (isinstance(value, float) and 0.0 < value <= 1.0):
+                raise DualArmError(f"MessageBudget '{name}' must be in (0, 1] s: {value!r}")
 
     def configure(self, sock, zmq) -> None:
         """Set the socket's transport limits (before it binds or connects)."""

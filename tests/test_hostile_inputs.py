@@ -9,6 +9,7 @@ whatever happens.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import json
 import math
 import os
@@ -506,7 +507,8 @@ def test_an_over_long_multipart_message_is_dropped_and_the_next_one_read():
         push.send_multipart([b"ok", b""])
         time.sleep(0.05)
         drops = []
-        got = list(BudgetedSocket(pull, zmq, INPUT_BUDGET, drops.append).drain(until=None))
+        budget = dataclasses.replace(INPUT_BUDGET, poll_seconds=1.0)  # the frames, not time
+        got = list(BudgetedSocket(pull, zmq, budget, drops.append).drain(until=None))
         assert got == [[b"ok", b""]]
         assert [d.reason for d in drops] == ["frames", "size"]
     finally:
