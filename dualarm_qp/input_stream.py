@@ -30,11 +30,11 @@ the device's whole state (pose or twist, clutch, deadman), not events, so a mess
 before the connection is up (ZeroMQ's slow joiner) or dropped costs one sample, never a missed
 "engage" or "release". The socket and every poll are under the input stream's
 :class:`~dualarm_qp.message_budget.MessageBudget` (a small ``RCVHWM`` and ``MAXMSGSIZE``, a
-count and a time budget per poll, the frame count and size, the MAC before any decoding, the
-decoder's length and depth limits), so a flood of anything cannot stall a tick or grow memory.
-A SUB socket attaches (and so
-subscribes to) a newly connected publisher only when it is next used: a server that nobody
-polls hears nothing, which the teleop loop, polling every tick, never is.
+count and a time budget per poll and a drain cap per tick, the frame count and size, the MAC
+before any decoding, the decoder's length and depth limits), so a flood of anything cannot
+stall a tick or grow memory. A SUB socket attaches (and so subscribes to) a newly connected
+publisher only when it is next used: a server that nobody polls hears nothing, which the
+teleop loop, polling every tick, never is.
 
 Frames (see the docs for the full table): the relative target is B's tool {3} in A's
 end-effector {2}; its parent frame is {2}. The reference target is A's end-effector {2} in the
@@ -82,7 +82,7 @@ INPUT_DROP_REASONS = (
     "schema",  # a field missing, of the wrong type or length, a non-unit quaternion
     "nonfinite",  # NaN or inf
     "target",  # a target this system does not have (base_b on fixed bases...)
-    "session",  # another session of a device id whose current session is live (not stale)
+    "session",  # another session of a device id whose current session is live (see takeover)
     "duplicate",  # seq equal to the device's last accepted one (in that session)
     "out_of_order",  # seq below it
     "stale",  # its sender's stamp more than max_age from the server's wall clock
