@@ -30,11 +30,11 @@ the device's whole state (pose or twist, clutch, deadman), not events, so a mess
 before the connection is up (ZeroMQ's slow joiner) or dropped costs one sample, never a missed
 "engage" or "release". The socket and every poll are under the input stream's
 :class:`~dualarm_qp.message_budget.MessageBudget` (a small ``RCVHWM`` and ``MAXMSGSIZE``, a
-count and a time budget per poll, the frame count and size, the MAC before any decoding, the
-decoder's length and depth limits), so a flood of anything cannot stall a tick or grow memory.
-A SUB socket attaches (and so
-subscribes to) a newly connected publisher only when it is next used: a server that nobody
-polls hears nothing, which the teleop loop, polling every tick, never is.
+count and a time budget per poll and a drain cap per tick, the frame count and size, the MAC
+before any decoding, the decoder's length and depth limits), so a flood of anything cannot
+stall a tick or grow memory. A SUB socket attaches (and so subscribes to) a newly connected
+publisher only when it is next used: a server that nobody polls hears nothing, which the
+teleop loop, polling every tick, never is.
 
 Frames (see the docs for the full table): the relative target is B's tool {3} in A's
 end-effector {2}; its parent frame is {2}. The reference target is A's end-effector {2} in the
@@ -83,7 +83,7 @@ INPUT_DROP_REASONS = (
     "schema",  # a field missing, of the wrong type or length, a non-unit quaternion
     "nonfinite",  # NaN or inf
     "target",  # a target this system does not have (base_b on fixed bases...)
-    "session",  # another session of a device id whose current session is live (not stale)
+    "session",  # another session of a device id whose current session is live (see takeover)
     "duplicate",  # seq equal to the device's last accepted one (in that session)
     "out_of_order",  # seq below it
     "stale",  # its sender's stamp more than max_age from the server's wall clock
@@ -419,18 +419,30 @@ class InputServer:
         """Drain messages as they arrive until the monotonic time ``until`` (the next tick's
         deadline), then return the accepted ones: each is stamped when it arrived, not when
         the tick starts, so the transport and the wait for the tick are measured apart. Past
-        ``until``, one non-blocking :meth:`poll`."""
+        ``until``, one non-blocking :meth:`poll`. Draining costs at most the budget's
+        ``wait_seconds`` per call: under a flood the rest of the wait is a sleep, so the loop's
+        thread stays a sleeper the scheduler wakes on time, and the receive queue (``RCVHWM``)
+        pushes back on the flooders."""
         zmq = self._zmq
+        spend = self.budget.wait_seconds
+        t = _clock()
         out = self.poll()
+        busy = _clock() - t
         while len(out) < self.max_per_poll:
-            left = until - _clock()
+            t = _clock()
+            left = until - t
             if left <= 0:
+                break
+            if busy >= spend:
+                time.sleep(left)
                 break
             # ZeroMQ's FD signals edges, not levels: sleep on it only once EVENTS says nothing
             # is waiting (a select with a float timeout: zmq's own poll has whole ms only).
             if not self._sock.getsockopt(zmq.EVENTS) & zmq.POLLIN:
                 select.select([self._fd], [], [], left)
-            out += self.poll(until=until)
+                t = _clock()
+            out += self.poll(until=min(until, t + spend - busy))
+            busy += _clock() - t
         return out
 
     def accept(self, frames: list[bytes], now: float, now_wall: float) -> InputMessage | None:
@@ -463,22 +475,26 @@ class InputServer:
                 for k in quiet:
                     del self._devices[k]
             d = self._devices[msg.device] = _Device(msg.session)
-        elif msg.session != d.session:
+        last = d.seq
+        if msg.session != d.session:
             if now - d.last <= self.takeover:
                 raise Dropped(
                     "session",
                     f"device {msg.device!r}: another session while its current one is live "
                     f"(a new session takes over after {self.takeover:g} s of silence)",
                 )
+            last = d.retired.get(msg.session, -1)  # a session back resumes after its own seq
+        if msg.seq == last:
+            raise Dropped("duplicate", f"device {msg.device!r}: seq {msg.seq} again")
+        if msg.seq < last:
+            raise Dropped("out_of_order", f"device {msg.device!r}: seq {msg.seq} after {last}")
+        if msg.session != d.session:  # only an accepted message switches the session
             d.retired.pop(d.session, None)
             d.retired[d.session] = d.seq
+            d.retired.pop(msg.session, None)
             if len(d.retired) > 8:
                 del d.retired[next(iter(d.retired))]
-            d.session, d.seq = msg.session, d.retired.pop(msg.session, -1)
-        if msg.seq == d.seq:
-            raise Dropped("duplicate", f"device {msg.device!r}: seq {msg.seq} again")
-        if msg.seq < d.seq:
-            raise Dropped("out_of_order", f"device {msg.device!r}: seq {msg.seq} after {d.seq}")
+            d.session = msg.session
         d.seq = msg.seq
         d.last = now
         d.accepted += 1
