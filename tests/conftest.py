@@ -12,6 +12,9 @@ from dualarm_qp.robot import BASE_TYPES as BASES
 # slows ticks for reasons that are not the controller's. The deadline's own tests pass an
 # explicit tick_budget (tests/test_bounded_tick.py).
 os.environ["DUALARM_TICK_BUDGET"] = "none"
+# A token in the user's environment would gate every viewer and input stream the tests start
+# (their clients would be view-only or refused); the tests that need a token pass their own.
+os.environ.pop("DUALARM_QP_TOKEN", None)
 
 # The bundled presets (primitive geometry, no extra needed); those with vendor robots, which
 # need the robots extra, have tests of their own (tests/test_real_robots.py).
