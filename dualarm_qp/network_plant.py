@@ -45,11 +45,16 @@ import numpy as np
 from . import network_protocol as proto
 from .errors import DualArmError
 from .network_protocol import Dropped
-from .plant import Plant
+from .plant import Plant, StateCheck
 
 SPIN = 2e-4  # s: sleep until this close to a deadline, then spin (sleep overshoots ~60 us)
 RATE_WINDOW = 0.5  # s over which rate_hz counts the valid states
 RESET_SEND_PERIOD = 0.005  # s between the zero commands reset sends while it waits
+# One drain takes at most this share of the tick in CPU time (and at least DRAIN_MIN_TIME s),
+# and at most proto.DRAIN_MAX messages; the rest wait for the next tick (counted in drain_cut).
+DRAIN_SHARE = 0.5
+DRAIN_MIN_TIME = 1e-3
+RECONNECT_MS = 10  # after a disconnect (e.g. an oversized message), try again this soon
 
 
 def _is_real(x: object) -> bool:
@@ -79,7 +84,18 @@ class NetworkPlant(Plant):
     - ``connect_timeout``: s that :meth:`reset` waits for the driver (default 5);
     - ``reset_tolerance``: rad or m, how far the measured configuration may be from the one
       :meth:`reset` asks for, per entry (default 0.05);
-    - ``latency_samples``: length of the round-trip ring buffer (default 10000).
+    - ``latency_samples``: length of the round-trip ring buffer (default 10000);
+    - the plausibility of the states (:class:`~dualarm_qp.plant.StateCheck`, where the rules
+      and the defaults' reasons are): ``jump_margin`` (s, default 0.05), ``limit_margin``
+      (rad or m, 0.1), ``motion_window`` (s, 0.2), ``motion_tolerance`` (rad or m, 0.01),
+      ``motion_relative`` (0.5).
+
+    Every state passes the wire protocol's checks, then the plausibility layer: a state of the
+    driver's session with q or v of the wrong length, NaN or inf, a stamp earlier than the
+    previous one, a joint far outside its limits, a jump larger than the velocity limits allow,
+    or motion inconsistent with the commands sent (a frozen encoder, drift) sets :attr:`fault`
+    (``implausible state (<kind>: ...)``) and is never applied: :meth:`read` keeps returning
+    the last plausible state until :meth:`reset`. :attr:`implausible` counts them by kind.
 
     ``read()`` returns the newest valid state: ``q`` (base x, y in m and yaw in rad in the
     world; joints in rad or m), ``v`` measured by the driver (base twist in the base frame,
@@ -101,6 +117,11 @@ class NetworkPlant(Plant):
         connect_timeout: float = 5.0,
         reset_tolerance: float = 0.05,
         latency_samples: int = 10000,
+        jump_margin: float = 0.05,
+        limit_margin: float = 0.1,
+        motion_window: float = 0.2,
+        motion_tolerance: float = 0.01,
+        motion_relative: float = 0.5,
     ):
         super().__init__(system)
         if not isinstance(host, str) or not host.strip("[] "):
@@ -131,8 +152,19 @@ class NetworkPlant(Plant):
                 f"NetworkPlant option 'latency_samples' must be a positive integer, "
                 f"got {latency_samples!r}"
             )
+        self.check = StateCheck(
+            system,
+            jump_margin=jump_margin,
+            limit_margin=limit_margin,
+            window=motion_window,
+            motion_tolerance=motion_tolerance,
+            motion_relative=motion_relative,
+        )
         zmq, msgpack = proto.import_transport()
+        from zmq.utils.monitor import recv_monitor_message
+
         self._zmq = zmq
+        self._recv_event = recv_monitor_message
         self.q_names = proto.q_names(system)
         self.v_names = list(system.velocity_names)
         self._yaw = proto.yaw_entries(system)
@@ -149,6 +181,13 @@ class NetworkPlant(Plant):
         try:
             self._sub = self._socket(zmq.SUB)
             self._sub.setsockopt(zmq.SUBSCRIBE, b"")
+            # Latest wins: a deep queue would only hold old states and let a burst stall a
+            # drain; ZeroMQ drops what comes past it.
+            self._sub.setsockopt(zmq.RCVHWM, proto.RECEIVE_HWM)
+            self._sub.setsockopt(zmq.RECONNECT_IVL, RECONNECT_MS)
+            # ZeroMQ drops a connection that sends a message over MAX_STATE_BYTES without a
+            # word; the monitor lets the plant count it (disconnects) and say so.
+            self._mon = self._sub.get_monitor_socket(zmq.EVENT_DISCONNECTED)
             self._sub.connect(self.state_endpoint)
             self._pub = self._socket(zmq.PUB)
             # Commands are latest-wins: a queue of old ones would only arrive late.
@@ -170,6 +209,13 @@ class NetworkPlant(Plant):
         self._clipped0 = 0
         self._dropped_at_valid = dict(self._rx.dropped)
         self.received = 0  # valid states accepted, since construction
+        self._untrusted = False  # an implausible state came: apply none until reset()
+        self._q_latest = np.zeros(system.nq)  # _latest's q, as an array
+        self._latest_sent: float | None = None
+        self._latest_arrival = 0.0
+        self.disconnects = 0  # the state connection dropped (e.g. an oversized message)
+        self._disconnects_at_valid = 0
+        self.drain_cut = 0  # drains that stopped at their budget with messages left
         # Timing
         self._deadline = 0.0
         self.late_ticks = 0  # advance() found its deadline already past
@@ -187,7 +233,7 @@ class NetworkPlant(Plant):
         zmq = self._zmq
         s = self._ctx.socket(kind)
         s.setsockopt(zmq.LINGER, 0)
-        s.setsockopt(zmq.MAXMSGSIZE, proto.MAX_MESSAGE_BYTES)
+        s.setsockopt(zmq.MAXMSGSIZE, proto.MAX_STATE_BYTES)
         if ":" in self.host.strip("[]"):
             s.setsockopt(zmq.IPV6, 1)
         return s
@@ -218,6 +264,9 @@ class NetworkPlant(Plant):
             "late_ticks": self.late_ticks,
             "schedule_restarts": self.schedule_restarts,
             "send_failures": self.send_failures,
+            "implausible": self.implausible,
+            "disconnects": self.disconnects,
+            "drain_cut": self.drain_cut,
             "round_trips": int(lat.size),
             "rate_hz": self._rate,
         }
@@ -228,6 +277,12 @@ class NetworkPlant(Plant):
                 "max": float(lat.max()),
             }
         return out
+
+    @property
+    def implausible(self) -> dict[str, int]:
+        """States found implausible since construction, by kind (:data:`~dualarm_qp.plant.
+        IMPLAUSIBLE`); none was applied, and each faulted the plant."""
+        return dict(self.check.rejected)
 
     @property
     def rate_hz(self) -> float:
@@ -246,6 +301,7 @@ class NetworkPlant(Plant):
         self._require_open()
         zmq, rx, tx = self._zmq, self._rx, self._tx
         self.fault = None
+        self._untrusted = False
         rx.session, rx.seq = None, -1
         first = tx.seq + 1  # the driver must echo a command of this reset, not an older one
         seen = 0
@@ -292,6 +348,12 @@ class NetworkPlant(Plant):
         self._clipped0 = self._clipped(locked)
         self.saturations = 0
         q_meas = np.array(locked["q"])
+        reason = self.check.start(q_meas, self._t0, proto.now())
+        if reason is not None:
+            raise DualArmError(
+                f"NetworkPlant.reset: the driver at {self.state_endpoint} reports an "
+                f"implausible state ({reason})"
+            )
         self._check_near(q_meas, q)
         self._read_msg = None
         self._deadline = proto.now()
@@ -331,8 +393,18 @@ class NetworkPlant(Plant):
                 time.sleep(self._deadline - t - SPIN)
             while proto.now() < self._deadline:
                 pass
-        self._drain()
+        self._drain(dt)
         self._watch()
+        latest = self._latest
+        if self.fault is None and latest is not None:
+            if latest.get("hold"):
+                self.check.restart()  # the driver held the robot: not what was commanded
+            else:
+                reason = self.check.motion(
+                    self._q_latest, proto.now(), self._latest_sent, self._latest_arrival
+                )
+                if reason is not None:
+                    self._implausible(reason)
 
     def close(self) -> None:
         if not self._closed:
@@ -354,11 +426,14 @@ class NetworkPlant(Plant):
         echo = None
         if state is not None:
             echo = {"session": state["session"], "seq": state["seq"], "stamp": state["stamp"]}
-        fields = {"stamp": proto.now(), "v_names": self.v_names, "v": v.tolist(), "echo": echo}
+        t = proto.now()
+        fields = {"stamp": t, "v_names": self.v_names, "v": v.tolist(), "echo": echo}
         try:
             self._pub.send_multipart(self._tx.frames(fields), self._zmq.NOBLOCK)
         except self._zmq.Again:
             self.send_failures += 1
+            return
+        self.check.command(v, t)
 
     def _clipped(self, msg: dict) -> int:
         """The optional fields: checked here, ``clipped`` returned."""
@@ -372,30 +447,96 @@ class NetworkPlant(Plant):
             raise Dropped("schema", "'fault' must be nil or a string")
         return c
 
-    def _drain(self) -> None:
+    def _drain(self, dt: float) -> None:
+        """Every state that arrived, within a budget: at most proto.DRAIN_MAX messages and
+        DRAIN_SHARE of the tick (a flood waits for the next tick rather than stall this one)."""
         zmq, rx, sub = self._zmq, self._rx, self._sub
-        while True:
-            try:
-                frames = sub.recv_multipart(zmq.NOBLOCK)
-            except zmq.Again:
-                return
-            try:
-                msg = rx.parse(frames)
-                if msg["session"] != rx.session:
-                    raise Dropped(
-                        "session",
-                        "a driver session other than the one reset accepted (driver restarted?)",
-                    )
-                echo = proto.parse_echo(msg)
-                self._clipped(msg)
-                rx.order(msg)
-            except Dropped as exc:
-                rx.drop(exc)
-                continue
-            self._accept(msg, echo, proto.now())
+        self._count_disconnects()
+        # CPU time of this thread, not the wall clock: a process descheduled mid-drain (a
+        # busy machine) has spent nothing, and must not fall behind the stream for it.
+        t_end = time.thread_time() + max(DRAIN_MIN_TIME, DRAIN_SHARE * dt)
+        batch: list[tuple[dict, object, float]] = []  # valid states, oldest first
+        try:
+            for n in range(proto.DRAIN_MAX + 1):
+                if n == proto.DRAIN_MAX or (n and time.thread_time() > t_end):
+                    self.drain_cut += 1
+                    return
+                try:
+                    frames = sub.recv_multipart(zmq.NOBLOCK)
+                except zmq.Again:
+                    return
+                try:
+                    msg = rx.parse(frames)
+                    if msg["session"] != rx.session:
+                        raise Dropped(
+                            "session",
+                            "a driver session other than the one reset accepted (driver "
+                            "restarted?)",
+                        )
+                    echo = proto.parse_echo(msg)
+                    self._clipped(msg)
+                    rx.order(msg)
+                except Dropped as exc:
+                    rx.drop(exc)
+                    # An authenticated state of this driver session that the wire checks
+                    # refused for its content (wrong length, NaN): the driver's own word that
+                    # its state is broken, not noise to wait out.
+                    mine = rx.session is not None and exc.session == rx.session
+                    if exc.kind is not None and mine and not self._untrusted:
+                        self._take(batch)
+                        batch.clear()
+                        if not self._untrusted:
+                            self._implausible(self.check.reject(exc.kind, f"{exc.detail}, dropped"))
+                    continue
+                batch.append((msg, echo, proto.now()))
+        finally:
+            self._take(batch)
 
-    def _accept(self, msg: dict, echo, arrival: float) -> None:
-        self._latest = msg
+    def _take(self, batch: list) -> None:
+        """Check a drain's valid states as one batch; apply the newest plausible one."""
+        if not batch:
+            return
+        trusted = not self._untrusted
+        n, reason = len(batch), None
+        if trusted:
+            Q = np.array([m["q"] for m, _, _ in batch])
+            stamps = np.array([float(m["stamp"]) for m, _, _ in batch])
+            n, reason = self.check.states(Q, stamps)
+            if reason is not None:
+                self._implausible(reason)
+        for k, (msg, echo, arrival) in enumerate(batch):
+            if k == n and reason is not None:
+                continue  # the implausible state: neither applied nor counted as received
+            # Only the newest plausible state is applied; those after an implausible one are
+            # received (the link is alive) but not applied, nor are any once untrusted.
+            self._accept(msg, echo, arrival, apply=trusted and k == n - 1)
+
+    def _implausible(self, reason: str) -> None:
+        """Fault on an implausible state (latched) and apply no state until reset()."""
+        self._untrusted = True
+        if self.fault is None:
+            self.fault = (
+                f"implausible state from the driver ({reason}); not applied: the robot is "
+                f"stopped on the last plausible state"
+            )
+
+    def _count_disconnects(self) -> None:
+        for _ in range(16):  # bounded: a few events a tick at most
+            try:
+                self._recv_event(self._mon, self._zmq.NOBLOCK)
+            except self._zmq.Again:
+                return
+            self.disconnects += 1
+
+    def _accept(self, msg: dict, echo, arrival: float, apply: bool = True) -> None:
+        if apply:
+            self._latest = msg
+            self._q_latest = np.array(msg["q"])
+            # The newest of our commands this state reflects: when it was sent, and when the
+            # state came (the motion check's alignment of commands and measurements).
+            mine = echo is not None and echo[0] == self._tx.session
+            self._latest_sent = echo[2] if mine else None
+            self._latest_arrival = arrival
         if msg.get("fault") is not None and self.fault is None:
             self.fault = f"the driver reports a fault: {msg['fault']}"
         self._last_valid = arrival
@@ -406,6 +547,7 @@ class NetworkPlant(Plant):
             self._rate_mark = (arrival, self.received)
         if self._dropped_at_valid != self._rx.dropped:
             self._dropped_at_valid = dict(self._rx.dropped)
+        self._disconnects_at_valid = self.disconnects
         if echo is not None and echo[0] == self._tx.session and echo[1] > self._echoed:
             self._echoed = echo[1]
             self._lat[self._lat_n % len(self._lat)] = arrival - echo[2]
@@ -423,6 +565,12 @@ class NetworkPlant(Plant):
             if n > self._dropped_at_valid[k]
         }
         dropped = f"; dropped meanwhile: {since}" if since else "; nothing received meanwhile"
+        cut = self.disconnects - self._disconnects_at_valid
+        if cut:
+            dropped += (
+                f"; the connection dropped {cut} times meanwhile (ZeroMQ drops a sender of a "
+                f"message over {proto.MAX_STATE_BYTES} bytes)"
+            )
         self.fault = (
             f"no valid state from the driver at {self.state_endpoint} for "
             f"{1e3 * silent:.0f} ms (watchdog {1e3 * self.watchdog:.0f} ms){dropped}"

@@ -31,6 +31,13 @@ MAC_SIZE = 32
 # A message bigger than this gets its sender disconnected by ZeroMQ before we parse it: a state
 # of a few hundred joints is a few kB, so nothing legitimate comes near.
 MAX_MESSAGE_BYTES = 1 << 20
+# The plant's and the drivers' own bound (states and commands): a state of 300 joints, names
+# included, packs to about 20 kB.
+MAX_STATE_BYTES = 1 << 16
+# How many messages a receiver's queue holds (ZMQ_RCVHWM; the newest win, older ones are lost)
+# and how many one drain takes at most: a burst cannot hold a loop up for long.
+RECEIVE_HWM = 64
+DRAIN_MAX = 128
 
 # Every reason a receiver drops a message, in the order the checks run.
 DROP_REASONS = (
@@ -144,10 +151,15 @@ def sign(token: bytes | None, payload: bytes) -> bytes:
 class Dropped(Exception):
     """Why a message was not accepted: one of :data:`DROP_REASONS`, and a detail."""
 
-    def __init__(self, reason: str, detail: str = ""):
+    def __init__(self, reason: str, detail: str = "", kind: str | None = None):
         super().__init__(f"{reason}: {detail}" if detail else reason)
         self.reason = reason
         self.detail = detail
+        # What the content says of the sender's robot (``length``, ``nonfinite``: a state that
+        # would be implausible), and the session that sent it (once the map is readable), so a
+        # plant can tell its own driver's broken state from noise.
+        self.kind = kind
+        self.session: int | None = None
 
 
 def _is_int(x: object) -> bool:
@@ -162,14 +174,15 @@ def _numbers(msg: dict, key: str, size: int) -> list[float]:
     xs = msg.get(key)
     if type(xs) is not list or len(xs) != size:
         n = len(xs) if type(xs) is list else type(xs).__name__
-        raise Dropped("schema", f"'{key}' must be a list of {size} numbers, got {n}")
+        kind = "length" if type(xs) is list else None
+        raise Dropped("schema", f"'{key}' must be a list of {size} numbers, got {n}", kind)
     for x in xs:
         if not _is_number(x):
             raise Dropped("schema", f"'{key}' holds a {type(x).__name__}")
     # NaN and inf propagate into the sum, so a finite sum means finite entries (a sum that
     # overflows from finite entries falls through to the entry-wise check).
     if not math.isfinite(sum(xs)) and not all(map(math.isfinite, xs)):
-        raise Dropped("nonfinite", f"'{key}' has NaN or inf")
+        raise Dropped("nonfinite", f"'{key}' has NaN or inf", "nonfinite")
     return [float(x) for x in xs]
 
 
@@ -178,7 +191,7 @@ def _stamp(msg: dict, key: str = "stamp") -> float:
     if not _is_number(s):
         raise Dropped("schema", f"'{key}' must be a number (s), got {type(s).__name__}")
     if not math.isfinite(s):
-        raise Dropped("nonfinite", f"'{key}' is {s}")
+        raise Dropped("nonfinite", f"'{key}' is {s}", "nonfinite")
     return float(s)
 
 
@@ -235,15 +248,19 @@ class Receiver:
             raise Dropped("version", f"version {msg.get('version')!r}, expected {VERSION}")
         if not _is_int(msg.get("session")) or not _is_int(msg.get("seq")) or msg["seq"] < 0:
             raise Dropped("schema", "'session' and 'seq' must be integers, seq >= 0")
-        _stamp(msg)
-        for key, want in self.names.items():
-            got = msg.get(key)
-            if type(got) is not list or not all(type(n) is str for n in got):
-                raise Dropped("schema", f"'{key}' must be a list of strings")
-            if got != want:
-                raise Dropped("names", names_mismatch(key, got, want))
-            field = self.sizes[key]
-            msg[field] = _numbers(msg, field, len(want))
+        try:
+            _stamp(msg)
+            for key, want in self.names.items():
+                got = msg.get(key)
+                if type(got) is not list or not all(type(n) is str for n in got):
+                    raise Dropped("schema", f"'{key}' must be a list of strings")
+                if got != want:
+                    raise Dropped("names", names_mismatch(key, got, want))
+                field = self.sizes[key]
+                msg[field] = _numbers(msg, field, len(want))
+        except Dropped as exc:
+            exc.session = msg["session"]
+            raise
         return msg
 
     def order(self, msg: dict) -> None:
