@@ -5,6 +5,8 @@
     python -m dualarm_qp.drivers.fake --system dual_ur5_omni [--base omni] [--sim kinematic]
         [--rate 1000] [--bind 127.0.0.1] [--state-port 5560] [--command-port 5561]
         [--token T] [--command-timeout 100] [--initial-q q0,q1,...] [--duration S]
+        [--latency MS] [--jitter MS] [--seed N]
+        [--fault KIND] [--fault-at S] [--fault-joint NAME] [--fault-size X]
 
 It binds a PUB socket (states) and a SUB socket (commands) on ``--bind`` (loopback by default;
 any other address needs ``--token``, or the ``DUALARM_QP_TOKEN`` environment variable, which
@@ -35,6 +37,20 @@ tests go through the same code path as a real robot would.
 bridge to a real one can reuse it and its checks (``docs/network_protocol.md`` sketches one for
 ROS 2).
 
+Imperfections a test or a benchmark can ask for:
+
+- ``--latency MS`` and ``--jitter MS``: each state leaves ``latency + uniform(0, jitter)`` ms
+  after its tick (in order, as TCP delivers it; seeded by ``--seed``);
+- ``--fault KIND``: from ``--fault-at`` s after the driver first applied a command, every
+  state it publishes lies about the robot (which moves on as commanded), on ``--fault-joint``
+  (default: the first joint) by ``--fault-size`` (default per kind): ``jump`` (q offset by
+  0.5 rad), ``frozen`` (q and v stuck where they were: a frozen encoder), ``drift`` (q runs
+  away at 0.2 rad/s), ``limits`` (q 1 rad past the joint's limit), ``nan``, ``length`` (q one
+  entry short), ``stamp`` (stamps 0.5 s earlier than the last one before the fault) or
+  ``oversized`` (a padding field of 100 kB: over the plant's message bound). It prints
+  ``{"fault": KIND, "at": stamp, "seq": n}`` at the first such state (the stamp clock is
+  :func:`~dualarm_qp.network_protocol.now`).
+
 When ready it prints one JSON line on stdout: ``{"ready": true, "state": endpoint,
 "command": endpoint, "session": id, ...}`` (with ``--state-port 0``/``--command-port 0`` the
 endpoints name the free ports the system chose). It stops after ``--duration`` s, or on
@@ -60,6 +76,8 @@ from ..errors import DualArmError
 from ..network_protocol import Dropped
 
 SPIN = 2e-4  # s: sleep until this close to a deadline, then spin
+FAULTS = ("jump", "frozen", "drift", "limits", "nan", "length", "stamp", "oversized")
+FAULT_SIZES = {"jump": 0.5, "drift": 0.2, "limits": 1.0, "stamp": 0.5, "oversized": 100_000}
 
 
 class FakeDriver:
@@ -76,6 +94,13 @@ class FakeDriver:
         rate: float = 1000.0,
         command_timeout: float = 100.0,
         initial_q: np.ndarray | None = None,
+        latency: float = 0.0,
+        jitter: float = 0.0,
+        seed: int = 0,
+        fault: str | None = None,
+        fault_at: float = 1.0,
+        fault_joint: str | None = None,
+        fault_size: float | None = None,
     ):
         self.system = system
         self.sim = sim
@@ -87,7 +112,33 @@ class FakeDriver:
             raise DualArmError(
                 f"--command-timeout must be a positive number of ms, got {command_timeout}"
             )
+        for value, flag in ((latency, "--latency"), (jitter, "--jitter"), (fault_at, "--fault-at")):
+            if not (math.isfinite(value) and value >= 0):
+                raise DualArmError(f"{flag} must be a number >= 0, got {value}")
+        if fault is not None and fault not in FAULTS:
+            raise DualArmError(f"--fault must be one of {FAULTS}, got {fault!r}")
+        names = proto.q_names(system)
+        joint = fault_joint if fault_joint is not None else names[system.joint_q[0]]
+        if joint not in names:
+            raise DualArmError(f"--fault-joint {joint!r} is not one of {names}")
+        self.fault = fault
+        self.fault_at = fault_at
+        self.fault_index = names.index(joint)
+        self.fault_size = FAULT_SIZES.get(fault, 0.0) if fault_size is None else fault_size
+        self._fault_start: float | None = None  # when the first faulty state left
+        self._frozen: tuple | None = None
+        self._last_stamp = 0.0
+        self._first_applied: float | None = None
+        self.latency = latency / 1e3
+        self.jitter = jitter / 1e3
+        self._rng = np.random.default_rng(seed)
+        self._outbox: list[tuple[float, list[bytes]]] = []  # (due, frames): states in flight
         self.period = 1.0 / rate
+        # The kinematic robot moves in real time, as a real one does: each tick integrates the
+        # time since the last (a late tick does not lose motion, a burst does not add any).
+        # MuJoCo steps a fixed dt, so a late tick there is a slower robot.
+        self._real_time = getattr(sim, "name", "") == "kinematic"
+        self._t_tick: float | None = None
         self.timeout = command_timeout / 1e3
         zmq, msgpack = proto.import_transport()
         self._zmq = zmq
@@ -125,7 +176,7 @@ class FakeDriver:
         zmq = self._zmq
         s = self.ctx.socket(kind)
         s.setsockopt(zmq.LINGER, 0)
-        s.setsockopt(zmq.MAXMSGSIZE, proto.MAX_MESSAGE_BYTES)
+        s.setsockopt(zmq.MAXMSGSIZE, proto.MAX_STATE_BYTES)
         if ":" in bind.strip("[]"):
             s.setsockopt(zmq.IPV6, 1)
         return s
@@ -178,6 +229,12 @@ class FakeDriver:
                 if t > deadline + 10 * self.period:
                     deadline = t  # far behind: start the schedule over
                 continue
+            while self._outbox and self._outbox[0][0] < deadline - SPIN:
+                wait = self._outbox[0][0] - proto.now()
+                if wait > 0:
+                    time.sleep(wait)
+                self._flush()
+            t = proto.now()
             if deadline - t > SPIN:
                 time.sleep(deadline - t - SPIN)
             while proto.now() < deadline:
@@ -204,9 +261,50 @@ class FakeDriver:
         if not np.array_equal(clipped, v):
             self.counters["clipped"] += 1
         self.sim.send(clipped)
-        self.sim.advance(self.period)
+        step = self.period
+        if self._real_time:
+            if self._t_tick is not None:
+                step = min(max(t - self._t_tick, 0.0), 1.0)
+            self._t_tick = t
+        if step > 0:
+            self.sim.advance(step)
         q, v_meas, _ = self.sim.read()
         self._publish(q, v_meas)
+
+    def _inject(self, fields: dict) -> None:
+        """The state as the --fault wants it told (see the module docstring)."""
+        t = fields["stamp"]
+        if self._first_applied is None and self.counters["applied"]:
+            self._first_applied = t
+        if (
+            self.fault is None
+            or self._first_applied is None
+            or t - self._first_applied < self.fault_at
+        ):
+            self._last_stamp = t
+            return
+        first = self._fault_start is None
+        if first:
+            self._fault_start = t
+            self._frozen = (fields["q"], [0.0] * self.system.nv)
+            print(json.dumps({"fault": self.fault, "at": t, "seq": self.tx.seq + 1}), flush=True)
+        i, size, q = self.fault_index, self.fault_size, fields["q"]
+        if self.fault == "jump":
+            q[i] += size
+        elif self.fault == "frozen":
+            fields["q"], fields["v"] = list(self._frozen[0]), list(self._frozen[1])
+        elif self.fault == "drift":
+            q[i] += size * (t - self._fault_start)
+        elif self.fault == "limits":
+            q[i] = float(self.system.position_limits()[1][i]) + size
+        elif self.fault == "nan":
+            q[i] = math.nan
+        elif self.fault == "length":
+            del q[-1]
+        elif self.fault == "stamp":
+            fields["stamp"] = self._last_stamp - size
+        elif self.fault == "oversized":
+            fields["pad"] = bytes(int(size))
 
     def _publish(self, q: np.ndarray, v: np.ndarray) -> None:
         c = self.command
@@ -224,8 +322,29 @@ class FakeDriver:
             "clipped": self.counters["clipped"],
             "fault": self.sim.fault,
         }
+        self._inject(fields)
+        frames = self.tx.frames(fields)
+        if self.latency or self.jitter:
+            due = proto.now() + self.latency + self.jitter * self._rng.random()
+            # In order, as a stream delivers: a state never overtakes an earlier one.
+            due = max(due, self._outbox[-1][0]) if self._outbox else due
+            self._outbox.append((due, frames))
+            self._flush()
+            return
+        self._send(frames)
+
+    def _flush(self) -> None:
+        """Send the delayed states that are due."""
+        t, box = proto.now(), self._outbox
+        n = 0
+        while n < len(box) and box[n][0] <= t:
+            self._send(box[n][1])
+            n += 1
+        del box[:n]
+
+    def _send(self, frames: list[bytes]) -> None:
         try:
-            self.pub.send_multipart(self.tx.frames(fields), self._zmq.NOBLOCK)
+            self.pub.send_multipart(frames, self._zmq.NOBLOCK)
         except self._zmq.Again:
             return
         self.counters["published"] += 1
@@ -299,6 +418,13 @@ def main(argv: list[str] | None = None) -> int:
     )
     p.add_argument("--initial-q", type=_parse_q, help="start configuration (nq numbers)")
     p.add_argument("--duration", type=float, help="s, then exit (default: until a signal)")
+    p.add_argument("--latency", type=float, default=0.0, help="ms each state is held back")
+    p.add_argument("--jitter", type=float, default=0.0, help="ms, uniform, on top of --latency")
+    p.add_argument("--seed", type=int, default=0, help="of the jitter")
+    p.add_argument("--fault", choices=FAULTS, help="lie about the state (see the docstring)")
+    p.add_argument("--fault-at", type=float, default=1.0, help="s after the first command")
+    p.add_argument("--fault-joint", help="q name the fault concerns (default: the first joint)")
+    p.add_argument("--fault-size", type=float, help="rad, rad/s, s or bytes, per --fault")
     args = p.parse_args(argv)
     if args.duration is not None and not (math.isfinite(args.duration) and args.duration > 0):
         p.error(f"--duration must be a positive number of seconds, got {args.duration}")
@@ -323,6 +449,13 @@ def main(argv: list[str] | None = None) -> int:
             rate=args.rate,
             command_timeout=args.command_timeout,
             initial_q=None if args.initial_q is None else np.asarray(args.initial_q, float),
+            latency=args.latency,
+            jitter=args.jitter,
+            seed=args.seed,
+            fault=args.fault,
+            fault_at=args.fault_at,
+            fault_joint=args.fault_joint,
+            fault_size=args.fault_size,
         )
     except DualArmError as exc:
         p.error(str(exc))
