@@ -4,6 +4,7 @@
 
     python benchmarks/network_latency.py [--seconds 10] [--rate 1000] [--driver-rate 1000]
         [--trials 5] [--watchdog 100] [--system dual_ur5_omni] [--base fixed] [--json]
+        [--faults 3] [--latency MS] [--jitter MS]
 
 Starts ``python -m dualarm_qp.drivers.fake`` on loopback (free ports), runs a
 :class:`~dualarm_qp.network_plant.NetworkPlant` loop at ``--rate`` Hz for ``--seconds``
@@ -16,7 +17,13 @@ the two loops'), and prints:
   be much under 1 ms whatever the transport;
 - how late the plant's ticks ended (after the deadline), and the counters;
 - the watchdog: over ``--trials`` fresh drivers, the time from SIGKILL of the driver to the
-  plant's fault, and the silence the fault reports.
+  plant's fault, and the silence the fault reports;
+- the plausibility layer (``--faults N`` trials per kind, 0 skips it): for each fault the fake
+  driver can inject (``--fault``, :mod:`dualarm_qp.drivers.fake`), the time from the first
+  corrupted state leaving the driver to the plant tick that sends the stop, in ms and in plant
+  ticks (the stop's own tick included: 1 is the first tick after the injection). The loop
+  commands 0.3 rad/s on the faulty joint for ``frozen``, zero for ``drift``
+  (what those checks need to see), the slow sine otherwise.
 
 Numbers depend on the machine and its load; they belong in reports, not in test asserts.
 """
@@ -46,11 +53,13 @@ from dualarm_qp.preset import load_system  # noqa: E402
 
 
 @contextlib.contextmanager
-def driver(args: argparse.Namespace):
+def driver(args: argparse.Namespace, *extra: str):
     env = dict(os.environ)
     env["PYTHONPATH"] = os.pathsep.join([str(ROOT), env.get("PYTHONPATH", "")])
     cmd = [sys.executable, "-m", "dualarm_qp.drivers.fake", "--system", args.system]
     cmd += ["--base", args.base, "--rate", str(args.driver_rate)]
+    cmd += ["--latency", str(args.latency), "--jitter", str(args.jitter)]
+    cmd += list(extra)
     cmd += ["--state-port", "0", "--command-port", "0", "--duration", str(args.seconds + 60)]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, text=True, env=env)
     lines: queue.Queue = queue.Queue()
@@ -157,6 +166,69 @@ def watchdog_trials(args, system) -> dict:
     }
 
 
+FAULT_JOINT = "A.joint2"
+
+
+def fault_trials(args, system) -> dict:
+    """Injected fault -> the tick that sends the stop, per kind (see the module docstring)."""
+    from dualarm_qp.drivers.fake import FAULTS
+
+    dt = 1.0 / args.rate
+    j = system.velocity_names.index(FAULT_JOINT)
+    out = {}
+    for kind in FAULTS:
+        ms, ticks, seen = [], [], []
+        for _ in range(args.faults):
+            extra = ("--fault", kind, "--fault-at", "0.3", "--fault-joint", FAULT_JOINT)
+            with driver(args, *extra) as (_, lines, ports):
+                plant = NetworkPlant(system, watchdog=args.watchdog, **ports)
+                try:
+                    plant.reset(system.neutral())
+                    starts = []
+                    t_end = time.monotonic() + 10.0
+                    k = 0
+                    while plant.fault is None and time.monotonic() < t_end:
+                        starts.append(time.monotonic())
+                        plant.read()
+                        v = command(system, k * dt)
+                        if kind == "frozen":
+                            v[j] = 0.3
+                        elif kind == "drift":
+                            v[:] = 0.0
+                        plant.send(v)
+                        plant.advance(dt)
+                        k += 1
+                    t_stop = time.monotonic()  # the next tick's send is the stop
+                    if plant.fault is None:
+                        raise SystemExit(f"{kind}: never detected")
+                    f = plant.fault
+                    seen.append(
+                        f.split("(", 1)[1].split(":")[0] if "implausible" in f else "watchdog"
+                    )
+                    plant.send(np.zeros(system.nv))
+                finally:
+                    plant.close()
+                injected = None
+                with contextlib.suppress(queue.Empty):
+                    while injected is None:
+                        line = json.loads(lines.get(timeout=5))
+                        injected = line if "fault" in line and "at" in line else None
+            if injected is None:
+                raise SystemExit(f"{kind}: the driver never said it injected")
+            ms.append((t_stop - injected["at"]) * 1e3)
+            # Plant ticks from the injection to the stop, the stop's own tick included
+            ticks.append(sum(1 for s in starts if s >= injected["at"]) + 1)
+        out[kind] = {
+            "ms": [round(x, 1) for x in ms],
+            "ticks": ticks,
+            "median_ms": float(np.median(ms)),
+            "max_ms": max(ms),
+            "median_ticks": float(np.median(ticks)),
+            "detected_as": seen,
+        }
+    return out
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--seconds", type=float, default=10.0)
@@ -167,6 +239,9 @@ def main() -> None:
     p.add_argument("--system", default="dual_ur5_omni")
     p.add_argument("--base", default="fixed")
     p.add_argument("--json", action="store_true")
+    p.add_argument("--faults", type=int, default=3, help="trials per injected fault (0: none)")
+    p.add_argument("--latency", type=float, default=0.0, help="driver's state latency, ms")
+    p.add_argument("--jitter", type=float, default=0.0, help="driver's state jitter, ms")
     args = p.parse_args()
     system = load_system(args.system, base=args.base)
     out = {
@@ -177,6 +252,8 @@ def main() -> None:
         "latency": latency_run(args, system),
         "watchdog": watchdog_trials(args, system),
     }
+    if args.faults:
+        out["faults"] = fault_trials(args, system)
     if args.json:
         print(json.dumps(out, indent=2))
         return
@@ -199,6 +276,14 @@ def main() -> None:
         f" trials: min {wd['min']:.1f}  median {wd['median']:.1f}  max {wd['max']:.1f}  "
         f"{wd['kill_to_fault_ms']}; reported silence {wd['reported_silence_ms']}"
     )
+    if "faults" in out:
+        print(f"injected fault -> stop sent, {args.faults} trials each (ms; plant ticks):")
+        for kind, r in out["faults"].items():
+            print(
+                f"  {kind:<10} median {r['median_ms']:7.1f} ms  max {r['max_ms']:7.1f} ms  "
+                f"median {r['median_ticks']:5.1f} ticks   {r['ms']} {r['ticks']} "
+                f"{sorted(set(r['detected_as']))}"
+            )
 
 
 if __name__ == "__main__":

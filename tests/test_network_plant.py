@@ -351,13 +351,15 @@ def test_malformed_states_are_dropped_counted_and_never_applied():
             ("decode", raw.frames([1, 2, 3])),
             ("type", raw.frames(raw.state(bad_q, type="command"))),
             ("version", raw.frames(raw.state(bad_q, version=2))),
-            ("schema", raw.frames(raw.state(bad_q[:-1]))),
+            # q of the wrong length and NaN come from another session here: from the driver's
+            # own session they fault the plant (tests/test_hostile_plant.py)
+            ("schema", raw.frames(raw.state(bad_q[:-1], session=raw.session + 1))),
             ("schema", raw.frames(raw.state(v=["fast"] * system.nv))),
             ("schema", raw.frames(raw.state(bad_q, seq="7"))),
             ("schema", raw.frames(raw.state(bad_q, echo=[1, 2]))),
             ("names", raw.frames(raw.state(bad_q, q_names=names))),
-            ("nonfinite", raw.frames(raw.state(nan_q))),
-            ("nonfinite", raw.frames(raw.state(bad_q, stamp=math.inf))),
+            ("nonfinite", raw.frames(raw.state(nan_q, session=raw.session + 1))),
+            ("nonfinite", raw.frames(raw.state(bad_q, stamp=math.inf, session=raw.session + 2))),
             ("session", raw.frames(raw.state(bad_q, session=raw.session + 1))),
             ("duplicate", raw.frames(raw.state(bad_q, seq=last))),
             ("out_of_order", raw.frames(raw.state(bad_q, seq=last - 1))),
