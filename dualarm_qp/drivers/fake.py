@@ -158,6 +158,7 @@ class FakeDriver:
             self.state_endpoint = self._bind(self.pub, bind, state_port, "--state-port")
             self.sub = self._socket(zmq.SUB, bind)
             self.sub.setsockopt(zmq.SUBSCRIBE, b"")
+            self.sub.setsockopt(zmq.RCVHWM, proto.RECEIVE_HWM)
             self.command_endpoint = self._bind(self.sub, bind, command_port, "--command-port")
         except BaseException:
             self.ctx.destroy(linger=0)
@@ -351,7 +352,9 @@ class FakeDriver:
 
     def _drain(self) -> None:
         zmq, rx = self._zmq, self.rx
-        while True:
+        # Bounded, as the plant's: a flood of commands waits for the next tick (the socket
+        # holds proto.RECEIVE_HWM; what comes past it is lost, and the newest win anyway).
+        for _ in range(proto.DRAIN_MAX):
             try:
                 frames = self.sub.recv_multipart(zmq.NOBLOCK)
             except zmq.Again:
