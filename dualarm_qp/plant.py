@@ -418,6 +418,11 @@ class StateCheck:
             self.restart()
             return None
         ref = t if sent is None else sent
+        if t - ref > self.window:
+            return None  # a state too old to judge by; the watchdog and the driver's own
+            # staleness check deal with a link that lags this much
+        while len(self._sent) > 1 and self._sent[1][0] <= t - 2 * self.window:
+            self._sent.popleft()
         at = self._at(ref)
         if at is None:
             return None
@@ -430,8 +435,6 @@ class StateCheck:
         s.append((t, np.array(q, float), E, C, unc))
         while len(s) > 1 and s[1][0] <= t - self.window:
             s.popleft()
-        while len(self._sent) > 1 and self._sent[1][0] <= min(s[0][0], ref) - self.window:
-            self._sent.popleft()
         t0, q0, E0, C0, unc0 = s[0]
         if t0 >= t:
             return None

@@ -252,6 +252,18 @@ def test_a_healthy_driver_never_faults(args):
     assert np.ptp(q[:, 0]) + np.ptp(q[:, 1]) > 1e-3  # and so did a base
 
 
+def test_a_healthy_mujoco_driver_never_faults():
+    """The fake driver's MuJoCo robot (servos, inertia, gravity) follows the same run closely
+    enough: it steps as many fixed steps as real time holds, so a busy machine does not make
+    it a robot slower than its commands."""
+    pytest.importorskip("mujoco")
+    out = run(["--sim", "mujoco"], 3.0, imposed={"A.joint6": 0.0}, moving=True, base="omni")
+    assert out["fault"] is None, out["fault"]
+    assert not any(out["implausible"].values())
+    q = np.array(out["q"])
+    assert np.ptp(q[:, out["system"].position_names.index("A.joint6")]) > 0.3
+
+
 # -- the check itself, without a process ------------------------------------------------------
 @pytest.fixture(scope="module")
 def system():

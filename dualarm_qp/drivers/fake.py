@@ -76,6 +76,7 @@ from ..errors import DualArmError
 from ..network_protocol import Dropped
 
 SPIN = 2e-4  # s: sleep until this close to a deadline, then spin
+CATCH_UP = 50  # fixed simulation steps one tick may run to catch up with real time
 FAULTS = ("jump", "frozen", "drift", "limits", "nan", "length", "stamp", "oversized")
 FAULT_SIZES = {"jump": 0.5, "drift": 0.2, "limits": 1.0, "stamp": 0.5, "oversized": 100_000}
 
@@ -134,9 +135,9 @@ class FakeDriver:
         self._rng = np.random.default_rng(seed)
         self._outbox: list[tuple[float, list[bytes]]] = []  # (due, frames): states in flight
         self.period = 1.0 / rate
-        # The kinematic robot moves in real time, as a real one does: each tick integrates the
-        # time since the last (a late tick does not lose motion, a burst does not add any).
-        # MuJoCo steps a fixed dt, so a late tick there is a slower robot.
+        # The simulated robot moves in real time, as a real one does: the kinematic one
+        # integrates the time since the last tick (a late tick does not lose motion, a burst
+        # does not add any), MuJoCo runs the fixed steps that time holds (up to CATCH_UP).
         self._real_time = getattr(sim, "name", "") == "kinematic"
         self._t_tick: float | None = None
         self.timeout = command_timeout / 1e3
@@ -262,13 +263,24 @@ class FakeDriver:
         if not np.array_equal(clipped, v):
             self.counters["clipped"] += 1
         self.sim.send(clipped)
-        step = self.period
         if self._real_time:
+            step = self.period
             if self._t_tick is not None:
                 step = min(max(t - self._t_tick, 0.0), 1.0)
             self._t_tick = t
-        if step > 0:
-            self.sim.advance(step)
+            if step > 0:
+                self.sim.advance(step)
+        else:
+            # Fixed steps, as many as keep the simulation on real time (a tick delayed by a
+            # busy machine runs the steps it missed), at most CATCH_UP a tick: beyond that the
+            # simulated robot falls behind its commands, and the plant may say so.
+            if self._t_tick is None:
+                self._t_tick, self._steps = t - self.period, 0
+            due = int((t - self._t_tick) / self.period)
+            n = min(due - self._steps, CATCH_UP)
+            self._steps = max(self._steps + n, due - CATCH_UP)
+            for _ in range(n):
+                self.sim.advance(self.period)
         q, v_meas, _ = self.sim.read()
         self._publish(q, v_meas)
 
