@@ -15,6 +15,14 @@ Safety rules this side enforces:
   loopback. Messages that fail any check (frames, MAC, msgpack, type, version, schema, names,
   NaN/inf, driver session, duplicate or out-of-order seq) are dropped and counted in
   :attr:`NetworkPlant.dropped`, never applied.
+- Plausibility (:class:`~dualarm_qp.plant.StateCheck`): a state of the driver's session
+  that is broken (wrong length, NaN), goes back in time, is far past a joint limit, jumps
+  further than the velocity limits allow, or moves otherwise than commanded (a frozen
+  encoder, drift) sets :attr:`fault` naming the kind, is never applied, and no later state is
+  until :meth:`reset` (counted in :attr:`NetworkPlant.implausible`).
+- Bounded receive: messages over 64 KiB disconnect their sender (counted in
+  :attr:`NetworkPlant.disconnects`), the socket queues at most 64 states, and one drain takes
+  at most 128 messages or half a tick of CPU time.
 - Watchdog: no valid state for ``watchdog`` ms sets :attr:`~dualarm_qp.plant.Plant.fault` to a
   message that says for how long, the limit and what was dropped meanwhile; the loop then
   commands the controller's safe stop. The fault latches until :meth:`NetworkPlant.reset`: a
@@ -573,7 +581,8 @@ class NetworkPlant(Plant):
             )
         self.fault = (
             f"no valid state from the driver at {self.state_endpoint} for "
-            f"{1e3 * silent:.0f} ms (watchdog {1e3 * self.watchdog:.0f} ms){dropped}"
+            # Rounded up: a silence past the limit never reads as the limit itself
+            f"{math.ceil(1e3 * silent)} ms (watchdog {1e3 * self.watchdog:.0f} ms){dropped}"
         )
 
     def _check_near(self, q_meas: np.ndarray, q: np.ndarray) -> None:

@@ -19,6 +19,8 @@ A :class:`Plant` is that one place. Three ship:
 A plant that cannot be trusted this tick (a driver gone quiet, physics blown up) says why in
 :attr:`Plant.fault`; the loop then commands the controller's safe stop
 (:meth:`~dualarm_qp.controller.Controller.stop`) instead of a step, and reports the reason.
+A plant whose state comes from outside (a driver's encoders) runs each state through
+:class:`StateCheck`, the one plausibility layer, and faults on what it rejects.
 """
 
 from __future__ import annotations
