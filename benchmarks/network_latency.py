@@ -23,7 +23,10 @@ the two loops'), and prints:
   corrupted state leaving the driver to the plant tick that sends the stop, in ms and in plant
   ticks (the stop's own tick included: 1 is the first tick after the injection). The loop
   commands 0.3 rad/s on the faulty joint for ``frozen``, zero for ``drift``
-  (what those checks need to see), the slow sine otherwise.
+  (what those checks need to see), the slow sine otherwise;
+- the plausibility layer's own cost (CPU time of this thread, median of 5 x 2000 calls): one
+  state through ``StateCheck.states``, and one tick's ``command`` + ``motion``, for fixed and
+  omni bases.
 
 Numbers depend on the machine and its load; they belong in reports, not in test asserts.
 """
@@ -169,6 +172,33 @@ def watchdog_trials(args, system) -> dict:
 FAULT_JOINT = "A.joint2"
 
 
+def check_cost(args) -> dict:
+    """CPU us per call of the plausibility layer (see the module docstring)."""
+    from dualarm_qp.plant import StateCheck
+
+    out = {}
+    for base in ("fixed", "omni"):
+        system = load_system(args.system, base=base)
+        check = StateCheck(system)
+        q, z = system.neutral(), np.zeros(system.nv)
+        check.start(q, 0.0, 0.0)
+        Q = q[None, :].copy()
+        states, ticks = [], []
+        for r in range(5):
+            c = time.thread_time()
+            for i in range(2000):
+                check.states(Q, np.array([r * 10 + i * 1e-3]))
+            states.append((time.thread_time() - c) / 2000 * 1e6)
+            c = time.thread_time()
+            for i in range(2000):
+                t = r * 10 + i * 1e-3
+                check.command(z, t)
+                check.motion(q, t + 1e-4, t, t + 2e-4)
+            ticks.append((time.thread_time() - c) / 2000 * 1e6)
+        out[base] = {"state_us": float(np.median(states)), "tick_us": float(np.median(ticks))}
+    return out
+
+
 def fault_trials(args, system) -> dict:
     """Injected fault -> the tick that sends the stop, per kind (see the module docstring)."""
     from dualarm_qp.drivers.fake import FAULTS
@@ -254,6 +284,7 @@ def main() -> None:
     }
     if args.faults:
         out["faults"] = fault_trials(args, system)
+    out["check_cost"] = check_cost(args)
     if args.json:
         print(json.dumps(out, indent=2))
         return
@@ -276,6 +307,11 @@ def main() -> None:
         f" trials: min {wd['min']:.1f}  median {wd['median']:.1f}  max {wd['max']:.1f}  "
         f"{wd['kill_to_fault_ms']}; reported silence {wd['reported_silence_ms']}"
     )
+    cost = ", ".join(
+        f"{b}: {c['state_us']:.1f} us a state, {c['tick_us']:.1f} us a tick"
+        for b, c in out["check_cost"].items()
+    )
+    print(f"plausibility check, CPU: {cost}")
     if "faults" in out:
         print(f"injected fault -> stop sent, {args.faults} trials each (ms; plant ticks):")
         for kind, r in out["faults"].items():

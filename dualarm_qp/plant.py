@@ -217,7 +217,10 @@ class StateCheck:
         self.v_lo, self.v_hi = lo, hi
         self.v_max = np.maximum(np.abs(lo), np.abs(hi))
         self.q_lo, self.q_hi = system.position_limits()
+        self._q_lo_m = self.q_lo - self.limit_margin
+        self._q_hi_m = self.q_hi + self.limit_margin
         self.jq, self.jv = system.joint_q, system.joint_v
+        self._v_joint = self.v_max[self.jv][None, :]
         # (q slice, v slice, diff-drive?, linear limit of the planar displacement, angular)
         self.bases = []
         for base, qs, vs in system.bases:
@@ -313,21 +316,25 @@ class StateCheck:
                 return 1, None
             n, reason = self.states(Q[1:], stamps[1:])
             return n + 1, reason
-        P = np.vstack([self._q[None, :], Q[:-1]])
-        elapsed = stamps - np.r_[self._stamp, stamps[:-1]]
+        P = np.concatenate((self._q[None, :], Q[:-1]))
+        before = np.empty(m)
+        before[0] = self._stamp
+        before[1:] = stamps[:-1]
+        elapsed = stamps - before
         allow = self.speed_factor * (np.maximum(elapsed, 0.0) + self.jump_margin)
         dj = np.abs(Q[:, self.jq] - P[:, self.jq])
-        over = dj - (self.v_max[self.jv][None, :] * allow[:, None] + self.jump_slack)
-        jumped = over.max(axis=1) > 0 if over.size else np.zeros(m, bool)
+        over = dj - (self._v_joint * allow[:, None] + self.jump_slack)
+        jumped = (over > 0).any(axis=1)
         base_d = []
         for qs, _, _, lin, ang in self.bases:
             i = qs.start
-            dxy = np.hypot(Q[:, i] - P[:, i], Q[:, i + 1] - P[:, i + 1])
-            dyaw = np.abs(np.remainder(Q[:, i + 2] - P[:, i + 2] + math.pi, 2 * math.pi) - math.pi)
+            d = Q[:, i : i + 3] - P[:, i : i + 3]
+            dxy = np.hypot(d[:, 0], d[:, 1])
+            dyaw = np.abs((d[:, 2] + math.pi) % (2 * math.pi) - math.pi)
             base_d.append((i, dxy, dyaw, lin, ang))
             jumped |= dxy > lin * allow + self.jump_slack
             jumped |= dyaw > ang * allow + self.jump_slack
-        outside = (np.maximum(self.q_lo - Q, Q - self.q_hi) > self.limit_margin).any(axis=1)
+        outside = ((Q < self._q_lo_m) | (Q > self._q_hi_m)).any(axis=1)
         bad = np.flatnonzero(outside | (elapsed < 0) | jumped)
         n = int(bad[0]) if bad.size else m
         if n:
