@@ -207,8 +207,10 @@ def fault_trials(args, system) -> dict:
     j = system.velocity_names.index(FAULT_JOINT)
     out = {}
     for kind in FAULTS:
-        ms, ticks, seen = [], [], []
-        for _ in range(args.faults):
+        ms, ticks, seen, early = [], [], [], 0
+        for _ in range(3 * args.faults):
+            if len(ms) == args.faults:
+                break
             extra = ("--fault", kind, "--fault-at", "0.3", "--fault-joint", FAULT_JOINT)
             with driver(args, *extra) as (_, lines, ports):
                 plant = NetworkPlant(system, watchdog=args.watchdog, **ports)
@@ -232,9 +234,7 @@ def fault_trials(args, system) -> dict:
                     if plant.fault is None:
                         raise SystemExit(f"{kind}: never detected")
                     f = plant.fault
-                    seen.append(
-                        f.split("(", 1)[1].split(":")[0] if "implausible" in f else "watchdog"
-                    )
+                    as_ = f.split("(", 1)[1].split(":")[0] if "implausible" in f else "watchdog"
                     plant.send(np.zeros(system.nv))
                 finally:
                     plant.close()
@@ -243,11 +243,17 @@ def fault_trials(args, system) -> dict:
                     while injected is None:
                         line = json.loads(lines.get(timeout=5))
                         injected = line if "fault" in line and "at" in line else None
-            if injected is None:
-                raise SystemExit(f"{kind}: the driver never said it injected")
+            if injected is None or t_stop < injected["at"]:
+                # The plant faulted before the injection (the watchdog, on a machine so busy
+                # that the driver stalled past it): not a measurement of this fault; counted
+                early += 1
+                continue
+            seen.append(as_)
             ms.append((t_stop - injected["at"]) * 1e3)
             # Plant ticks from the injection to the stop, the stop's own tick included
             ticks.append(sum(1 for s in starts if s >= injected["at"]) + 1)
+        if not ms:
+            raise SystemExit(f"{kind}: the plant faulted before every injection ({early})")
         out[kind] = {
             "ms": [round(x, 1) for x in ms],
             "ticks": ticks,
@@ -255,6 +261,7 @@ def fault_trials(args, system) -> dict:
             "max_ms": max(ms),
             "median_ticks": float(np.median(ticks)),
             "detected_as": seen,
+            "faulted_before_injection": early,
         }
     return out
 
@@ -318,7 +325,7 @@ def main() -> None:
             print(
                 f"  {kind:<10} median {r['median_ms']:7.1f} ms  max {r['max_ms']:7.1f} ms  "
                 f"median {r['median_ticks']:5.1f} ticks   {r['ms']} {r['ticks']} "
-                f"{sorted(set(r['detected_as']))}"
+                f"{sorted(set(r['detected_as']))}, {r['faulted_before_injection']} redone"
             )
 
 
