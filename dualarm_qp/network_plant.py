@@ -94,7 +94,7 @@ class NetworkPlant(Plant):
       :meth:`reset` asks for, per entry (default 0.05);
     - ``latency_samples``: length of the round-trip ring buffer (default 10000);
     - the plausibility of the states (:class:`~dualarm_qp.plant.StateCheck`, where the rules
-      and the defaults' reasons are): ``jump_margin`` (s, default 0.05), ``limit_margin``
+      and the defaults' reasons are): ``jump_margin`` (s, default 0.02), ``limit_margin``
       (rad or m, 0.1), ``motion_window`` (s, 0.2), ``motion_tolerance`` (rad or m, 0.01),
       ``motion_relative`` (0.5).
 
@@ -125,7 +125,7 @@ class NetworkPlant(Plant):
         connect_timeout: float = 5.0,
         reset_tolerance: float = 0.05,
         latency_samples: int = 10000,
-        jump_margin: float = 0.05,
+        jump_margin: float = 0.02,
         limit_margin: float = 0.1,
         motion_window: float = 0.2,
         motion_tolerance: float = 0.01,

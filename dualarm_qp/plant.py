@@ -164,19 +164,21 @@ class StateCheck:
     - ``jump``: an entry moved more than ``speed_factor * v_max * (elapsed + jump_margin) +
       jump_slack``, with ``v_max`` the system's velocity limit of that entry (for a base, the
       norm of its linear limits on the planar displacement, its angular limit on the yaw),
-      ``elapsed`` the stamps' difference. ``jump_margin`` (default 50 ms) covers a driver that
-      publishes late ticks back to back, or whose messages were lost in between: such a burst
-      carries up to ten driver periods of motion in a few microseconds of stamps (the fake
-      driver catches up by at most 10 periods, 40 ms at 250 Hz). With a UR5's 3.15 rad/s, a
-      jump over 0.18 rad is caught on the state that carries it; a smaller one by the motion
-      check.
+      ``elapsed`` the stamps' difference. ``jump_margin`` (default 20 ms) covers a driver
+      whose stamps jitter against its measurements (a state stamped when published rather
+      than when read); message loss needs none, since the stamps carry the time that passed.
+      With a UR5's 3.15 rad/s and a driver at 1 kHz, a jump over 0.074 rad is caught on the
+      state that carries it; a smaller one by the motion check.
 
     Per tick (:meth:`motion`, the plant's local clock ``t``), over the trailing ``window`` s:
     the displacement measured in each velocity coordinate (a base's in its own frame at the
     window's mean yaw) against the integral of the commands sent (clipped to the velocity
-    limits, as the driver applies them). They differ by more than ``motion_tolerance +
-    motion_relative * (commanded path) + motion_lag * (|command at the window's start| +
-    |command now|)`` (the last term: the command's and the state's transport delay) for
+    limits, as the driver applies them). Each end of the window is aligned with the commands
+    through the newest command its state reflects (:meth:`motion`'s ``sent``: the echo); that
+    command applied for between 0 and the state's age ``a``. They differ by more than
+    ``motion_tolerance + motion_relative * (commanded path) + sum over both ends of
+    (a / 2 + motion_lag) * |command then|`` (``motion_lag``, 20 ms: the driver's tick and the
+    command's transport) for
 
     - ``frozen``: less motion than commanded (an encoder that stopped updating, a robot that
       does not follow);
