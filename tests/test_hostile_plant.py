@@ -78,12 +78,13 @@ def driver(*args: str):
 
 
 def run(args, seconds: float, imposed: dict | None = None, moving: bool = False,
-        base: str = "fixed", after: int = 25, **options) -> dict:  # fmt: skip
+        base: str = "fixed", after: int = 25, acceleration: bool = False,
+        **options) -> dict:  # fmt: skip
     """Drive the fake driver started with ``args`` for at most ``seconds`` (and at most
     ``after`` ticks past a fault); what the loop saw and sent, tick by tick."""
     system = load_system("dual_ur5_omni", base=base)
     q0 = system.neutral()
-    ctrl = ControllerOptions().build(system, DT, with_reference=True)
+    ctrl = ControllerOptions(acceleration_limit=acceleration).build(system, DT, with_reference=True)
     T23, T02 = system.relative_pose(q0), system.reference_pose(q0)
     for name, value in (imposed or {}).items():
         ctrl.set_joint_velocity(name, value)
@@ -136,6 +137,7 @@ def run(args, seconds: float, imposed: dict | None = None, moving: bool = False,
     out["injected"] = next((x for x in printed if "fault" in x and "at" in x), None)
     out["exit"] = next((x for x in printed if x.get("exit")), None)
     out["system"] = system
+    out["ctrl"] = ctrl
     return out
 
 
@@ -192,6 +194,28 @@ def test_a_frozen_encoder_while_moving_stops_the_robot():
         - out["q"][-1][out["system"].position_names.index(JOINT)]
     )
     assert 0 < ran < 0.4 * 0.2 + 0.1, ran
+
+
+def test_with_an_acceleration_limit_the_stop_decelerates_within_it():
+    """The same frozen encoder with the acceleration limit on: after the fault each command is
+    the previous one moved toward zero by at most the limit's step, and it reaches zero."""
+    out = run(
+        ["--fault", "frozen", "--fault-at", "0.3"],
+        5.0,
+        imposed={JOINT: 0.4},
+        acceleration=True,
+        after=150,
+    )
+    assert out["fault_tick"] is not None and "frozen" in out["fault"], out["fault"]
+    first = out["fault_tick"]
+    assert set(out["status"][first:]) == {"plant_fault"}
+    step = out["ctrl"].acceleration.max_change(DT)
+    v = np.array(out["v"][first - 1 :])
+    assert np.abs(v[0]).max() > 0.3  # it was moving when the fault came
+    change = np.abs(np.diff(v, axis=0))
+    assert (change <= step + 1e-12).all()
+    assert (np.abs(v[1:]) <= np.abs(v[:-1]) + 1e-12).all()  # never speeding up
+    assert not v[-1].any()  # and stopped
 
 
 def test_drift_while_commanded_zero_stops_the_robot():
