@@ -44,6 +44,7 @@ clear error naming the entries that are not.
 
 from __future__ import annotations
 
+import contextlib
 import math
 import numbers
 import time
@@ -459,7 +460,6 @@ class NetworkPlant(Plant):
         """Every state that arrived, within a budget: at most proto.DRAIN_MAX messages and
         DRAIN_SHARE of the tick (a flood waits for the next tick rather than stall this one)."""
         zmq, rx, sub = self._zmq, self._rx, self._sub
-        self._count_disconnects()
         # CPU time of this thread, not the wall clock: a process descheduled mid-drain (a
         # busy machine) has spent nothing, and must not fall behind the stream for it.
         t_end = time.thread_time() + max(DRAIN_MIN_TIME, DRAIN_SHARE * dt)
@@ -499,6 +499,9 @@ class NetworkPlant(Plant):
                 batch.append((msg, echo, proto.now()))
         finally:
             self._take(batch)
+            # After the states: those queued before a drop are taken first, so the drop is
+            # "meanwhile" for the watchdog only if nothing valid came after it
+            self._count_disconnects()
 
     def _take(self, batch: list) -> None:
         """Check a drain's valid states as one batch; apply the newest plausible one."""
@@ -529,12 +532,24 @@ class NetworkPlant(Plant):
             )
 
     def _count_disconnects(self) -> None:
+        zmq, n = self._zmq, 0
         for _ in range(16):  # bounded: a few events a tick at most
             try:
-                self._recv_event(self._mon, self._zmq.NOBLOCK)
-            except self._zmq.Again:
-                return
-            self.disconnects += 1
+                self._recv_event(self._mon, zmq.NOBLOCK)
+            except zmq.Again:
+                break
+            n += 1
+        if not n:
+            return
+        self.disconnects += n
+        # libzmq does not reconnect after a protocol error (a message over MAXMSGSIZE ends
+        # the session for good), so one oversized message would blind the plant until the
+        # process restarts: connect again (at most once a tick), and a driver that keeps
+        # sending them only keeps the watchdog's clock running.
+        with contextlib.suppress(zmq.ZMQError):
+            self._sub.disconnect(self.state_endpoint)
+        with contextlib.suppress(zmq.ZMQError):
+            self._sub.connect(self.state_endpoint)
 
     def _accept(self, msg: dict, echo, arrival: float, apply: bool = True) -> None:
         if apply:

@@ -47,7 +47,8 @@ Imperfections a test or a benchmark can ask for:
   0.5 rad), ``frozen`` (q and v stuck where they were: a frozen encoder), ``drift`` (q runs
   away at 0.2 rad/s), ``limits`` (q 1 rad past the joint's limit), ``nan``, ``length`` (q one
   entry short), ``stamp`` (stamps 0.5 s earlier than the last one before the fault) or
-  ``oversized`` (a padding field of 100 kB: over the plant's message bound). It prints
+  ``oversized`` (a padding field of 100 kB: over the plant's message bound), for good or
+  for ``--fault-for`` s (0: one state). It prints
   ``{"fault": KIND, "at": stamp, "seq": n}`` at the first such state (the stamp clock is
   :func:`~dualarm_qp.network_protocol.now`).
 
@@ -102,6 +103,7 @@ class FakeDriver:
         fault_at: float = 1.0,
         fault_joint: str | None = None,
         fault_size: float | None = None,
+        fault_for: float | None = None,
     ):
         self.system = system
         self.sim = sim
@@ -124,6 +126,9 @@ class FakeDriver:
             raise DualArmError(f"--fault-joint {joint!r} is not one of {names}")
         self.fault = fault
         self.fault_at = fault_at
+        if fault_for is not None and not (math.isfinite(fault_for) and fault_for >= 0):
+            raise DualArmError(f"--fault-for must be a number >= 0 (s), got {fault_for}")
+        self.fault_for = fault_for
         self.fault_index = names.index(joint)
         self.fault_size = FAULT_SIZES.get(fault, 0.0) if fault_size is None else fault_size
         self._fault_start: float | None = None  # when the first faulty state left
@@ -296,6 +301,10 @@ class FakeDriver:
         ):
             self._last_stamp = t
             return
+        if self.fault_for is not None and self._fault_start is not None:
+            if t - self._fault_start > self.fault_for:
+                self._last_stamp = t
+                return  # a transient fault: over
         first = self._fault_start is None
         if first:
             self._fault_start = t
@@ -440,6 +449,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--fault-at", type=float, default=1.0, help="s after the first command")
     p.add_argument("--fault-joint", help="q name the fault concerns (default: the first joint)")
     p.add_argument("--fault-size", type=float, help="rad, rad/s, s or bytes, per --fault")
+    p.add_argument("--fault-for", type=float, help="s the fault lasts (default: for good)")
     args = p.parse_args(argv)
     if args.duration is not None and not (math.isfinite(args.duration) and args.duration > 0):
         p.error(f"--duration must be a positive number of seconds, got {args.duration}")
@@ -471,6 +481,7 @@ def main(argv: list[str] | None = None) -> int:
             fault_at=args.fault_at,
             fault_joint=args.fault_joint,
             fault_size=args.fault_size,
+            fault_for=args.fault_for,
         )
     except DualArmError as exc:
         p.error(str(exc))
