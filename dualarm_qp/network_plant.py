@@ -63,7 +63,7 @@ RESET_SEND_PERIOD = 0.005  # s between the zero commands reset sends while it wa
 # and at most proto.DRAIN_MAX messages; the rest wait for the next tick (counted in drain_cut).
 DRAIN_SHARE = 0.5
 DRAIN_MIN_TIME = 1e-3
-RECONNECT_MS = 10  # after a disconnect (e.g. an oversized message), try again this soon
+RECONNECT_MS = 10  # after a lost connection (a driver restarting), try again this soon
 
 
 def _is_real(x: object) -> bool:
