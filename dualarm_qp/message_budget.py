@@ -20,6 +20,11 @@ gigabyte. :class:`MessageBudget` closes that class at four depths, cheapest firs
 4. the decoder: :meth:`MessageBudget.unpacker` bounds every string, binary, array and map
    length and the nesting depth (``depth``), so what survives the MAC is small and flat.
 
+The network plant's per-tick drain keeps a budget of its own on top (at most
+``DRAIN_MAX`` states and half a tick of CPU time, the states checked as one batch by
+:class:`dualarm_qp.plant.StateCheck`); its socket limits, decoder limits and reset drain are
+these.
+
 Each drop is counted by its reason by the receiver that owns the socket (the reasons
 ``frames``, ``size`` and ``depth`` are in :data:`BUDGET_REASONS`), never applied.
 """
@@ -32,7 +37,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from .errors import DualArmError
-from .network_protocol import Dropped
+from .network_protocol import DRAIN_MAX, MAX_STATE_BYTES, RECEIVE_HWM, Dropped
 
 BUDGET_REASONS = ("frames", "size", "depth")
 
@@ -196,10 +201,10 @@ INPUT_BUDGET = MessageBudget(max_bytes=2048, transport_bytes=16384)
 # The network plant's protocol (states to the plant, commands to a driver): a state of a few
 # hundred joints, names included, is a few tens of kB; the names lists are the long arrays.
 WIRE_BUDGET = MessageBudget(
-    max_bytes=65536,
-    transport_bytes=262144,
-    hwm=32,
-    max_per_poll=1000,
+    max_bytes=MAX_STATE_BYTES,
+    transport_bytes=MAX_STATE_BYTES,  # ZeroMQ disconnects past it; the plant reconnects
+    hwm=RECEIVE_HWM,
+    max_per_poll=DRAIN_MAX,
     poll_seconds=1e-3,
     max_str_len=4096,
     max_bin_len=4096,
