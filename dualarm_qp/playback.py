@@ -137,14 +137,18 @@ def write_outputs(result: ScenarioResult, out: Path) -> list[Path]:
     return written
 
 
+def summary_title(result: ScenarioResult) -> str:
+    """The summary's heading: the scenario's name, description and (if not kinematic) plant."""
+    sc = result.scenario
+    title = f"{sc.name}: {sc.description}"
+    return title + (f" (plant: {sc.plant})" if sc.plant != "kinematic" else "")
+
+
 def summary_table(result: ScenarioResult, width: int | None = None) -> Table:
     """The run's metrics, one row per variant; transposed (one row per metric, a column per
     variant) when that would not fit in ``width`` columns, so that no cell is cut to ``…``."""
     sc = result.scenario
-    title = f"{sc.name}: {sc.description}"
     physical = sc.plant != "kinematic"
-    if physical:
-        title += f" (plant: {sc.plant})"
     cols = ["variant", "rel RMS mm", "rel max mm", "rot max deg", "ref RMS mm", "violations"]
     cols += ["unmet", "solve ms p50/p99"]
     if physical:
@@ -173,7 +177,7 @@ def summary_table(result: ScenarioResult, width: int | None = None) -> Table:
         if sc.held_object is not None:
             row += [f(m["internal_force_rms_n"]), f(m["internal_torque_rms_nm"])]
         rows.append(row)
-    table = Table(title=title)
+    table = Table()  # the title is its own line (summary_title): a narrow table would wrap it
     if width is None or _table_width(cols, rows) <= width:
         for col in cols:
             table.add_column(col, justify="right")
@@ -211,6 +215,7 @@ def main(args) -> int:
     with progress_bar(args.quiet) as update:
         result = scenario.run(getattr(args, "variant", None), progress=update)
     write_outputs(result, out)
+    console.print(summary_title(result), soft_wrap=True, style="italic")
     console.print(summary_table(result, width=console.width))
     for name, run in result.runs.items():
         if run.metrics.get("plant_fault"):

@@ -365,7 +365,7 @@ def _flooded(proc: subprocess.Popen, seconds: float):
     kinds = ["slow", "mac_big", "small", "slow_small", "deep"]
     t = threading.Thread(target=send, kwargs=dict(op="flood", kinds=kinds, seconds=seconds))
     t.start()
-    lines.until(r"dropped [1-9]")
+    lines.until(r"\| in \d+ drop [1-9]")  # the status line counts the drops
     return lines, send, t
 
 

@@ -517,7 +517,7 @@ def test_a_session_json_nested_without_end_is_one_error_naming_it(tmp_path):
     d = tmp_path / "deep"
     d.mkdir()
     (d / "session.json").write_text('{"format": ' + "[" * 100_000 + "]" * 100_000 + "}")
-    with pytest.raises(ConfigError, match=r"deep/session\.json: nested too deep"):
+    with pytest.raises(ConfigError, match=r"deep/session\.json: not valid JSON: nested deeper"):
         load_session(d)
 
 

@@ -445,7 +445,7 @@ def test_loop_plays_a_shipped_scenario(loop):
     from dualarm_qp.web.scenarios import list_scenarios
 
     lp, proc = loop
-    entries, _ = list_scenarios(lp.system)
+    entries, _, _ = list_scenarios(lp.system)
     names = [e.label for e in entries]
     assert "handover_omni" in names
     lp.scenario_specs = [e.spec() for e in entries]
