@@ -11,6 +11,15 @@ class DualArmError(ValueError):
     """Base class of every error this package raises for bad input."""
 
 
+class BindError(DualArmError):
+    """An endpoint could not bind its address (busy, or not this machine's). Carries ``host``
+    and ``port``, so that a command line can name the flags that gave them."""
+
+    def __init__(self, message: str, host: str, port: int):
+        self.host, self.port = host, port
+        super().__init__(message)
+
+
 class ConfigError(DualArmError):
     """A preset, URDF or scenario file is missing or malformed. Names the file and the key."""
 

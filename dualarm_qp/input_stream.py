@@ -59,7 +59,7 @@ import numpy as np
 import pinocchio as pin
 
 from . import network_protocol as proto
-from .errors import DualArmError
+from .errors import BindError, DualArmError
 from .goal_interpolator import GoalInterpolator
 from .message_budget import INPUT_BUDGET, BudgetedSocket, MessageBudget
 from .network_protocol import Dropped
@@ -376,8 +376,10 @@ class InputServer:
                         " (a running 'dualarm-qp web' or 'dualarm-qp teleop' may hold it: both "
                         "open the input stream there; port 0 picks a free one)"
                     )
-                raise DualArmError(
-                    f"argument 'port': cannot bind {host}:{port} for the input stream: {exc}{hint}"
+                raise BindError(
+                    f"argument 'port': cannot bind {host}:{port} for the input stream: {exc}{hint}",
+                    host,
+                    port,
                 ) from None
             self.endpoint = s.getsockopt_string(zmq.LAST_ENDPOINT)
             self._fd = s.getsockopt(zmq.FD)

@@ -67,7 +67,7 @@ from typing import Any
 import numpy as np
 
 from . import network_protocol as proto
-from .errors import DualArmError, printable
+from .errors import BindError, DualArmError, printable
 from .input_stream import (
     DEFAULT_INPUT_PORT,
     DEFAULT_MAX_AGE,
@@ -508,25 +508,33 @@ def main(args) -> int:
         check_range(max_age, "argument '--max-age'", MAX_AGE_RANGE)
     token = proto.resolve_token(args.token, "argument '--token'")
     proto.require_token_off_loopback(args.input_host, token, "argument '--input-host'", "--token")
-    warning = remote_warning(args.input_host, args.input_port)
-    if warning:
-        print(warning, file=sys.stderr, flush=True)
     keyboard = None
     if args.keyboard and not sys.stdin.isatty():
         raise DualArmError("argument '--keyboard': stdin is not a terminal")
-    loop = TeleopLoop(
-        system=args.system,
-        base=args.base,
-        rate=args.rate,
-        plant=args.plant or "kinematic",
-        plant_options=plant_options(args.plant_option),
-        input_host=args.input_host,
-        input_port=args.input_port,
-        token=args.token,
-        stale=args.stale,
-        max_age=max_age,
-        record_dir=args.record,
-    )
+    try:
+        loop = TeleopLoop(
+            system=args.system,
+            base=args.base,
+            rate=args.rate,
+            plant=args.plant or "kinematic",
+            plant_options=plant_options(args.plant_option),
+            input_host=args.input_host,
+            input_port=args.input_port,
+            token=args.token,
+            stale=args.stale,
+            max_age=max_age,
+            record_dir=args.record,
+        )
+    except BindError as exc:
+        # Named by the flags the user typed, not by the library's argument.
+        raise DualArmError(
+            str(exc).replace("argument 'port'", "arguments '--input-host' and '--input-port'", 1)
+        ) from None
+    # Said once the stream is bound: before, a warning for an address this machine does not
+    # have only preceded the error.
+    warning = remote_warning(args.input_host, loop.server.port)
+    if warning:
+        print(warning, file=sys.stderr, flush=True)
     print(
         f"teleop: {loop.system.name} (bases {', '.join(loop.system.base_types)}) at "
         f"{loop.rate:g} Hz, plant {loop.plant.describe()}; input on {loop.endpoint} "

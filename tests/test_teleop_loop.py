@@ -502,18 +502,21 @@ def test_teleop_cli_refuses_a_remote_host_without_a_token():
     assert "--input-host" in err and "--token" in err and "not a loopback" in err
 
 
-def test_teleop_cli_warns_off_loopback_before_binding(monkeypatch, capsys):
-    """The warning is printed once, on stderr, before anything binds (here the bind then fails
-    on an address this machine does not have: nothing listens off loopback in the tests)."""
+def test_teleop_cli_warns_off_loopback_only_once_bound(monkeypatch, capsys):
+    """Off loopback the warning comes once the stream is bound; a bind that fails (here an
+    address this machine does not have: nothing listens off loopback in the tests) is one
+    error naming the flags, with no warning before it."""
     from dualarm_qp import cli
 
     args = ["teleop", "--input-host", "192.0.2.1", "--token", "t", "--duration", "1"]
     code = cli.main([*args, "--base", "fixed"])
     err = capsys.readouterr().err
     assert code == 2
-    first = err.splitlines()[0]
-    assert first.startswith("warning: the input stream listens on 192.0.2.1:5562, not loopback")
-    assert "cannot bind" in err
+    assert "warning" not in err
+    assert err.splitlines()[0].startswith(
+        "dualarm-qp teleop: error: arguments '--input-host' and '--input-port': cannot bind "
+        "192.0.2.1:5562"
+    ), err
 
 
 def test_teleop_cli_with_the_keyboard_on_a_pty():
