@@ -194,7 +194,49 @@ def _fit(p, R, anchor_p, anchor_R, s, b, dt, tol, Waypoints):
         "rotations": r_all[idx],
         "times": times[idx],
     }
+    tidy = _tidy(seg_out, times, d_all, r_all, tol, Waypoints)
+    if tidy is not None:
+        seg_out, dp, dr = tidy
     return seg_out, e, float(dp.max()), float(dr.max())
+
+
+# Digits a scenario file keeps: 1e-9 m and rad (a nanometre; the controller's rows cannot tell
+# finer apart at dt = 1 ms) and 1e-9 s (times are multiples of dt). Below that, a recorded
+# float is noise: 17 significant digits, rotation vectors of 1e-17.
+_DIGITS = 9
+
+
+def _tidy(seg, times, d_all, r_all, tol, Waypoints):
+    """The segment rounded to :data:`_DIGITS` and without the knots that repeat both
+    neighbours (a pause), if the spline through what is left still meets ``tol`` at every
+    tick; the rounded segment with every knot if only that does; None if neither does.
+    Returns (segment, position deviations, rotation deviations)."""
+    pts = np.round(seg["points"], _DIGITS) + 0.0  # + 0.0: no "-0.0" in the file
+    rots = np.round(seg["rotations"], _DIGITS) + 0.0
+    tms = np.round(seg["times"], _DIGITS)
+    start, end = round(seg["start"], _DIGITS), round(seg["end"], _DIGITS)
+    same = np.r_[False, (np.abs(np.diff(pts, axis=0)).max(axis=1) == 0)
+                 & (np.abs(np.diff(rots, axis=0)).max(axis=1) == 0)]  # fmt: skip
+    n = len(pts)
+    repeated = np.array([0 < i < n - 1 and same[i] and same[i + 1] for i in range(n)])
+    for keep in (~repeated, np.ones(n, dtype=bool)):
+        try:
+            cand = Waypoints(start, end, points=pts[keep], rotations=rots[keep], times=tms[keep])
+        except DualArmError:
+            continue
+        x = cand._spline(times)
+        dp = np.linalg.norm(x[:, :3] - d_all, axis=1)
+        dr = np.array(
+            [
+                np.linalg.norm(pin.log3(pin.exp3(x[i, 3:]).T @ pin.exp3(r_all[i])))
+                for i in range(len(times))
+            ]
+        )
+        if dp.max() <= tol and dr.max() <= tol:
+            out = dict(start=start, end=end, points=pts[keep], rotations=rots[keep])
+            out["times"] = tms[keep]
+            return out, dp, dr
+    return None
 
 
 def _toml_float(x: float) -> str:
@@ -369,7 +411,7 @@ def export_scenario(
         lines.append(f"base = {_toml_str(meta['base'])}")
     lines += [
         f"dt = {_toml_float(dt)}",
-        f"duration = {_toml_float(n * dt)}",
+        f"duration = {_toml_float(round(n * dt, _DIGITS))}",
         "",
         "[initial]",
         f"q = {_toml_list(q0)}",

@@ -71,6 +71,42 @@ def test_exported_scenario_loads_runs_and_tracks_the_recorded_targets(omni, tmp_
     assert m["solver_failures"] == 0 and m["limit_violations"] == 0
 
 
+def test_exported_numbers_are_rounded_and_pauses_are_not_knot_after_knot(omni, tmp_path):
+    """The file holds what the controller can tell apart: no 17-digit floats or 1e-17 noise in
+    the segments, and no run of knots repeating the same pose (a pause) where fewer meet the
+    tolerance; the deviations are measured on the file as written."""
+    import re
+
+    s = load_session(omni)
+    out = export_scenario(s, tmp_path / "demo.toml", tolerance=1e-4)
+    text = out.path.read_text()
+    keys = ("points", "rotations", "times", "start", "end")
+    segments = "\n".join(
+        line
+        for block in text.split("[[")
+        if ".segments]]" in block.split("\n", 1)[0]
+        for line in block.splitlines()
+        if line.startswith(keys)
+    )
+    assert segments.count("points") >= 2
+    for number in re.findall(r"-?\d+\.\d+(?:e-?\d+)?", segments):
+        mantissa = number.split("e")[0]
+        assert len(mantissa.split(".")[1]) <= 9, number  # at most 1e-9 m, rad or s
+        assert "e-1" not in number or abs(float(number)) >= 1e-9, number
+    sc = load_scenario(out.path)
+    for seg in sc.relative.segments + sc.reference.segments:
+        pts, rots = np.asarray(seg.points), np.asarray(seg.rotations)
+        same = (np.abs(np.diff(pts, axis=0)).max(axis=1) == 0) & (
+            np.abs(np.diff(rots, axis=0)).max(axis=1) == 0
+        )
+        # Three equal knots in a row: the middle one was kept only if the spline needed it
+        # (a clamped cubic overshoots a pause otherwise); count them to see it is rare.
+        triples = int(np.sum(same[1:] & same[:-1]))
+        assert triples <= max(2, len(pts) // 10), (triples, len(pts))
+    for _name, (dp, dr) in out.deviation.items():
+        assert dp <= 1e-4 + 1e-12 and dr <= 1e-4 + 1e-12
+
+
 def test_cli_run_plays_the_exported_scenario(omni, tmp_path, capsys):
     path = tmp_path / "demo.toml"
     assert cli.main(["export", str(omni), "--scenario", str(path)]) == 0
