@@ -24,6 +24,9 @@ import numpy as np
 import pytest
 from dualarm_qp.web.shared_state import STATE_LAYOUT, Mirror, set_text
 
+sys.path.insert(0, str(Path(__file__).parent))
+from waiting import wait_for as _wait
+
 TOKEN = "hostile-panel-token"
 SENDER = Path(__file__).with_name("panel_sender.py")
 NAN, INF = float("nan"), float("inf")
@@ -53,16 +56,6 @@ def app(tmp_path_factory):
         yield a
     finally:
         a.stop()
-
-
-def _wait(pred, timeout=10.0, what="condition"):
-    t_end = time.monotonic() + timeout
-    while time.monotonic() < t_end:
-        out = pred()
-        if out:
-            return out
-        time.sleep(0.05)
-    raise AssertionError(f"timed out waiting for {what}")
 
 
 def send(url: str, commands: list[dict], token: str | None = TOKEN, strict: bool = True) -> list:

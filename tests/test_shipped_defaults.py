@@ -30,18 +30,11 @@ import pinocchio as pin
 from dualarm_qp import network_protocol as proto
 from dualarm_qp.input_client import InputClient
 
+sys.path.insert(0, str(Path(__file__).parent))
+from waiting import wait_for as _wait
+
 ROOT = Path(__file__).resolve().parents[1]
 REL = "/ee_a/relative_target"  # the relative gizmo (as tests/test_web.py)
-
-
-def _wait(pred, timeout: float, what: str):
-    t_end = time.monotonic() + timeout
-    while time.monotonic() < t_end:
-        out = pred()
-        if out:
-            return out
-        time.sleep(0.05)
-    raise AssertionError(f"timed out waiting for {what}")
 
 
 def test_viewer_with_the_shipped_budget_and_priority(monkeypatch, record_property):

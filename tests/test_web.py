@@ -25,6 +25,7 @@ import subprocess
 import sys
 import time
 import urllib.request
+from pathlib import Path
 
 import numpy as np
 import pinocchio as pin
@@ -41,6 +42,9 @@ from dualarm_qp.web.shared_state import (
 from dualarm_qp.web.teleop import BasePoseTask, GoalInterpolator
 
 from dualarm_qp.errors import DualArmError
+
+sys.path.insert(0, str(Path(__file__).parent))
+from waiting import wait_for as _wait
 
 REL = "/ee_a/relative_target"
 
@@ -612,16 +616,6 @@ def client(app):
 
 def _state(app):
     return app.proc.read()
-
-
-def _wait(pred, timeout=10.0, what="condition"):
-    t_end = time.monotonic() + timeout
-    while time.monotonic() < t_end:
-        out = pred()
-        if out:
-            return out
-        time.sleep(0.05)
-    raise AssertionError(f"timed out waiting for {what}")
 
 
 def _fresh(app, client):

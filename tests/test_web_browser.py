@@ -8,7 +8,7 @@ bounded (the page's timeout, ``_wait``).
 from __future__ import annotations
 
 import os
-import time
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -18,6 +18,9 @@ from dualarm_qp.web.camera import project
 from dualarm_qp.web.scene import RELATIVE_GIZMO_SCALE
 from dualarm_qp.web.screenshot import CHROMIUM, ViewerPage, robot_masks, robot_pixels
 from dualarm_qp.web.shared_state import pose_from7
+
+sys.path.insert(0, str(Path(__file__).parent))
+from waiting import wait_for as _wait
 
 pytestmark = pytest.mark.browser
 
@@ -45,16 +48,6 @@ def app():
         yield a
     finally:
         a.stop()
-
-
-def _wait(pred, timeout: float, what: str):
-    t_end = time.monotonic() + timeout
-    while time.monotonic() < t_end:
-        out = pred()
-        if out:
-            return out
-        time.sleep(0.05)
-    raise AssertionError(f"timed out waiting for {what}")
 
 
 def _browser_camera(app, width: int):
