@@ -1,7 +1,9 @@
 """dualarm-qp: two arms on two mobile bases, teleoperated as one robot through the relative
 Jacobian and a whole-body differential-IK QP."""
 
-from . import limits, tasks
+from pathlib import Path as _Path
+
+from . import limits, source_tree, tasks
 from .controller import Controller, StepInfo
 from .errors import ConfigError, DualArmError
 from .preset import list_presets, load_system, preset_info
@@ -24,6 +26,8 @@ __all__ = [
     "tasks",
 ]
 __version__ = "0.1.0"
+
+source_tree.install(_Path(__file__).resolve().parent)  # python -m dualarm_qp web from a clone
 
 
 def __getattr__(name: str):

@@ -521,7 +521,9 @@ def test_the_server_binds_loopback_by_default():
 
 
 def test_a_flood_is_drained_a_bounded_number_per_poll():
-    budget = dataclasses.replace(INPUT_BUDGET, poll_seconds=1.0)  # the count bound alone
+    # The count bound alone: no time limit, and a queue deep enough for the 300 sent (the
+    # shipped RCVHWM of 64 would let ZeroMQ drop some before the polls).
+    budget = dataclasses.replace(INPUT_BUDGET, poll_seconds=1.0, hwm=1000)
     with InputServer(port=0, max_per_poll=50, budget=budget) as server:
         with InputClient(port=server.port, device="flood") as c:
             end = time.monotonic() + 20
