@@ -46,7 +46,7 @@ RECONSTRUCTED = (
 FIGURES = [
     Figure(
         "screenshot.png",
-        (*SCREENSHOT, "--scenario", "handover_omni", "--at", "6.5"),
+        SCREENSHOT,  # the viewer at start-up, as a new user first sees it
         needs="/usr/bin/chromium and Playwright (the test extra)",
     ),
     Figure(
