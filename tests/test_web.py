@@ -955,14 +955,17 @@ def test_killed_control_process_is_reported_and_restartable(app, client, monkeyp
         return text
 
     monkeypatch.setattr(app.panel, "status_text", recorded)
+    t_kill = time.monotonic()
     os.kill(app.proc.process.pid, signal.SIGKILL)
     _wait(lambda: not app.proc.alive, 10.0, "the process to be gone")
     t_dead = time.monotonic()
     client.wait_text("Control process stopped", timeout=10.0)
-    # Said by the first status refresh (every 0.2 s) begun after the process was gone:
-    # counted in refreshes, not timed.
-    after = [said for now, said in refreshes if now > t_dead]
-    assert after and after[0], refreshes[-5:]
+    # A status refresh (every 0.2 s) begun after the kill said so, and every one begun once
+    # this test saw the process gone says so: counted in refreshes, not timed. (The panel may
+    # see the death before this test's poll does: then the saying refresh precedes t_dead.)
+    since_kill = [(now, said) for now, said in refreshes if now >= t_kill]
+    assert any(said for _, said in since_kill), refreshes[-5:]
+    assert all(said for now, said in since_kill if now > t_dead), refreshes[-5:]
     with urllib.request.urlopen(app.url, timeout=5) as r:  # the viewer still serves
         assert r.status == 200
     dead_pid = app.proc.process.pid
