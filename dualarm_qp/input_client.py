@@ -169,9 +169,10 @@ class InputClient:
         return True
 
     def close(self) -> None:
-        """Close the socket (after ZeroMQ had its linger time to send)."""
+        """Close the socket, giving what is queued (a device's last message is its release)
+        up to :data:`CLOSE_LINGER_MS` to leave; then it is dropped."""
         if self._owned and self._ctx is not None:
-            self._ctx.destroy(linger=0)
+            self._ctx.destroy(linger=CLOSE_LINGER_MS)
             self._ctx = None
 
     def __enter__(self) -> InputClient:
@@ -179,6 +180,11 @@ class InputClient:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+CLOSE_LINGER_MS = 250
+"""How long :meth:`InputClient.close` waits for queued messages to leave (bounded: a device
+that quits must not hang on a server that is gone)."""
 
 
 def connect_socket(ctx, host: str, port: int):

@@ -346,8 +346,11 @@ def test_keyboard_through_a_pty_end_to_end():
             assert moving and moving[0].device == "kb" and moving[0].twist[0] == pytest.approx(0.05)
             os.write(master, b"q")
             assert proc.wait(timeout=30) == 0
-            time.sleep(0.1)
-            last = server.poll()
+            last = []
+            end = time.monotonic() + 5
+            while not last and time.monotonic() < end:  # the release left before the exit
+                last = server.poll()
+                time.sleep(0.02)
             assert last and not last[-1].clutch  # released on the way out
         finally:
             if proc.poll() is None:

@@ -872,3 +872,27 @@ def test_speed_limits_cap_pose_targets_at_the_rate_limit_and_bases_at_their_own(
         assert lim[name] == (base.max_linear, base.max_angular)
     fixed = dq.load_system("dual_ur5_omni", base="fixed")
     assert set(speed_limits(fixed, available_targets(fixed), 0.3, 1.5)) == {"relative", "reference"}
+
+
+def test_a_client_closed_right_after_its_release_still_delivers_it():
+    # A device's last message is its release; closing at once must not drop it.
+    for trial in range(10):
+        with InputServer(port=0) as server:
+            client = InputClient("127.0.0.1", server.port, device=f"d{trial}")
+            got = []
+            end = time.monotonic() + 10
+            while not got and time.monotonic() < end:  # connected: a message gets through
+                client.twist("relative", [0.01, 0, 0, 0, 0, 0])
+                time.sleep(0.01)
+                got = server.poll()
+            assert got
+            for _ in range(50):  # a queue behind the release, as a busy device has
+                client.twist("relative", [0.01, 0, 0, 0, 0, 0])
+            client.release("relative")
+            client.close()
+            last = []
+            end = time.monotonic() + 5
+            while time.monotonic() < end and not (last and not last[-1].clutch):
+                last += server.poll()
+                time.sleep(0.01)
+            assert last and not last[-1].clutch, f"trial {trial}: the release was dropped"
