@@ -13,7 +13,7 @@ A loop to profile (one row's closed loop, untimed), e.g. with py-spy::
 
     py-spy record -r 1000 -o tick.svg -- python benchmarks/bench_tick.py profile weighted daqp 20000
 
-Every benchmark is one row of :mod:`dualarm_qp.bench`: the same workload and closed loop.
+Every benchmark is one row of :mod:`dualarm_qp.tools.bench`: the same workload and closed loop.
 pytest-benchmark times ``tick`` only; the simulation step (``advance``) and the next targets run
 in its untimed ``setup``.
 """
@@ -24,7 +24,7 @@ import sys
 
 import pytest
 
-from dualarm_qp import bench
+from dualarm_qp.tools import bench
 
 ROUNDS = 2000
 WARMUP = 200
@@ -106,6 +106,6 @@ if __name__ == "__main__":
         # profile [weighted|strict] [proxsuite|daqp|osqp|pink:daqp|pink:proxqp] [ticks]
         profile_loop(*a[:2], *(int(x) for x in a[2:3]))
         sys.exit(0)
-    from dualarm_qp.cli import main
+    from dualarm_qp.tools.cli import main
 
     sys.exit(main(["bench", *sys.argv[1:]]))

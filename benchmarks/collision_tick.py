@@ -30,8 +30,8 @@ import pinocchio as pin
 
 import dualarm_qp as dq
 from dualarm_qp.collision import CollisionConfig, CollisionModel
-from dualarm_qp.limits import BaseVelocityLimit, JointPositionLimit, JointVelocityLimit
-from dualarm_qp.limits.collision import CollisionLimit
+from dualarm_qp.control.limits import BaseVelocityLimit, JointPositionLimit, JointVelocityLimit
+from dualarm_qp.control.limits.collision import CollisionLimit
 
 COUNTS = (0, 5, 20)
 

@@ -9,7 +9,7 @@ measurement itself is shown to read a squeeze). Prints a Markdown table and draw
     python benchmarks/held_object.py [--duration 10] [--out docs/internal_wrench.png] [--json F]
 
 The internal wrench is ``(w_A - w_B) / 2`` of the two pads' wrenches on the box
-(:mod:`dualarm_qp.mujoco_plant`); its force and torque norms are reported over the metrics
+(:mod:`dualarm_qp.plants.mujoco`); its force and torque norms are reported over the metrics
 window (1 s on: the spin ramps up in the first second).
 """
 
@@ -23,10 +23,10 @@ from pathlib import Path
 
 import numpy as np
 
-from dualarm_qp.plant import make_plant
-from dualarm_qp.plots import _figure, _save
-from dualarm_qp.scenario import Scenario
-from dualarm_qp.trajectory import imposed_velocities
+from dualarm_qp.control.trajectory import imposed_velocities
+from dualarm_qp.plants.plant import make_plant
+from dualarm_qp.tools.plots import _figure, _save
+from dualarm_qp.tools.scenario import Scenario
 
 
 def spin_case(rev_s: float, duration: float, **options) -> Scenario:

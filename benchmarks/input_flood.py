@@ -5,7 +5,7 @@ Ctrl-C (SIGINT) takes to stop it while the flood goes on.
     python benchmarks/input_flood.py [--seconds 10] [--rate 1000] [--json]
 
 Three processes: this one (the driver), the loop (this script with ``--loop``: a
-:class:`~dualarm_qp.teleop_loop.TeleopLoop`, kinematic plant, fixed bases, a token, its
+:class:`~dualarm_qp.teleop.loop.TeleopLoop`, kinematic plant, fixed bases, a token, its
 SIGINT handler the loop's own) and the flooder (``tests/hostile_sender.py``: one PUB socket per
 kind, each sending as fast as that process can). The kinds: ``small`` (16 bytes of garbage),
 ``oversized`` (a 1 MB signed map), ``slow`` (1 MB of nested arrays, the issue's slow-to-decode
@@ -80,7 +80,7 @@ class _Probe:
 
 
 def loop_main(rate: float, out: str) -> None:
-    from dualarm_qp.teleop_loop import TeleopLoop
+    from dualarm_qp.teleop.loop import TeleopLoop
 
     probe = _Probe(int(rate * 120))
     loop = TeleopLoop(
@@ -103,7 +103,7 @@ def loop_main(rate: float, out: str) -> None:
 def poll_cost(seconds: float, kinds: list[str]) -> dict:
     """What the viewer's control loop pays per tick: ``InputServer.poll()`` (its call, once a
     tick) timed every 1 ms under the flood, in this process."""
-    from dualarm_qp.input_stream import InputServer
+    from dualarm_qp.teleop.input_stream import InputServer
 
     env = dict(os.environ)
     env.pop("DUALARM_QP_TOKEN", None)

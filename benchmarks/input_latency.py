@@ -5,9 +5,9 @@
     python benchmarks/input_latency.py [--seconds 10] [--rate 1000] [--input-rate 100]
         [--mode twist|pose] [--system dual_ur5_omni] [--base fixed] [--json]
 
-Runs a :class:`~dualarm_qp.teleop_loop.TeleopLoop` (the teleop controller on a kinematic plant
+Runs a :class:`~dualarm_qp.teleop.loop.TeleopLoop` (the teleop controller on a kinematic plant
 at ``--rate`` Hz, real time) and, in another process, a device
-(:class:`~dualarm_qp.input_client.InputClient`) that streams ``--input-rate`` messages a
+(:class:`~dualarm_qp.teleop.input_client.InputClient`) that streams ``--input-rate`` messages a
 second to the relative target for ``--seconds`` (a slow twist, or a slowly moving pose as a VR
 tracker would send). Then prints p50, p99 and max per stage:
 
@@ -36,12 +36,12 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from dualarm_qp.teleop_loop import TeleopLoop  # noqa: E402
+from dualarm_qp.teleop.loop import TeleopLoop  # noqa: E402
 
 DEVICE = textwrap.dedent(
     """
     import math, sys, time
-    from dualarm_qp.input_client import InputClient
+    from dualarm_qp.teleop.input_client import InputClient
 
     port, rate, seconds = int(sys.argv[1]), float(sys.argv[2]), float(sys.argv[3])
     mode = sys.argv[4]

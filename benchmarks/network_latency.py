@@ -6,8 +6,8 @@
         [--trials 5] [--watchdog 100] [--system dual_ur5_omni] [--base fixed] [--json]
         [--faults 3] [--latency MS] [--jitter MS]
 
-Starts ``python -m dualarm_qp.drivers.fake`` on loopback (free ports), runs a
-:class:`~dualarm_qp.network_plant.NetworkPlant` loop at ``--rate`` Hz for ``--seconds``
+Starts ``python -m dualarm_qp.plants.drivers.fake`` on loopback (free ports), runs a
+:class:`~dualarm_qp.plants.network.NetworkPlant` loop at ``--rate`` Hz for ``--seconds``
 (read, send a slow sine on every joint, advance: no QP, so the figures are the transport's and
 the two loops'), and prints:
 
@@ -19,7 +19,7 @@ the two loops'), and prints:
 - the watchdog: over ``--trials`` fresh drivers, the time from SIGKILL of the driver to the
   plant's fault, and the silence the fault reports;
 - the plausibility layer (``--faults N`` trials per kind, 0 skips it): for each fault the fake
-  driver can inject (``--fault``, :mod:`dualarm_qp.drivers.fake`), the time from the first
+  driver can inject (``--fault``, :mod:`dualarm_qp.plants.drivers.fake`), the time from the first
   corrupted state leaving the driver to the plant tick that sends the stop, in ms and in plant
   ticks (the stop's own tick included: 1 is the first tick after the injection). The loop
   commands 0.3 rad/s on the faulty joint for ``frozen``, zero for ``drift``
@@ -51,7 +51,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from dualarm_qp.network_plant import NetworkPlant  # noqa: E402
+from dualarm_qp.plants.network import NetworkPlant  # noqa: E402
 from dualarm_qp.preset import load_system  # noqa: E402
 
 
@@ -59,7 +59,7 @@ from dualarm_qp.preset import load_system  # noqa: E402
 def driver(args: argparse.Namespace, *extra: str):
     env = dict(os.environ)
     env["PYTHONPATH"] = os.pathsep.join([str(ROOT), env.get("PYTHONPATH", "")])
-    cmd = [sys.executable, "-m", "dualarm_qp.drivers.fake", "--system", args.system]
+    cmd = [sys.executable, "-m", "dualarm_qp.plants.drivers.fake", "--system", args.system]
     cmd += ["--base", args.base, "--rate", str(args.driver_rate)]
     cmd += ["--latency", str(args.latency), "--jitter", str(args.jitter)]
     cmd += list(extra)
@@ -174,7 +174,7 @@ FAULT_JOINT = "A.joint2"
 
 def check_cost(args) -> dict:
     """CPU us per call of the plausibility layer (see the module docstring)."""
-    from dualarm_qp.plant import StateCheck
+    from dualarm_qp.plants.plant import StateCheck
 
     out = {}
     for base in ("fixed", "omni"):
@@ -201,7 +201,7 @@ def check_cost(args) -> dict:
 
 def fault_trials(args, system) -> dict:
     """Injected fault -> the tick that sends the stop, per kind (see the module docstring)."""
-    from dualarm_qp.drivers.fake import FAULTS
+    from dualarm_qp.plants.drivers.fake import FAULTS
 
     dt = 1.0 / args.rate
     j = system.velocity_names.index(FAULT_JOINT)

@@ -37,10 +37,11 @@ import pinocchio as pin
 
 os.environ.setdefault("DUALARM_TICK_BUDGET", "none")
 
-from dualarm_qp import recording, teleop
-from dualarm_qp.plant import KinematicPlant
+from dualarm_qp.plants.plant import KinematicPlant
 from dualarm_qp.preset import load_system
-from dualarm_qp.recording import SessionRecorder, chunk_body, load_session, unpack
+from dualarm_qp.sessions import recording
+from dualarm_qp.sessions.recording import SessionRecorder, chunk_body, load_session, unpack
+from dualarm_qp.teleop import options as teleop
 
 DT = 1e-3
 

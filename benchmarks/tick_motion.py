@@ -1,4 +1,4 @@
-"""Compare the controller's tick-motion schemes (:mod:`dualarm_qp.tick_motion`), measured.
+"""Compare the controller's tick-motion schemes (:mod:`dualarm_qp.control.tick_motion`), measured.
 
     python benchmarks/tick_motion.py paper [--duration S] [--dt S]   # Fig. 3 table per scheme
     python benchmarks/tick_motion.py order [--duration S]            # dt halving, spin cases
@@ -6,8 +6,9 @@
     python benchmarks/tick_motion.py timing [--ticks N] [--rounds N] # bench rows, interleaved
     python benchmarks/tick_motion.py timing --baseline DIR           # ... against a checkout
 
-``--schemes a,b`` picks the schemes (default: all of :data:`~dualarm_qp.tick_motion.SCHEMES`).
-The timing mode runs the bench's own closed loop (:class:`dualarm_qp.bench.OursRunner`) once
+``--schemes a,b`` picks the schemes (default: all of
+:data:`~dualarm_qp.control.tick_motion.SCHEMES`).
+The timing mode runs the bench's own closed loop (:class:`dualarm_qp.tools.bench.OursRunner`) once
 per scheme and row in interleaved rounds in one process, so that this shared VM's drifting
 speed hits every scheme alike; the ratios to ``first_order`` are the numbers to read. With
 ``--baseline DIR`` (a checkout of another commit, e.g. ``git worktree add DIR main``) it runs
@@ -27,10 +28,10 @@ from pathlib import Path
 
 import numpy as np
 
-from dualarm_qp import bench
+from dualarm_qp.control.tick_motion import SCHEMES
 from dualarm_qp.preset import load_system
-from dualarm_qp.scenario import Scenario
-from dualarm_qp.tick_motion import SCHEMES
+from dualarm_qp.tools import bench
+from dualarm_qp.tools.scenario import Scenario
 
 PAPER = ("paper_spin0", "paper_spin1", "paper_spin3")
 

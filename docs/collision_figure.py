@@ -23,12 +23,12 @@ import pinocchio as pin
 
 import dualarm_qp as dq
 from dualarm_qp.collision import CollisionConfig, CollisionModel, min_distance
-from dualarm_qp.limits import (
+from dualarm_qp.control.limits import (
     BaseVelocityLimit,
     JointPositionLimit,
     JointVelocityLimit,
 )
-from dualarm_qp.limits.collision import CollisionLimit
+from dualarm_qp.control.limits.collision import CollisionLimit
 from dualarm_qp.robot import BASE_TYPES
 
 SCENARIOS = {

@@ -1,7 +1,8 @@
 """MkDocs hook: links from a page to a repository file outside docs/ (source code, presets,
 the top-level README); and the small Markdown reader ``tests/test_docs.py`` shares.
 
-On GitHub such a link (``../dualarm_qp/plant.py``) opens the file. MkDocs only knows the files
+On GitHub such a link (``../dualarm_qp/plants/plant.py``) opens the file. MkDocs only knows the
+files
 in docs/ it builds, so for the site the hook rewrites every relative link whose target exists
 but is not on the site (outside docs/, or excluded from it, as the figure scripts are): to
 ``<repo_url>/blob/main/<path>`` when mkdocs.yml sets ``repo_url``, else to its text alone. A

@@ -3,12 +3,13 @@ Jacobian and a whole-body differential-IK QP."""
 
 from pathlib import Path as _Path
 
-from . import limits, source_tree, tasks
-from .controller import Controller, StepInfo
-from .errors import ConfigError, DualArmError
-from .preset import list_presets, load_system, preset_info
-from .robot import Robot
-from .system import DualArmSystem, Kinematics
+from dualarm_qp import source_tree
+from dualarm_qp.control import limits, tasks
+from dualarm_qp.control.controller import Controller, StepInfo
+from dualarm_qp.errors import ConfigError, DualArmError
+from dualarm_qp.preset import list_presets, load_system, preset_info
+from dualarm_qp.robot import Robot
+from dualarm_qp.system import DualArmSystem, Kinematics
 
 __all__ = [
     "ConfigError",
@@ -33,7 +34,7 @@ source_tree.install(_Path(__file__).resolve().parent)  # python -m dualarm_qp we
 def __getattr__(name: str):
     # Scenario playback pulls in SciPy's interpolators: load it only when asked for.
     if name == "Scenario":
-        from .scenario import Scenario
+        from dualarm_qp.tools.scenario import Scenario
 
         return Scenario
     raise AttributeError(f"module 'dualarm_qp' has no attribute {name!r}")

@@ -46,11 +46,11 @@ from dataclasses import dataclass, replace
 import numpy as np
 import pinocchio as pin
 
-from .errors import ConfigError, DualArmError
-from .jit import kernel
-from .lie import rotate_column
-from .robot import base_columns
-from .system import scatter_columns
+from dualarm_qp.errors import ConfigError, DualArmError
+from dualarm_qp.jit import kernel
+from dualarm_qp.lie import rotate_column
+from dualarm_qp.robot import base_columns
+from dualarm_qp.system import scatter_columns
 
 PREFIXES = ("A", "B")
 MAX_PAIRS = 1000  # collision rows a QP may have (a pair's row costs nv floats per tick)
@@ -263,8 +263,8 @@ def _shape_of(geom) -> tuple[str, tuple[float, ...], float, np.ndarray]:
 def _load_geometry(model: pin.Model, urdf) -> pin.GeometryModel:
     """The URDF's collision geometry on ``model``, meshes as hulls (:mod:`dualarm_qp.geometry`);
     a problem is a ConfigError naming the URDF and the key ``collision``."""
-    from .geometry import collision_geometry
-    from .urdf import Urdf
+    from dualarm_qp.geometry import collision_geometry
+    from dualarm_qp.urdf import Urdf
 
     try:
         return collision_geometry(model, urdf if isinstance(urdf, Urdf) else Urdf(urdf))[0]
@@ -369,7 +369,7 @@ def _dup_names(model: pin.Model) -> set[str]:
 
 
 def _robot_geometry(robot, merge: bool) -> pin.GeometryModel:
-    from .geometry import merge_bodies
+    from dualarm_qp.geometry import merge_bodies
 
     try:
         gm = robot.collision_geometry()[0]

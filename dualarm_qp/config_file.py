@@ -15,7 +15,7 @@ ConfigError` naming the file (and the key, where there is one), never a tracebac
   otherwise overflow where it is turned into a float), or with more digits than Python
   converts (4300);
 
-then the callers read each key typed and range-checked (:mod:`dualarm_qp.scenario`,
+then the callers read each key typed and range-checked (:mod:`dualarm_qp.tools.scenario`,
 :mod:`dualarm_qp.preset`, :mod:`dualarm_qp.collision`), so that no count or duration in a file
 allocates beyond the caps written down there and in docs/scenarios.md.
 """
@@ -29,7 +29,7 @@ import xml.etree.ElementTree as ET
 from pathlib import Path
 from typing import Any
 
-from .errors import ConfigError, DualArmError
+from dualarm_qp.errors import ConfigError, DualArmError
 
 if sys.version_info >= (3, 11):
     import tomllib

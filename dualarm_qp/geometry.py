@@ -28,8 +28,8 @@ from pathlib import Path
 import numpy as np
 import pinocchio as pin
 
-from .errors import ConfigError
-from .urdf import Urdf, cache_dir
+from dualarm_qp.errors import ConfigError
+from dualarm_qp.urdf import Urdf, cache_dir
 
 
 @dataclass

@@ -17,7 +17,7 @@ import math
 
 import numpy as np
 
-from .jit import kernel
+from dualarm_qp.jit import kernel
 
 
 @kernel

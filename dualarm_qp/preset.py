@@ -38,11 +38,11 @@ from typing import Any
 import numpy as np
 import pinocchio as pin
 
-from .config_file import load_toml
-from .errors import ConfigError
-from .resources import robots_dir
-from .robot import BASE_TYPES, Robot, make_base
-from .system import DualArmSystem
+from dualarm_qp.config_file import load_toml
+from dualarm_qp.errors import ConfigError
+from dualarm_qp.resources import robots_dir
+from dualarm_qp.robot import BASE_TYPES, Robot, make_base
+from dualarm_qp.system import DualArmSystem
 
 DEFAULT_PRESET = "dual_ur5_omni"
 MAX_MAGNITUDE = 1e6  # |x| of a preset's numbers (m, rad, m/s): farther is a typo or an attack
@@ -66,7 +66,7 @@ ONE_ROBOT_KEYS = (ROBOT_KEYS - {"ee_frame"}) | {"a", "b"}
 
 def _extra_available(extra: str) -> bool:
     if extra == "robots":
-        from .urdf import robot_data_dir
+        from dualarm_qp.urdf import robot_data_dir
 
         return robot_data_dir() is not None
     if extra == "sim":
@@ -155,7 +155,7 @@ def _positive(path: Path, key: str, value: Any) -> float:
 
 def _file(path: Path, key: str, value: Any, package_dirs, what: str = "file") -> Path:
     """A path key: relative to the preset, or a package:// URI."""
-    from .urdf import resolve_uri
+    from dualarm_qp.urdf import resolve_uri
 
     if not isinstance(value, str):
         raise ConfigError(path, key, f"expected a string, got {value!r}")
@@ -291,7 +291,7 @@ def _one_robot(path: Path, cfg: Any, base_override: str | None) -> tuple[Robot, 
     """``[robot]`` with ``[robot.a]`` and ``[robot.b]``: one robot with two arms (see
     :class:`~dualarm_qp.system.DualArmSystem`). Returns the two chains and the shared joints."""
     parts = _parts(path, "robot", cfg, ONE_ROBOT_KEYS, base_override)
-    from .urdf import Urdf
+    from dualarm_qp.urdf import Urdf
 
     try:  # read once, for both chains
         parts["urdf"] = Urdf(parts["urdf"], parts["package_dirs"])
@@ -304,7 +304,7 @@ def _one_robot(path: Path, cfg: Any, base_override: str | None) -> tuple[Robot, 
             raise ConfigError(
                 path, "robot.q_neutral", f"'{raw}' names an SRDF group_state, but there is no srdf"
             )
-        from .srdf import load_srdf
+        from dualarm_qp.srdf import load_srdf
 
         try:
             state = load_srdf(parts["srdf"]).state(raw)
@@ -395,7 +395,7 @@ def load_system(preset: str | Path = DEFAULT_PRESET, base: str | None = None) ->
 def _checked(system: DualArmSystem) -> DualArmSystem:
     """The optional [collision] table checked now, not when a controller (maybe in another
     process) is built: a bad value is an error of loading the preset."""
-    from .collision import read_config
+    from dualarm_qp.collision import read_config
 
     read_config(system)
     return system

@@ -29,9 +29,9 @@ from pathlib import Path
 import numpy as np
 import pinocchio as pin
 
-from .errors import ConfigError
-from .jit import kernel
-from .lie import mul, rotate_column
+from dualarm_qp.errors import ConfigError
+from dualarm_qp.jit import kernel
+from dualarm_qp.lie import mul, rotate_column
 
 BASE_TYPES = ("fixed", "omni", "diff_drive")
 
@@ -266,8 +266,8 @@ class Robot:
         package_dirs=(),
         srdf: str | Path | None = None,
     ):
-        from .srdf import load_srdf
-        from .urdf import Urdf
+        from dualarm_qp.srdf import load_srdf
+        from dualarm_qp.urdf import Urdf
 
         self.name = name
         self.source = urdf if isinstance(urdf, Urdf) else Urdf(urdf, package_dirs)
@@ -326,7 +326,7 @@ class Robot:
         """``(pin.GeometryModel, GeometryReport)`` of the arm model's links, meshes as convex
         hulls (:mod:`dualarm_qp.geometry`), built on first use and kept."""
         if self._geometry is None:
-            from .geometry import collision_geometry
+            from dualarm_qp.geometry import collision_geometry
 
             self._geometry = collision_geometry(self.model, self.source, self.geometry_links)
         return self._geometry

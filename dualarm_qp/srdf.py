@@ -14,8 +14,8 @@ import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from .config_file import parse_xml
-from .errors import ConfigError
+from dualarm_qp.config_file import parse_xml
+from dualarm_qp.errors import ConfigError
 
 
 @dataclass

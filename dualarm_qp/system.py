@@ -21,11 +21,11 @@ from __future__ import annotations
 import numpy as np
 import pinocchio as pin
 
-from .errors import DualArmError, check_vector
-from .jit import kernel
-from .lie import inv_mul, rotate_column
-from .robot import Robot, RobotState
-from .spatial import shift_rotate_matrix
+from dualarm_qp.errors import DualArmError, check_vector
+from dualarm_qp.jit import kernel
+from dualarm_qp.lie import inv_mul, rotate_column
+from dualarm_qp.robot import Robot, RobotState
+from dualarm_qp.spatial import shift_rotate_matrix
 
 FORMS = ("exact", "paper", "no_wrench")
 
@@ -380,7 +380,7 @@ class DualArmSystem:
         each arm against itself for non-adjacent links, filtered by the preset's
         ``[collision]`` table (see :mod:`dualarm_qp.collision`). Computed with coal.
         """
-        from .collision import min_distance
+        from dualarm_qp.collision import min_distance
 
         return min_distance(self, self.check_q(q))
 
@@ -417,7 +417,7 @@ class DualArmSystem:
                     f"group states {sorted(r.srdf.group_states)}"
                 )
         if collision:
-            from .collision import collision_model
+            from dualarm_qp.collision import collision_model
 
             cm = collision_model(self)
             c = cm.counts

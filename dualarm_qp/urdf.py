@@ -32,8 +32,8 @@ import xml.etree.ElementTree as ET
 from dataclasses import dataclass
 from pathlib import Path
 
-from .config_file import parse_xml
-from .errors import ConfigError
+from dualarm_qp.config_file import parse_xml
+from dualarm_qp.errors import ConfigError
 
 MOVABLE = ("revolute", "prismatic", "continuous")
 _UNBOUNDED = 1e9  # rad: the limits written for a continuous joint, set to +-inf after parsing

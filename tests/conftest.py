@@ -1,5 +1,7 @@
 import os
 import shutil
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -10,8 +12,11 @@ from dualarm_qp.robot import BASE_TYPES as BASES
 
 # No tick deadline by default in the tests: they check answers, and this shared 2-core machine
 # slows ticks for reasons that are not the controller's. The deadline's own tests pass an
-# explicit tick_budget (tests/test_bounded_tick.py).
+# explicit tick_budget (tests/control/test_bounded_tick.py).
 os.environ["DUALARM_TICK_BUDGET"] = "none"
+# The tests' helper modules (waiting, session_script, the sender processes) sit in tests/, beside
+# the folders that mirror the package's subpackages.
+sys.path.insert(0, str(Path(__file__).resolve().parent))
 # A token in the user's environment would gate every viewer and input stream the tests start
 # (their clients would be view-only or refused); the tests that need a token pass their own.
 os.environ.pop("DUALARM_QP_TOKEN", None)
@@ -46,7 +51,7 @@ def _drag_distances(system, target, ticks: int) -> dict[bool, np.ndarray]:
     (velocity and position limits), with collision avoidance on (True) and off (False);
     every solve must succeed."""
     from dualarm_qp.collision import CollisionModel
-    from dualarm_qp.limits import BaseVelocityLimit, JointPositionLimit, JointVelocityLimit
+    from dualarm_qp.control.limits import BaseVelocityLimit, JointPositionLimit, JointVelocityLimit
 
     out = {}
     for on in (True, False):

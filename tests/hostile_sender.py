@@ -1,11 +1,11 @@
-"""A hostile device process for tests/test_hostile_inputs.py and benchmarks/input_flood.py:
+"""A hostile device process for tests/teleop/test_hostile_inputs.py and benchmarks/input_flood.py:
 ``python tests/hostile_sender.py PORT [TOKEN]``.
 
 Reads one JSON command per line on stdin and answers ``ok <json>`` (or ``error <text>``) once
 it is done. Every message goes to 127.0.0.1:PORT. Commands:
 
 - ``{"op": "honest", "device", "target", "values", "clutch", "deadman"}``: an honest pose
-  message through :class:`~dualarm_qp.input_client.InputClient` (signed with TOKEN); its
+  message through :class:`~dualarm_qp.teleop.input_client.InputClient` (signed with TOKEN); its
   frames are kept per device (``capture``);
 - ``{"op": "stream", ...honest..., "seconds", "rate"}``: that, repeated in the background;
 - ``{"op": "capture", "device"}``: answers the device's sent messages, as lists of hex frames;
@@ -31,7 +31,7 @@ import time
 import msgpack
 import zmq
 
-from dualarm_qp.input_client import InputClient, connect_socket
+from dualarm_qp.teleop.input_client import InputClient, connect_socket
 
 BOUND = 120.0
 MB = 1 << 20

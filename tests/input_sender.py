@@ -5,7 +5,7 @@ stdout once it has sent. All devices share one PUB socket connected to 127.0.0.1
 it sends arrives in the order sent. Commands:
 
 - ``{"op": "pose"|"twist", "device", "target", "values", "clutch", "deadman", "frame"}``: an
-  honest message through :class:`~dualarm_qp.input_client.InputClient` (one per device);
+  honest message through :class:`~dualarm_qp.teleop.input_client.InputClient` (one per device);
 - ``{"op": "restart", "device"}``: that device's next messages come from a new session;
 - ``{"op": "resend", "device", "back": k}``: send again the k-th last message of that device
   (1: the last one), byte for byte: a duplicate or an out-of-order message;
@@ -31,7 +31,7 @@ import time
 import msgpack
 import zmq
 
-from dualarm_qp.input_client import InputClient, connect_socket
+from dualarm_qp.teleop.input_client import InputClient, connect_socket
 
 BOUND = 120.0
 

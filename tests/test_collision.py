@@ -23,9 +23,9 @@ from dualarm_qp.collision import (
     near_pairs,
     read_config,
 )
+from dualarm_qp.control.limits import BaseVelocityLimit, JointPositionLimit, JointVelocityLimit
+from dualarm_qp.control.limits.collision import CollisionLimit
 from dualarm_qp.errors import ConfigError, DualArmError
-from dualarm_qp.limits import BaseVelocityLimit, JointPositionLimit, JointVelocityLimit
-from dualarm_qp.limits.collision import CollisionLimit
 from dualarm_qp.resources import robots_dir
 from dualarm_qp.robot import BASE_TYPES
 
@@ -448,7 +448,7 @@ def test_push_apart_rows_are_soft_and_bounded(systems):
     assert band.any() and np.all(cl[rows][band] > 0)
     assert np.all(cl[rows][band] <= cfg.xi * cfg.d_s / (cfg.d_i - cfg.d_s) + 1e-12)
     assert np.all(cl[rows][~band] < 0)
-    from dualarm_qp.qp import SoftRows
+    from dualarm_qp.control.qp import SoftRows
 
     soft = SoftRows(system.nv, n)
     lo, hi = system.velocity_limits()

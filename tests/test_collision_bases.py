@@ -17,9 +17,9 @@ import pytest
 
 import dualarm_qp as dq
 from dualarm_qp.collision import CollisionModel
-from dualarm_qp.controller import BREACH_TOLERANCE
+from dualarm_qp.control.controller import BREACH_TOLERANCE
 from dualarm_qp.resources import robots_dir
-from dualarm_qp.scenario import load_scenario
+from dualarm_qp.tools.scenario import load_scenario
 from dualarm_qp.urdf import robot_data_dir
 
 ERD = "package://example-robot-data/robots/xarm_description"

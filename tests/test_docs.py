@@ -58,21 +58,21 @@ def test_mkdocs_build_strict(tmp_path):
 
 # -- docstrings -------------------------------------------------------------------------------
 # Modules whose __all__ is the public API, and modules whose public classes and functions are.
-ALL_MODULES = ("dualarm_qp", "dualarm_qp.tasks", "dualarm_qp.limits")
+ALL_MODULES = ("dualarm_qp", "dualarm_qp.control.tasks", "dualarm_qp.control.limits")
 CLASS_MODULES = (
-    "dualarm_qp.plant",
-    "dualarm_qp.mujoco_plant",
-    "dualarm_qp.network_plant",
-    "dualarm_qp.teleop",
-    "dualarm_qp.scenario",
-    "dualarm_qp.input_stream",
-    "dualarm_qp.input_client",
-    "dualarm_qp.teleop_loop",
-    "dualarm_qp.recording",
-    "dualarm_qp.replay",
-    "dualarm_qp.export",
+    "dualarm_qp.plants.plant",
+    "dualarm_qp.plants.mujoco",
+    "dualarm_qp.plants.network",
+    "dualarm_qp.teleop.options",
+    "dualarm_qp.tools.scenario",
+    "dualarm_qp.teleop.input_stream",
+    "dualarm_qp.teleop.input_client",
+    "dualarm_qp.teleop.loop",
+    "dualarm_qp.sessions.recording",
+    "dualarm_qp.sessions.replay",
+    "dualarm_qp.sessions.export",
     "dualarm_qp.config_file",
-    "dualarm_qp.tick_status",
+    "dualarm_qp.control.tick_status",
 )
 # Public names still without a docstring, each with the reason; the test fails once one of them
 # has its docstring, so that this list only shrinks.

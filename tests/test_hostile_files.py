@@ -164,7 +164,7 @@ def test_hostile_preset_from_dualarm_qp_web(preset_dir, kind):
 
 # -- the other readers, in process ---------------------------------------------------------------
 def test_session_meta_hostile_json(tmp_path):
-    from dualarm_qp.recording import load_session
+    from dualarm_qp.sessions.recording import load_session
 
     s = tmp_path / "session"
     s.mkdir()
@@ -217,8 +217,8 @@ def test_hostile_urdf_and_srdf(tmp_path):
     ],
 )
 def test_hostile_toml_values_on_the_command_line(text, words):
-    from dualarm_qp.cli import plant_options
-    from dualarm_qp.replay import parse_overrides
+    from dualarm_qp.sessions.replay import parse_overrides
+    from dualarm_qp.tools.cli import plant_options
 
     with pytest.raises(DualArmError, match=words) as info:
         plant_options([f"servo_hz={text}"])
@@ -272,7 +272,7 @@ FLAGS = [
 
 @pytest.mark.parametrize(("argv", "flag"), FLAGS)
 def test_numeric_flags_out_of_range_name_the_flag(capsys, argv, flag):
-    from dualarm_qp import cli
+    from dualarm_qp.tools import cli
 
     assert cli.main(argv) == 2
     err = capsys.readouterr().err
@@ -282,7 +282,7 @@ def test_numeric_flags_out_of_range_name_the_flag(capsys, argv, flag):
 
 
 def test_paper_ticks_are_capped_too():
-    from dualarm_qp.paper import _load
+    from dualarm_qp.tools.paper import _load
 
     with pytest.raises(DualArmError, match="at most 600000 ticks"):
         _load("paper_spin0", 1e-4, 3000.0)

@@ -18,9 +18,9 @@ from hypothesis import Phase, given, settings
 from hypothesis import strategies as st
 
 import dualarm_qp as dq
-from dualarm_qp import tick_motion
-from dualarm_qp.limits import joint
-from dualarm_qp.solvers import ProxsuiteSolver
+from dualarm_qp.control import tick_motion
+from dualarm_qp.control.limits import joint
+from dualarm_qp.control.solvers import ProxsuiteSolver
 
 HERE = Path(__file__).parent
 _MODULES = {}
@@ -31,7 +31,9 @@ def _test(module: str, name: str):
     hypothesis test keeps its settings but does not shrink: the first failing example is the
     answer here, and shrinking it costs tens of seconds."""
     if module not in _MODULES:
-        spec = importlib.util.spec_from_file_location(f"_mutation_{module}", HERE / f"{module}.py")
+        spec = importlib.util.spec_from_file_location(
+            f"_mutation_{module}", next(HERE.rglob(f"{module}.py"))
+        )
         mod = importlib.util.module_from_spec(spec)
         spec.loader.exec_module(mod)
         _MODULES[module] = mod

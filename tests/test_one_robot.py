@@ -7,11 +7,11 @@ import pytest
 
 import dualarm_qp as dq
 from dualarm_qp.collision import CollisionModel
+from dualarm_qp.control.solvers import SOLVERS
 from dualarm_qp.errors import ConfigError
 from dualarm_qp.resources import robots_dir
-from dualarm_qp.solvers import SOLVERS
 from dualarm_qp.system import FORMS
-from dualarm_qp.verify import (
+from dualarm_qp.tools.verify import (
     finite_difference_reference_jacobian,
     finite_difference_relative_jacobian,
 )

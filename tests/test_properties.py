@@ -16,7 +16,7 @@ and the optional acceleration limit, then runs a few ticks. For every draw:
 
 The drawn controllers run without collision avoidance (``collision=False``): uniform random
 joint angles put the arms into each other often, and that is the collision limit's job
-(with it on, this search finds PROXQP_PRIMAL_INFEASIBLE ticks; see tests/test_faults.py).
+(with it on, this search finds PROXQP_PRIMAL_INFEASIBLE ticks; see tests/control/test_faults.py).
 
 Examples are derandomized, so a failure reproduces run after run. The default run draws 50
 examples per test; set ``DUALARM_PROPERTY_EXAMPLES=1000`` for a long search, and
@@ -107,10 +107,10 @@ def scenarios(draw, systems, hierarchy, kinds=("inside", "on", "outside"), accel
         solver=draw(st.sampled_from(SOLVERS)),
         acceleration_limit=draw(st.booleans()) if acceleration is None else acceleration,
         # Random configurations are often in self-collision; the collision limit is
-        # tested on its own (tests/test_collision.py, tests/test_faults.py).
+        # tested on its own (tests/test_collision.py, tests/control/test_faults.py).
         collision=False,
         # The properties are about the answers; the deadline is tested on its own
-        # (tests/test_bounded_tick.py), and a hypothesis run is not a real-time loop.
+        # (tests/control/test_bounded_tick.py), and a hypothesis run is not a real-time loop.
         tick_budget=None,
     )
     ctrl.set_relative_target(draw(poses_near(system.relative_pose(q))))

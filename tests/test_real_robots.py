@@ -13,14 +13,14 @@ import pytest
 
 import dualarm_qp as dq
 from dualarm_qp.collision import CollisionModel
-from dualarm_qp.errors import ConfigError
-from dualarm_qp.limits import (
+from dualarm_qp.control.limits import (
     CollisionLimit,
 )
+from dualarm_qp.errors import ConfigError
 from dualarm_qp.resources import robots_dir
 from dualarm_qp.robot import BASE_TYPES
+from dualarm_qp.tools.verify import finite_difference_relative_jacobian
 from dualarm_qp.urdf import robot_data_dir
-from dualarm_qp.verify import finite_difference_relative_jacobian
 
 DATA = robot_data_dir()
 pytestmark = pytest.mark.skipif(

@@ -27,14 +27,14 @@ from pathlib import Path
 import numpy as np
 import pinocchio as pin
 
-from dualarm_qp import network_protocol as proto
-from dualarm_qp.input_client import InputClient
+from dualarm_qp.teleop.input_client import InputClient
+from dualarm_qp.transport import protocol as proto
 
 sys.path.insert(0, str(Path(__file__).parent))
 from waiting import wait_for as _wait
 
 ROOT = Path(__file__).resolve().parents[1]
-REL = "/ee_a/relative_target"  # the relative gizmo (as tests/test_web.py)
+REL = "/ee_a/relative_target"  # the relative gizmo (as tests/web/test_app.py)
 
 
 def test_viewer_with_the_shipped_budget_and_priority(monkeypatch, record_property):

@@ -5,10 +5,10 @@ import pinocchio as pin
 import pytest
 
 import dualarm_qp as dq
-from dualarm_qp.bench import _prefixed  # names both robots' joints apart in one tree
 from dualarm_qp.robot import BASE_TYPES as BASES
 from dualarm_qp.system import composed_relative_jacobian
-from dualarm_qp.verify import (
+from dualarm_qp.tools.bench import _prefixed  # names both robots' joints apart in one tree
+from dualarm_qp.tools.verify import (
     finite_difference_reference_jacobian,
     finite_difference_relative_jacobian,
 )

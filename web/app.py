@@ -26,8 +26,8 @@ import threading
 import time
 from pathlib import Path
 
-from .control_process import ControlProcess, Settings
-from .shared_state import BASE_CHOICES
+from dualarm_qp.web.control_process import ControlProcess, Settings
+from dualarm_qp.web.shared_state import BASE_CHOICES
 
 log = logging.getLogger("dualarm_qp.web")
 
@@ -138,8 +138,8 @@ class WebApp:
         where the panel's Record button puts sessions (default: ``record``, else
         ``runs/sessions``)."""
         import dualarm_qp as dq
-        from dualarm_qp.network_protocol import require_token_off_loopback, resolve_token
-        from dualarm_qp.plant import PLANTS
+        from dualarm_qp.plants.plant import PLANTS
+        from dualarm_qp.transport.protocol import require_token_off_loopback, resolve_token
 
         self.io: dict = {"record": None}
         secret = resolve_token(token, "argument '--token'")
@@ -147,7 +147,7 @@ class WebApp:
         require_token_off_loopback(host, secret, "argument '--host'", "--token")
         self.token = secret.decode() if secret is not None else None
         if input_port is not None:
-            from dualarm_qp.network_protocol import check_port as check_zmq_port
+            from dualarm_qp.transport.protocol import check_port as check_zmq_port
 
             check_zmq_port(input_port, "argument '--input-port'", allow_zero=True)
             require_token_off_loopback(input_host, secret, "argument '--input-host'", "--token")
@@ -191,11 +191,11 @@ class WebApp:
     def start(self) -> str:
         import viser
 
-        from .camera import CameraFramer
-        from .guard import PanelGuard
-        from .gui import Panel
-        from .scenarios import list_scenarios
-        from .scene import Scene
+        from dualarm_qp.web.camera import CameraFramer
+        from dualarm_qp.web.guard import PanelGuard
+        from dualarm_qp.web.gui import Panel
+        from dualarm_qp.web.scenarios import list_scenarios
+        from dualarm_qp.web.scene import Scene
 
         check_host(self.host)  # before anything starts: a bad address is a clear error
         entries, broken, elsewhere = list_scenarios(self.system, self.scenario_folder)
@@ -232,8 +232,7 @@ class WebApp:
         self.collision = None
         try:
             import dualarm_qp.collision  # noqa: F401
-
-            from .collision_view import CollisionView
+            from dualarm_qp.web.collision_view import CollisionView
 
             self.collision = CollisionView(self.server, self.preset)
         except ImportError as exc:
@@ -241,7 +240,7 @@ class WebApp:
         self.panel = Panel(
             self.server, self.proc, self.scene, entries, self.collision, guard=self.guard
         )
-        from .camera import FRONT_DIRECTION, VIEW_DIRECTION
+        from dualarm_qp.web.camera import FRONT_DIRECTION, VIEW_DIRECTION
 
         view = FRONT_DIRECTION if self.scene.system.one_robot else VIEW_DIRECTION
         self.framer = CameraFramer(self.server, self.scene.framing_points, direction=view)
@@ -286,7 +285,7 @@ class WebApp:
     def open_url(self) -> str:
         """The URL to open in a browser: :attr:`url`, with the token (if any) for the
         browser's websocket (:func:`~.guard.url_with_token`)."""
-        from .guard import url_with_token
+        from dualarm_qp.web.guard import url_with_token
 
         return url_with_token(self.url, self.token)
 
@@ -348,7 +347,7 @@ class WebApp:
 
 def main(args: argparse.Namespace) -> int:
     """``dualarm-qp web``: serve until Ctrl-C."""
-    from dualarm_qp.cli import plant_options
+    from dualarm_qp.tools.cli import plant_options
 
     logging.basicConfig(level=logging.INFO, format="dualarm-qp web: %(message)s")
     app = WebApp(

@@ -14,9 +14,9 @@ import numpy as np
 import trimesh
 import viser
 
-from .markdown import escape
-from .scene import se3_wxyz
-from .shared_state import BASE_KINDS, Mirror
+from dualarm_qp.web.markdown import escape
+from dualarm_qp.web.scene import se3_wxyz
+from dualarm_qp.web.shared_state import BASE_KINDS, Mirror
 
 COLOR = (120, 140, 170)
 NEAR_COLOR = (230, 40, 40)

@@ -13,7 +13,7 @@ Every tick:
 2. feed the targets: scenario playback, or the teleop goals through :class:`GoalInterpolator`
    (the watchdog holds the last target when the browser dragging a gizmo is lost);
 3. ``q = plant.read()``; ``v = ctrl.step(q)`` (or the safe stop, if the plant reports a fault);
-   ``plant.send(v)``; ``plant.advance(dt)``: the plant (:mod:`dualarm_qp.plant`) is the
+   ``plant.send(v)``; ``plant.advance(dt)``: the plant (:mod:`dualarm_qp.plants.plant`) is the
    kinematic integrator by default, MuJoCo physics or a robot's driver with ``--plant``;
 4. write the state block (seqlock).
 
@@ -46,11 +46,10 @@ from pathlib import Path
 import numpy as np
 import pinocchio as pin
 
-from dualarm_qp.teleop import TeleopOptions
-from dualarm_qp.tick_status import DEGRADED, TickWindow
-
-from .operator_io import DRAG_TARGETS
-from .shared_state import (
+from dualarm_qp.control.tick_status import DEGRADED, TickWindow
+from dualarm_qp.teleop.options import TeleopOptions
+from dualarm_qp.web.operator_io import DRAG_TARGETS
+from dualarm_qp.web.shared_state import (
     BASE_CHOICES,
     BASE_KINDS,
     COMMAND_LAYOUT,
@@ -71,7 +70,7 @@ from .shared_state import (
     set_text,
     valid_pose7,
 )
-from .teleop import BasePoseTask, GoalInterpolator
+from dualarm_qp.web.teleop import BasePoseTask, GoalInterpolator
 
 log = logging.getLogger("dualarm_qp.web.control")
 
@@ -108,7 +107,7 @@ class Settings(TeleopOptions):
 
 
 def teleop_options(s: Settings) -> TeleopOptions:
-    """The library's :class:`~dualarm_qp.teleop.TeleopOptions` from the panel's settings."""
+    """The library's :class:`~dualarm_qp.teleop.options.TeleopOptions` from the panel's settings."""
     names = {f.name for f in dataclasses.fields(TeleopOptions)}
     return TeleopOptions(**{k: v for k, v in dataclasses.asdict(s).items() if k in names})
 
@@ -236,8 +235,7 @@ class ControlLoop:
         io: dict | None = None,
     ):
         import dualarm_qp as dq  # noqa: F401  (imported here: the viewer's import stays light)
-
-        from .operator_io import InputLink, SessionLink
+        from dualarm_qp.web.operator_io import InputLink, SessionLink
 
         self.preset = preset
         self.plant_name = plant
@@ -321,7 +319,7 @@ class ControlLoop:
         """(Re)build the system and controller from the settings; keep the robot where it is
         (joints and base poses) when ``carry``, else start from the preset's neutral pose."""
         import dualarm_qp as dq
-        from dualarm_qp import teleop
+        from dualarm_qp.teleop import options as teleop
 
         s = self.settings
         base = None if s.base == "preset" else s.base
@@ -388,7 +386,7 @@ class ControlLoop:
         """The plant for ``system``, put at ``q`` unless ``carry``. A system of the same shape
         (a rebuild for a new solver or hierarchy) keeps its plant: the physics, or the
         driver's connection, carry on; another shape (a new base type) gets a new one."""
-        from dualarm_qp.plant import make_plant
+        from dualarm_qp.plants.plant import make_plant
 
         shape = (system.name, system.base_types, tuple(system.velocity_names), system.nq)
         old = self.plant
@@ -417,7 +415,7 @@ class ControlLoop:
         self.ref_goal_version += 1
 
     def _apply_gains(self) -> None:
-        from dualarm_qp.teleop import apply_options
+        from dualarm_qp.teleop.options import apply_options
 
         apply_options(self.ctrl, teleop_options(self.settings))
         self.v_limit = self.v_nominal * self.settings.velocity_scale
@@ -600,7 +598,7 @@ class ControlLoop:
 
     # -- scenarios -------------------------------------------------------------------------
     def _scenario_command(self, f, old) -> None:
-        from .scenarios import ScenarioPlayer
+        from dualarm_qp.web.scenarios import ScenarioPlayer
 
         idx = int(f.scenario_index[()])
         play = bool(f.scenario_play[()])
@@ -1035,7 +1033,7 @@ class ControlProcess:
         plant_options: dict | None = None,
         io: dict | None = None,
     ):
-        from dualarm_qp.plant import PLANTS
+        from dualarm_qp.plants.plant import PLANTS
 
         self.io = dict(io or {})  # the input stream and recording options (ControlLoop)
 

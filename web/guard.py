@@ -452,7 +452,7 @@ class PanelGuard:
     def summary(self) -> str:
         """One Markdown line for the panel: what was dropped and refused, by control and
         reason (empty while nothing was)."""
-        from .markdown import escape
+        from dualarm_qp.web.markdown import escape
 
         counts, refused = self.snapshot()
         if not counts and not refused:

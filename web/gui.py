@@ -21,14 +21,13 @@ import numpy as np
 import viser
 
 from dualarm_qp import Controller
-from dualarm_qp.tick_status import DEGRADED
-
-from .control_process import RANGES, SPIN_RANGE, ControlProcess, Settings
-from .guard import PanelGuard, workspace_bounds
-from .liveness import Liveness
-from .markdown import escape
-from .scene import Scene, wxyz_yaw, yaw_wxyz
-from .shared_state import (
+from dualarm_qp.control.tick_status import DEGRADED
+from dualarm_qp.web.control_process import RANGES, SPIN_RANGE, ControlProcess, Settings
+from dualarm_qp.web.guard import PanelGuard, workspace_bounds
+from dualarm_qp.web.liveness import Liveness
+from dualarm_qp.web.markdown import escape
+from dualarm_qp.web.scene import Scene, wxyz_yaw, yaw_wxyz
+from dualarm_qp.web.shared_state import (
     BASE_CHOICES,
     BASE_KINDS,
     DRAG_KEYS,
@@ -54,7 +53,7 @@ DEAD_AFTER = 3.0  # s without a heartbeat before the viewer calls the controller
 
 def _solver_choices() -> tuple[str, ...]:
     try:
-        from dualarm_qp.solvers import available_solvers
+        from dualarm_qp.control.solvers import available_solvers
 
         have = set(available_solvers())
         return tuple(s for s in SOLVERS if s in have) or SOLVERS
@@ -662,7 +661,7 @@ class Panel:
 def qp_line(f, status: str) -> str:
     """The panel's QP line. It shows the last tick's status only when no tick of the last
     second was a safe stop (the control process counts them with
-    :class:`~dualarm_qp.tick_status.TickWindow`); else the stops in that second and in
+    :class:`~dualarm_qp.control.tick_status.TickWindow`); else the stops in that second and in
     total, so a line never reads ``ok`` across stops between two refreshes."""
     timing = f"solve {f.solve_time[()] * 1e3:.2f} ms · tick {f.tick_time[()] * 1e3:.2f} ms"
     stops, total = int(f.stops_window[()]), int(f.stops_total[()])

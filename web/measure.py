@@ -29,7 +29,7 @@ import numpy as np
 
 def _collect(proc, seconds: float, on_tick=None) -> tuple[np.ndarray, list[float]]:
     """Every period written during ``seconds``, and the tick rate over each 10 s window."""
-    from .shared_state import RING
+    from dualarm_qp.web.shared_state import RING
 
     periods = []
     m = proc.read()
@@ -81,7 +81,7 @@ def _circle_drag(client, center7: np.ndarray, stop: threading.Event, radius: flo
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from dualarm_qp.cli import HelpFormatter
+    from dualarm_qp.tools.cli import HelpFormatter
 
     parser = argparse.ArgumentParser(
         prog="python -m dualarm_qp.web.measure",
@@ -115,9 +115,9 @@ def main(argv: list[str] | None = None) -> int:
         print(f"argument '--seconds' must be > 0, got {args.seconds}", file=sys.stderr)
         return 2
 
-    from .app import WebApp
-    from .client import ViserClient
-    from .screenshot import CHROMIUM, CHROMIUM_FLAGS
+    from dualarm_qp.web.app import WebApp
+    from dualarm_qp.web.client import ViserClient
+    from dualarm_qp.web.screenshot import CHROMIUM, CHROMIUM_FLAGS
 
     app = WebApp(system=args.system, port=0, rate=args.rate, verbose=False, priority=args.priority)
     app.start()

@@ -1,11 +1,12 @@
 """The control process's operator I/O beyond the browser: device streams and session recording.
 
-- :class:`InputLink` runs the library's input stream (:mod:`dualarm_qp.input_stream`) inside
-  the control loop: an :class:`~dualarm_qp.input_stream.InputServer` polled every tick and an
-  :class:`~dualarm_qp.input_stream.InputArbiter` that turns device messages into goals. The
+- :class:`InputLink` runs the library's input stream (:mod:`dualarm_qp.teleop.input_stream`) inside
+  the control loop: an :class:`~dualarm_qp.teleop.input_stream.InputServer` polled every tick and an
+  :class:`~dualarm_qp.teleop.input_stream.InputArbiter` that turns device messages into goals. The
   browser's gizmos are one more source: a drag takes its target (``take``), a device takes it
   back by engaging. While a device has a target, the gizmo is moved to follow its goal.
-- :class:`SessionLink` records the viewer's session (:mod:`dualarm_qp.recording`): started by
+- :class:`SessionLink` records the viewer's session (:mod:`dualarm_qp.sessions.recording`): started
+by
   ``dualarm-qp web --record DIR`` or the panel's Record button, stopped by the button, and by
   anything a replay could not follow (a reset to the start pose, a new base type, a scenario
   taking the robot).
@@ -36,7 +37,7 @@ class InputLink:
     def __init__(
         self, host: str, port: int, token: str | None, stale: float = 0.2, max_age: float = 1.0
     ):
-        from dualarm_qp.input_stream import InputServer, LatencyStats
+        from dualarm_qp.teleop.input_stream import InputServer, LatencyStats
 
         # The age window on (max_age s, as in `dualarm-qp teleop`): a replayed capture is
         # refused; the poll is under the input stream's message budget (Hold stays prompt).
@@ -53,7 +54,7 @@ class InputLink:
 
     def bind(self, loop) -> None:
         """A new controller (or system) in the loop: the arbiter drives that one."""
-        from dualarm_qp.input_stream import (
+        from dualarm_qp.teleop.input_stream import (
             InputArbiter,
             available_targets,
             controller_goals,
@@ -87,8 +88,9 @@ class InputLink:
 
     def set_speed(self, system, linear: float, angular: float) -> None:
         """The devices' twist caps: the pose targets' at the panel's speed caps (m/s, rad/s),
-        the bases' at their velocity limits (:func:`~dualarm_qp.input_stream.speed_limits`)."""
-        from dualarm_qp.input_stream import speed_limits
+        the bases' at their velocity limits
+        (:func:`~dualarm_qp.teleop.input_stream.speed_limits`)."""
+        from dualarm_qp.teleop.input_stream import speed_limits
 
         if self.arbiter is not None:
             targets = tuple(self.arbiter.targets)
@@ -149,7 +151,7 @@ class InputLink:
             goal = loop.ctrl.reference_task.target.goal
             if goal is not None:
                 loop.ref.reset(goal)
-        from dualarm_qp.teleop import base_task
+        from dualarm_qp.teleop.options import base_task
 
         task = base_task(loop.ctrl)
         for i, t in enumerate(("base_a", "base_b")):
@@ -161,7 +163,7 @@ class InputLink:
         """Two lines for the panel: who has each target, and the latency per stage."""
         if self.arbiter is None:
             return ""
-        from .markdown import escape
+        from dualarm_qp.web.markdown import escape
 
         parts = []
         for name, st in self.arbiter.status(now).items():
@@ -205,10 +207,9 @@ class SessionLink:
     def start(self, loop) -> str:
         """Begin a session: the controller is rebuilt (a replay starts from a new one) where
         the robot is, and taped from its first call."""
-        from dualarm_qp.recording import SessionRecorder
-        from dualarm_qp.teleop import session_meta
-
-        from .control_process import teleop_options
+        from dualarm_qp.sessions.recording import SessionRecorder
+        from dualarm_qp.teleop.options import session_meta
+        from dualarm_qp.web.control_process import teleop_options
 
         stamp = time.strftime("%Y%m%d-%H%M%S")
         path = self.folder / f"session-{stamp}"
@@ -250,7 +251,7 @@ class SessionLink:
             return ""
         t = loop.sim_time - self.started
         mb = self.recorder.bytes_written / 1e6
-        from .markdown import escape
+        from dualarm_qp.web.markdown import escape
 
         if self.recorder.error is not None:
             return (

@@ -1,4 +1,4 @@
-"""Shipped scenarios played live in the browser, through :mod:`dualarm_qp.scenario`.
+"""Shipped scenarios played live in the browser, through :mod:`dualarm_qp.tools.scenario`.
 
 The viewer lists the scenarios whose robots are the ones on screen (same arm and base URDFs),
 one entry per variant (e.g. the paper runs "with_psi" and "without_psi"). The control process
@@ -30,7 +30,7 @@ class ScenarioEntry:
 
 
 def _preset_path(file: Path, name: str) -> Path | None:
-    """The preset file a scenario names (as :mod:`dualarm_qp.scenario` resolves it)."""
+    """The preset file a scenario names (as :mod:`dualarm_qp.tools.scenario` resolves it)."""
     from dualarm_qp.preset import resolve_preset
 
     try:
@@ -106,7 +106,7 @@ class ScenarioPlayer:
     def load(cls, spec: str | Path) -> ScenarioPlayer:
         """``"path::variant"`` (or a path: its first variant)."""
         from dualarm_qp.errors import DualArmError
-        from dualarm_qp.scenario import Scenario
+        from dualarm_qp.tools.scenario import Scenario
 
         path, _, name = str(spec).partition("::")
         sc = Scenario.load(path)
@@ -131,7 +131,7 @@ class ScenarioPlayer:
         self._apply(loop, 0.0)
 
     def _apply(self, loop, t: float) -> None:
-        from dualarm_qp.trajectory import imposed_velocities
+        from dualarm_qp.control.trajectory import imposed_velocities
 
         ctrl = loop.ctrl
         T23, tw23 = self.rel.sample(t)

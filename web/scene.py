@@ -30,7 +30,7 @@ import viser
 import yourdfpy
 from viser.extras import ViserUrdf
 
-from .shared_state import BASE_KINDS, Mirror
+from dualarm_qp.web.shared_state import BASE_KINDS, Mirror
 
 ARM_COLORS = ((0.10, 0.62, 0.70), (0.95, 0.50, 0.10))  # A teal, B orange
 BASE_COLORS = ((0.06, 0.36, 0.42), (0.60, 0.30, 0.05))

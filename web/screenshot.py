@@ -212,7 +212,7 @@ def capture(
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from dualarm_qp.cli import HelpFormatter
+    from dualarm_qp.tools.cli import HelpFormatter
 
     parser = argparse.ArgumentParser(
         prog="python -m dualarm_qp.web.screenshot",
@@ -253,7 +253,7 @@ def main(argv: list[str] | None = None) -> int:
             print(f"argument '--{name}' must be >= 1, got {getattr(args, name)}", file=sys.stderr)
             return 2
 
-    from .app import WebApp
+    from dualarm_qp.web.app import WebApp
 
     app = WebApp(system=args.system, base=args.base, port=0, priority=args.priority)
     app.start()

@@ -82,7 +82,7 @@ STATE_FIELDS: list[Field] = [
     ("notice_id", "i8", ()),
     ("error", "u1", (TEXT,)),  # last exception text, if any
     ("failures", "i8", ()),
-    ("stops_window", "i8", ()),  # safe stops in the last second (dualarm_qp.tick_status)
+    ("stops_window", "i8", ()),  # safe stops in the last second (dualarm_qp.control.tick_status)
     ("stops_total", "i8", ()),  # safe stops since the control process started
     ("stop_kind", "i8", ()),  # index into STATUS_CODES: the commonest stop of that second
     ("rel_pos_err", "f8", ()),

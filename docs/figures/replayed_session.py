@@ -24,12 +24,12 @@ import pinocchio as pin
 
 os.environ.setdefault("DUALARM_TICK_BUDGET", "none")  # offline: no deadline, as replay runs
 
-from dualarm_qp import teleop
-from dualarm_qp.goal_interpolator import GoalInterpolator
-from dualarm_qp.plant import KinematicPlant
+from dualarm_qp.control.goal_interpolator import GoalInterpolator
+from dualarm_qp.plants.plant import KinematicPlant
 from dualarm_qp.preset import load_system
-from dualarm_qp.recording import SessionRecorder, load_session
-from dualarm_qp.replay import replay, replay_plot
+from dualarm_qp.sessions.recording import SessionRecorder, load_session
+from dualarm_qp.sessions.replay import replay, replay_plot
+from dualarm_qp.teleop import options as teleop
 
 DT = 0.002
 SECONDS = 12.0

@@ -1,0 +1,750 @@
+"""MuJoCo physics behind the controller: inertia, gravity, servo lag and torque limits.
+
+:class:`MujocoPlant` builds one MuJoCo model for a :class:`~dualarm_qp.system.DualArmSystem`
+and steps it at 1-2 kHz under the controller's velocity commands. It needs the ``sim`` extra
+(``pip install dualarm-qp[sim]``, PyPI ``mujoco``).
+
+**Where the model comes from.** The bodies, joints, inertias and limits are the URDF's, read
+through the same Pinocchio model the controller uses (one per arm, or one tree for one robot
+with two arms): the chain the preset controls, every other joint locked at its preset value and
+folded into its parent body's inertia (``buildReducedModel``), re-rooted at ``root_link``.
+MuJoCo's own URDF importer would read the same file, but it cannot lock joints at non-zero
+values, re-root a tree or share a trunk between two chains, and it wants every mesh loadable
+(DAE is not). Contacts are off in this plant, so no mesh is needed at all: every preset works,
+DAE meshes included (the bundled UR5 pair, panda_ur5_omni, tiago_pair, mobile_bimanual,
+tiago_dual, pr2, baxter). A body without an inertial gets MuJoCo's minimum mass.
+
+**The world.** Gravity (-9.81 m/s^2 along world z), a ground plane (drawn, never touched). Each
+mobile base is a body with three joints (slide x, slide y, hinge yaw about world z, so its
+qpos *is* the system's ``(x, y, yaw)``), a mass (``base_mass``, default 40 kg) and a yaw inertia
+of a 0.6 m square; the arm root {1} hangs on it at the preset's mount.
+
+**The actuators, and why these gains.** Real arms take velocity commands through a position
+loop on the integrated command (UR ``speedj``, ros2_control velocity interfaces over position
+drives, Franka's joint velocity interface); the drive compensates gravity. So each arm joint
+gets
+
+    tau = kp (q_cmd - q) + kv (v_cmd - qdot) + g(q),    q_cmd = integral of v_cmd,
+    |tau| <= effort (URDF <limit effort>),
+
+as an ``intvelocity`` actuator (its activation *is* q_cmd, clamped to the joint range) plus a
+``velocity`` actuator on the same joint (the feed-forward term: no steady lag at constant
+speed), with gravity compensation through the actuators (``actuatorgravcomp``) so the torque
+limit clips it too. Gains are per joint from its own inertia ``M_ii`` at the reset
+configuration: ``kp = M_ii w^2``, ``kv = 2 zeta M_ii w`` with ``w = 2 pi servo_hz``; every
+joint then has the same bandwidth, light wrist joints as stiff (in time) as heavy shoulders.
+The default ``servo_hz = 40`` (``zeta = 1``) is the joint position-loop bandwidth of an
+industrial arm's drive (tens of Hz); at 20 Hz the servos' own lag, not the controller, set
+the error of the held box at 3 rev/s (4x larger), and ``servo_hz = 75`` is the "stiff
+servos" case of the tests. An explicit integrator is stable for ``w h`` well below 1: 0.13 at
+40 Hz and 2 kHz, 0.24 at 75 Hz (the option's bound is 0.25). The velocity
+terms are integrated implicitly (``implicitfast``).
+
+Each base gets the same law in its own frame (``base_servo_hz``, default 5 Hz: bases are
+heavier and slower): ``velocity`` actuators on a site at the base origin along the base's
+forward and lateral axes and about yaw, commanded ``v_cmd + (kp/kv) e`` with ``e`` the error to
+the integrated command pose. A **diff-drive** base cannot move sideways: its lateral actuator
+is commanded zero with a damping of ``base_mass / h`` (the wheels' grip; implicit, so stiff
+without instability), and its lateral error is not corrected. It slips less than 1 mm/s
+sideways when the arms swing (tested).
+
+**Substeps.** The physics step is ``dt / n`` with ``n = ceil(dt * physics_hz)`` (default
+``physics_hz = 2000``); one :meth:`advance` runs ``n`` steps.
+
+**Measured back.** ``read()`` returns the system's q and v from MuJoCo's state: bases' pose
+``(x, y, yaw)`` in the world and their body-frame velocity (a diff-drive's lateral slip is in
+:attr:`lateral_slip`, m/s), arm joint angles and rates.
+
+**Saturation.** :attr:`~dualarm_qp.plants.plant.Plant.saturations` counts joint-ticks in which a
+joint's actuator torque (servo plus gravity compensation) sat at its effort limit.
+
+**A held object.** ``held_object = {"mass": kg, "size": (x, y, z) m}`` adds a box with a free
+joint, centred between A's end-effector and B's tool at reset, oriented like A's
+end-effector, and welded to both (the paper's cooperative setting). Each weld exerts a wrench
+``w_A``, ``w_B`` on the box (force and torque about its centre, box axes). Their sum moves the
+box; the rest, ``w_int = (w_A - w_B) / 2``, squeezes or twists it without moving it
+(Uchiyama's decomposition for two grasps). :attr:`internal_wrench` is ``w_int`` after each
+tick, ``[f (N); tau (N m)]`` in the box's frame. The box's weight is carried by the arms'
+servos (no payload in the gravity compensation), as it would be on a robot that was not told
+about the box.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+
+import numpy as np
+import pinocchio as pin
+
+from dualarm_qp.errors import DualArmError
+from dualarm_qp.plants.plant import GRASP_STIFFNESS, GRASPS, Plant
+
+try:
+    import mujoco
+except ImportError:  # pragma: no cover - the sim extra is optional
+    mujoco = None
+
+log = logging.getLogger(__name__)
+if mujoco is not None:
+    # MuJoCo's warnings (an unstable simulation) go to this module's log, not to stderr and a
+    # MUJOCO_LOG.TXT in the working directory: the plant turns them into its fault itself.
+    mujoco.set_mju_user_warning(lambda text: log.warning("MuJoCo: %s", text))
+
+
+_INSTABILITY = (
+    ()
+    if mujoco is None
+    else (
+        mujoco.mjtWarning.mjWARN_BADQACC,
+        mujoco.mjtWarning.mjWARN_BADQVEL,
+        mujoco.mjtWarning.mjWARN_BADQPOS,
+    )
+)
+
+
+def _require_mujoco():
+    if mujoco is None:
+        raise DualArmError(
+            "the mujoco plant needs MuJoCo: pip install 'dualarm-qp[sim]' (PyPI package mujoco)"
+        )
+
+
+def _positive(name: str, value, upper: float = math.inf) -> float:
+    try:
+        x = float(value)
+    except (TypeError, ValueError):
+        raise DualArmError(f"argument '{name}' must be a number, got {value!r}") from None
+    if not (0.0 < x < upper):
+        raise DualArmError(f"argument '{name}' must be in (0, {upper:.4g}), got {value!r}")
+    return x
+
+
+def _tree_model(chains) -> pin.Model:
+    """One Pinocchio model for the chains on one tree: a robot's arm model itself, or for one
+    robot with two arms the URDF with every joint locked that neither chain moves, re-rooted
+    like the chains (so their trunk is one set of bodies, each inertia counted once)."""
+    r0 = chains[0]
+    if len(chains) == 1:
+        return r0.model
+    from dualarm_qp.robot import _reroot
+
+    keep = set().union(*(c.joint_names for c in chains))
+    full = pin.buildModelFromXML(r0.source.kinematic_text())
+    values = {}
+    for c in chains:
+        values.update(c.locked)
+    q_ref = pin.neutral(full)
+    to_lock = []
+    for j in range(1, full.njoints):
+        if full.names[j] in keep:
+            continue
+        to_lock.append(j)
+        if full.nqs[j] == 1:
+            q_ref[full.idx_qs[j]] = values.get(full.names[j], 0.0)
+    model = pin.buildReducedModel(full, to_lock, q_ref) if to_lock else pin.Model(full)
+    if r0.root_link != r0.source.root:
+        _reroot(model, r0.T_root.inverse())
+    return model
+
+
+def _quat(R: np.ndarray) -> np.ndarray:
+    """MuJoCo's (w, x, y, z) of a rotation matrix."""
+    q = pin.Quaternion(R)
+    return np.array([q.w, q.x, q.y, q.z])
+
+
+def _yaw_quat(yaw: float) -> np.ndarray:
+    return np.array([math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2)])
+
+
+class MujocoPlant(Plant):
+    """MuJoCo physics of ``system`` under velocity commands (see the module docstring).
+
+    ``dt`` is the control period (s); ``physics_hz`` the physics rate; ``servo_hz``,
+    ``damping_ratio`` the arm joints' servo bandwidth (Hz) and damping; ``base_servo_hz`` the
+    bases'; ``base_mass`` (kg); ``armature`` (kg m^2, added rotor inertia on every arm
+    joint; URDFs carry none); ``gravity`` (False: none); ``held_object`` a box held by both
+    hands, ``{"mass": kg, "size": (x, y, z)}``; ``weld_timeconst`` (s) the welds' stiffness
+    as MuJoCo's constraint time constant (default: two physics steps, the stiffest stable).
+    """
+
+    name = "mujoco"
+
+    def __init__(
+        self,
+        system,
+        dt: float,
+        physics_hz: float = 2000.0,
+        servo_hz: float = 40.0,
+        damping_ratio: float = 1.0,
+        base_servo_hz: float = 5.0,
+        base_mass: float = 40.0,
+        armature: float = 0.0,
+        gravity: bool = True,
+        held_object: dict | None = None,
+        weld_timeconst: float | None = None,
+        unlimited_joints: list[str] | tuple[str, ...] = (),
+        joint_limits: bool = True,
+        effort_scale: float = 1.0,
+    ):
+        _require_mujoco()
+        super().__init__(system)
+        self.dt = _positive("dt", dt)
+        physics_hz = _positive("physics_hz", physics_hz, 1e5)
+        self.substeps = max(1, math.ceil(self.dt * physics_hz - 1e-9))
+        self.h = self.dt / self.substeps
+        # Stable explicit servo springs: w h <= 0.25 (module docstring).
+        self.servo_hz = _positive("servo_hz", servo_hz, 0.25 / (2 * math.pi * self.h))
+        self.damping_ratio = _positive("damping_ratio", damping_ratio, 100.0)
+        self.base_servo_hz = _positive("base_servo_hz", base_servo_hz, self.servo_hz + 1e-9)
+        self.base_mass = _positive("base_mass", base_mass)
+        self.effort_scale = _positive("effort_scale", effort_scale)
+        if not (isinstance(armature, (int, float)) and 0.0 <= armature < math.inf):
+            raise DualArmError(f"argument 'armature' must be >= 0, got {armature!r}")
+        self.armature = float(armature)
+        if not isinstance(gravity, bool):
+            raise DualArmError(f"argument 'gravity' must be true or false, got {gravity!r}")
+        self.held = _check_object(held_object)
+        if weld_timeconst is None:
+            weld_timeconst = 2.0 * self.h
+        self.weld_timeconst = _positive("weld_timeconst", weld_timeconst)
+        if self.weld_timeconst < 2.0 * self.h - 1e-12:
+            raise DualArmError(
+                f"argument 'weld_timeconst' must be >= two physics steps ({2 * self.h:g} s), "
+                f"got {weld_timeconst!r}"
+            )
+        if isinstance(unlimited_joints, str) or not all(
+            isinstance(n, str) for n in unlimited_joints
+        ):
+            raise DualArmError(
+                "argument 'unlimited_joints' must be a list of joint names, "
+                f"got {unlimited_joints!r}"
+            )
+        if not isinstance(joint_limits, bool):
+            raise DualArmError(
+                f"argument 'joint_limits' must be true or false, got {joint_limits!r}"
+            )
+        self._build(gravity, list(unlimited_joints), joint_limits)
+        self.t = 0.0
+        self.lateral_slip = np.zeros(len(self._bases))  # m/s, diff-drive bases (else 0)
+        self.reset(system.neutral())
+
+    # -- the model -----------------------------------------------------------------------
+    def _build(self, gravity: bool, unlimited: list[str], joint_limits: bool) -> None:
+        system = self.system
+        spec = mujoco.MjSpec()
+        spec.modelname = f"dualarm_{system.name}"
+        opt = spec.option
+        opt.timestep = self.h
+        opt.integrator = mujoco.mjtIntegrator.mjINT_IMPLICITFAST
+        opt.gravity = [0.0, 0.0, -9.81 if gravity else 0.0]
+        # No contacts (module docstring); no silent reset to qpos0 when the physics blows up:
+        # that is a fault to report (advance()), not a state to hand the controller.
+        opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_CONTACT)
+        opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_AUTORESET)
+        opt.jacobian = mujoco.mjtJacobian.mjJAC_DENSE
+        spec.compiler.degree = False  # joint ranges in radians, as the URDF
+        spec.compiler.boundmass = 1e-4
+        spec.compiler.boundinertia = 1e-8
+        spec.worldbody.add_geom(
+            type=mujoco.mjtGeom.mjGEOM_PLANE, size=[10.0, 10.0, 0.05], rgba=[0.8, 0.8, 0.8, 1]
+        )
+        ra, rb = system.robot_a, system.robot_b
+        trees = [("R", [ra, rb])] if system.one_robot else [("A", [ra]), ("B", [rb])]
+        if system.one_robot and not np.allclose(ra.mount_H, rb.mount_H):
+            raise DualArmError("one robot with two arms: the two chains' mounts differ")
+        self._bases = []  # (prefix, base, q slice, v slice)
+        self._arm_joints = []  # (mujoco joint name, q index, v index, velocity limit, effort)
+        self._ee_sites = []  # (site name, body name, placement of the site in the body)
+        bases = [(ra.base, system.q_base_a, system.v_base_a)]
+        if not system.one_robot:
+            bases.append((rb.base, system.q_base_b, system.v_base_b))
+        for (prefix, chains), (base, qs, vs) in zip(trees, bases, strict=True):
+            root = self._add_base(spec, prefix, base, chains[0].mount)
+            model = _tree_model(chains)
+            bodies = self._add_tree(spec, root, prefix, model)
+            for c, chain in zip(("A", "B"), (ra, rb), strict=True):
+                if chain not in chains:
+                    continue
+                fid = model.getFrameId(chain.ee_frame) if len(chains) > 1 else chain.ee_id
+                f = model.frames[fid]
+                self._ee_sites.append((c, bodies[f.parentJoint], f.placement))
+            self._bases.append((prefix, base, qs, vs))
+        self._map_joints(trees)
+        names = system.velocity_names
+        by_name = {names[iv]: n for n, _, iv, *_ in self._arm_joints}
+        for n in unlimited:
+            if n not in by_name:
+                raise DualArmError(
+                    f"argument 'unlimited_joints': unknown joint '{n}'; joints: {list(by_name)}"
+                )
+            spec.joint(by_name[n]).limited = mujoco.mjtLimited.mjLIMITED_FALSE
+        if not joint_limits:
+            for n in by_name.values():
+                spec.joint(n).limited = mujoco.mjtLimited.mjLIMITED_FALSE
+        if self.held is not None:
+            self._add_object(spec)
+        self.spec = spec
+        try:
+            self.model = spec.compile()
+        except ValueError as exc:  # MuJoCo's compiler error, as text
+            raise DualArmError(f"MuJoCo could not compile {system.name}: {exc}") from None
+        self.data = mujoco.MjData(self.model)
+        self._index()
+
+    def _add_base(self, spec, prefix: str, base, mount: pin.SE3):
+        x, y, yaw = base.placement
+        body = spec.worldbody.add_body(name=f"{prefix}/base")
+        if base.nq:
+            body.mass = self.base_mass
+            izz = self.base_mass * (0.6**2 + 0.6**2) / 12.0
+            body.inertia = [izz / 2, izz / 2, izz]
+            for axis, kind, name in (
+                ([1, 0, 0], mujoco.mjtJoint.mjJNT_SLIDE, "x"),
+                ([0, 1, 0], mujoco.mjtJoint.mjJNT_SLIDE, "y"),
+                ([0, 0, 1], mujoco.mjtJoint.mjJNT_HINGE, "yaw"),
+            ):
+                body.add_joint(name=f"{prefix}/base_{name}", type=kind, axis=axis)
+            body.add_site(name=f"{prefix}/base_site")
+        else:
+            body.pos = [x, y, 0.0]
+            body.quat = _yaw_quat(yaw)
+            body.mass = self.base_mass
+            body.inertia = [1.0, 1.0, 1.0]
+        root = body.add_body(name=f"{prefix}/mount")
+        root.pos = mount.translation
+        root.quat = _quat(mount.rotation)
+        root.mass = 1e-4
+        root.inertia = [1e-8, 1e-8, 1e-8]
+        return root
+
+    def _add_tree(self, spec, root, prefix: str, model: pin.Model) -> dict[int, str]:
+        """The model's joints as bodies under ``root`` ({1}); returns joint id -> body name."""
+        data = model.createData()
+        pin.forwardKinematics(model, data, pin.neutral(model))
+        bodies = {0: root.name}
+        handles = {0: root}
+        for j in range(1, model.njoints):
+            if model.nqs[j] != 1 or model.nvs[j] != 1:
+                raise DualArmError(
+                    f"MuJoCo plant: joint '{model.names[j]}' is {model.joints[j].shortname()}; "
+                    "only 1-DoF revolute and prismatic joints are supported"
+                )
+            M = model.jointPlacements[j]
+            body = handles[model.parents[j]].add_body(name=f"{prefix}/{model.names[j]}")
+            body.pos = M.translation
+            body.quat = _quat(M.rotation)
+            inertia = model.inertias[j]
+            body.mass = max(inertia.mass, 1e-4)
+            body.ipos = inertia.lever
+            I = inertia.inertia
+            body.fullinertia = [I[0, 0], I[1, 1], I[2, 2], I[0, 1], I[0, 2], I[1, 2]]
+            body.explicitinertial = True
+            body.gravcomp = 1.0
+            S = np.asarray(data.joints[j].S).reshape(6)  # motion subspace, joint frame [v; w]
+            revolute = np.linalg.norm(S[3:]) > 0.5
+            axis = S[3:] if revolute else S[:3]
+            kind = mujoco.mjtJoint.mjJNT_HINGE if revolute else mujoco.mjtJoint.mjJNT_SLIDE
+            iq = model.idx_qs[j]
+            lo, hi = model.lowerPositionLimit[iq], model.upperPositionLimit[iq]
+            joint = body.add_joint(name=f"{prefix}/{model.names[j]}", type=kind, axis=axis)
+            if np.isfinite(lo) and np.isfinite(hi):
+                joint.limited = mujoco.mjtLimited.mjLIMITED_TRUE
+                joint.range = [lo, hi]
+            else:
+                joint.limited = mujoco.mjtLimited.mjLIMITED_FALSE
+            effort = model.effortLimit[model.idx_vs[j]] * self.effort_scale
+            if 0.0 < effort < np.inf:
+                joint.actfrclimited = mujoco.mjtLimited.mjLIMITED_TRUE
+                joint.actfrcrange = [-effort, effort]
+            joint.actgravcomp = True
+            joint.armature = self.armature
+            bodies[j] = body.name
+            handles[j] = body
+        return bodies
+
+    def _map_joints(self, trees) -> None:
+        system = self.system
+        ra, rb = system.robot_a, system.robot_b
+        seen = set()
+        for c, chain, qi, vi in (
+            ("A", ra, system.q_index_a, system.v_index_a),
+            ("B", rb, system.q_index_b, system.v_index_b),
+        ):
+            prefix = "R" if system.one_robot else c
+            nb, nvb = chain.base.nq, chain.base.nv
+            for k, name in enumerate(chain.joint_names):
+                iq, iv = int(qi[nb + k]), int(vi[nvb + k])
+                if iq in seen:
+                    continue  # a shared trunk joint: once
+                seen.add(iq)
+                jid = chain.model.getJointId(name)
+                self._arm_joints.append(
+                    (
+                        f"{prefix}/{name}",
+                        iq,
+                        iv,
+                        float(chain.model.velocityLimit[chain.model.idx_vs[jid]]),
+                        float(chain.model.effortLimit[chain.model.idx_vs[jid]]) * self.effort_scale,
+                    )
+                )
+
+    def _add_object(self, spec) -> None:
+        """The box, and what holds it: each hand's pad (a small body on three translational
+        springs and a rotational one, at the hand's end point) welded to the box; or, for a
+        rigid grasp, welds straight to the hands."""
+        held = self.held
+        m = held["mass"]
+        sx, sy, sz = held["size"]
+        box = spec.worldbody.add_body(name="object")
+        box.add_freejoint(name="object")
+        box.mass = m
+        box.inertia = [
+            m * (sy**2 + sz**2) / 12,
+            m * (sx**2 + sz**2) / 12,
+            m * (sx**2 + sy**2) / 12,
+        ]
+        box.explicitinertial = True
+        box.add_geom(type=mujoco.mjtGeom.mjGEOM_BOX, size=[sx / 2, sy / 2, sz / 2])
+        k_lin, k_rot = held["grasp_stiffness"]
+        # Critical damping of the box on the two pads' springs (each carries half the box).
+        b_lin = 2.0 * math.sqrt(k_lin * m / 2.0)
+        b_rot = 2.0 * math.sqrt(k_rot * min(box.inertia) / 2.0)
+        self._holders = {}
+        for c, body, placement in self._ee_sites:
+            holder = body
+            if held["grasp"] == "compliant":
+                pad = spec.body(body).add_body(name=f"pad_{c}")
+                pad.pos = placement.translation
+                pad.quat = _quat(placement.rotation)
+                # Gripper-sized: light enough not to matter, heavy enough that its springs stay
+                # well below the physics rate (sqrt(k/m) h < 0.2 at 2 kHz).
+                pad.mass = 0.2
+                pad.inertia = [2e-3, 2e-3, 2e-3]
+                pad.gravcomp = 1.0
+                for axis, name in (([1, 0, 0], "x"), ([0, 1, 0], "y"), ([0, 0, 1], "z")):
+                    pad.add_joint(
+                        name=f"pad_{c}_{name}",
+                        type=mujoco.mjtJoint.mjJNT_SLIDE,
+                        axis=axis,
+                        stiffness=k_lin,
+                        damping=b_lin,
+                    )
+                pad.add_joint(
+                    name=f"pad_{c}_rot",
+                    type=mujoco.mjtJoint.mjJNT_BALL,
+                    stiffness=k_rot,
+                    damping=b_rot,
+                )
+                holder = pad.name
+            self._holders[c] = holder
+            eq = spec.add_equality(name=f"hold_{c}")
+            eq.type = mujoco.mjtEq.mjEQ_WELD
+            eq.objtype = mujoco.mjtObj.mjOBJ_BODY
+            eq.name1 = "object"
+            eq.name2 = holder
+            eq.solref = [self.weld_timeconst, 1.0]
+
+    def _index(self) -> None:
+        m = self.model
+        jid = lambda n: mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, n)  # noqa: E731
+        aid = lambda n: mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_ACTUATOR, n)  # noqa: E731
+        self._arm_qadr = np.array([m.jnt_qposadr[jid(n)] for n, *_ in self._arm_joints], int)
+        self._arm_dadr = np.array([m.jnt_dofadr[jid(n)] for n, *_ in self._arm_joints], int)
+        self._arm_q = np.array([iq for _, iq, *_ in self._arm_joints], int)
+        self._arm_v = np.array([iv for _, _, iv, *_ in self._arm_joints], int)
+        effort = np.array([e for *_, e in self._arm_joints])
+        self._limited = np.flatnonzero((effort > 0) & np.isfinite(effort))
+        self._effort = effort[self._limited] * (1.0 - 1e-9)
+        self._sat_dofs = self._arm_dadr[self._limited]
+        self._pos_act = np.array([aid(n + "/pos") for n, *_ in self._arm_joints], int)
+        self._vel_act = np.array([aid(n + "/vel") for n, *_ in self._arm_joints], int)
+        self._base_idx = []
+        for prefix, base, _, _ in self._bases:
+            if not base.nq:
+                self._base_idx.append(None)
+                continue
+            qadr = np.array([m.jnt_qposadr[jid(f"{prefix}/base_{a}")] for a in "x y yaw".split()])
+            dadr = np.array([m.jnt_dofadr[jid(f"{prefix}/base_{a}")] for a in "x y yaw".split()])
+            acts = np.array([aid(f"{prefix}/base_{a}") for a in ("forward", "lateral", "yaw")])
+            self._base_idx.append((qadr, dadr, acts))
+        if self.held is not None:
+            self._box_body = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "object")
+            self._box_qadr = m.jnt_qposadr[jid("object")]
+            self._box_dadr = m.jnt_dofadr[jid("object")]
+            self._welds = [
+                mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_EQUALITY, f"hold_{c}") for c in "AB"
+            ]
+
+    # -- actuators (their gains depend on the configuration: added after a first compile) --
+    def _add_actuators(self, q: np.ndarray) -> None:
+        """Arm servos with gains from ``M_ii`` at ``q``; base servos from the base mass."""
+        m, d = self.model, self.data
+        self._set_qpos(q)
+        mujoco.mj_forward(m, d)
+        M = np.zeros((m.nv, m.nv))
+        mujoco.mj_fullM(m, d, M)
+        w = 2.0 * math.pi * self.servo_hz
+        spec = self.spec
+        for a in list(spec.actuators):
+            spec.delete(a)
+        for (name, *_), dof in zip(self._arm_joints, self._arm_dadr, strict=True):
+            Mii = M[dof, dof]
+            kp, kv = Mii * w * w, 2.0 * self.damping_ratio * Mii * w
+            joint = spec.joint(name)
+            pos = spec.add_actuator(name=name + "/pos", target=name)
+            pos.trntype = mujoco.mjtTrn.mjTRN_JOINT
+            pos.set_to_intvelocity(kp=kp)
+            if joint.limited == mujoco.mjtLimited.mjLIMITED_TRUE:
+                pos.actlimited = mujoco.mjtLimited.mjLIMITED_TRUE
+                pos.actrange = list(joint.range)
+            vel = spec.add_actuator(name=name + "/vel", target=name)
+            vel.trntype = mujoco.mjtTrn.mjTRN_JOINT
+            vel.set_to_velocity(kv=kv)
+        wb = 2.0 * math.pi * self.base_servo_hz
+        self._base_gain = []
+        for prefix, base, _, _ in self._bases:
+            if not base.nq:
+                self._base_gain.append(None)
+                continue
+            mb = self.base_mass
+            izz = mb * (0.6**2 + 0.6**2) / 12.0
+            # Body mass of the arm on top moves with the base too: include its share.
+            kv_lin, kv_yaw = 2.0 * mb * wb, 2.0 * izz * wb
+            kv_lat = mb / self.h if base.kind == "diff_drive" else kv_lin
+            for axis, gear, kv in (
+                ("forward", [1, 0, 0, 0, 0, 0], kv_lin),
+                ("lateral", [0, 1, 0, 0, 0, 0], kv_lat),
+                ("yaw", [0, 0, 0, 0, 0, 1], kv_yaw),
+            ):
+                a = spec.add_actuator(name=f"{prefix}/base_{axis}", target=f"{prefix}/base_site")
+                a.trntype = mujoco.mjtTrn.mjTRN_SITE
+                a.gear = gear
+                a.set_to_velocity(kv=kv)
+            self._base_gain.append(wb / 2.0)  # kp / kv of a critically damped servo
+        state = self._get_state()
+        self.model = spec.compile()
+        self.data = mujoco.MjData(self.model)
+        self._index()
+        self._put_state(state)
+
+    # -- state -----------------------------------------------------------------------------
+    def _set_qpos(self, q: np.ndarray) -> None:
+        d = self.data
+        d.qpos[self._arm_qadr] = q[self._arm_q]
+        for (_, _, qs, _), idx in zip(self._bases, self._base_idx, strict=True):
+            if idx is not None:
+                d.qpos[idx[0]] = q[qs]
+
+    def _get_state(self):
+        d = self.data
+        return d.qpos.copy(), d.qvel.copy(), d.act.copy() if d.act is not None else None
+
+    def _put_state(self, state) -> None:
+        d = self.data
+        d.qpos[:], d.qvel[:] = state[0], state[1]
+        mujoco.mj_forward(self.model, d)
+
+    def reset(self, q: np.ndarray) -> None:
+        q = self.system.check_q(q).copy()
+        if self.model.nu == 0:
+            self._add_actuators(q)  # gains from the inertia at the first reset
+        m, d = self.model, self.data
+        mujoco.mj_resetData(m, d)
+        self._set_qpos(q)
+        d.act[self._act_adr(self._pos_act)] = q[self._arm_q]  # q_cmd starts where q is
+        self._base_cmd = [
+            None if idx is None else q[qs].copy()
+            for (_, _, qs, _), idx in zip(self._bases, self._base_idx, strict=True)
+        ]
+        self.v_cmd = np.zeros(self.system.nv)
+        mujoco.mj_forward(m, d)
+        if self.held is not None:
+            self._place_object()
+        self.t = 0.0
+        self.saturations = 0
+        # Per arm joint (the order of joint_names), the ticks it spent at its torque limit.
+        self.saturation_counts = np.zeros(len(self._arm_joints), np.int64)
+        self.fault = None
+        self.lateral_slip[:] = 0.0
+        self._q = q
+        self._v = np.zeros(self.system.nv)
+        self.internal_wrench = np.zeros(6) if self.held is not None else None
+        self._measure()
+
+    @property
+    def joint_names(self) -> list[str]:
+        """The arm joints as the system names them (``saturation_counts`` follows this)."""
+        names = self.system.velocity_names
+        return [names[iv] for _, _, iv, *_ in self._arm_joints]
+
+    def _act_adr(self, actuators: np.ndarray) -> np.ndarray:
+        return self.model.actuator_actadr[actuators]
+
+    def _site_pose(self, c: str) -> pin.SE3:
+        d = self.data
+        _, body, placement = next(s for s in self._ee_sites if s[0] == c)
+        b = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_BODY, body)
+        T_wb = pin.SE3(d.xmat[b].reshape(3, 3).copy(), d.xpos[b].copy())
+        return T_wb * placement, b, T_wb
+
+    def _place_object(self) -> None:
+        """The box between the two hands, A's orientation; each weld's relative pose is the
+        hand's pose in the box frame now, so the welds start unstrained."""
+        m, d = self.model, self.data
+        T_a, _, _ = self._site_pose("A")
+        T_b, _, _ = self._site_pose("B")
+        T_box = pin.SE3(T_a.rotation, 0.5 * (T_a.translation + T_b.translation))
+        d.qpos[self._box_qadr : self._box_qadr + 3] = T_box.translation
+        d.qpos[self._box_qadr + 3 : self._box_qadr + 7] = _quat(T_box.rotation)
+        for c, eq in zip("AB", self._welds, strict=True):
+            b = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, self._holders[c])
+            T_wb = pin.SE3(d.xmat[b].reshape(3, 3).copy(), d.xpos[b].copy())
+            T_rel = T_box.actInv(T_wb)
+            # eq_data of a weld: anchor (3), the pose of body2 (the hand) in body1 (the box)
+            # (pos 3, quat 4), torque scale. Checked: the welds' residuals are 0 after this.
+            m.eq_data[eq, 0:3] = 0.0
+            m.eq_data[eq, 3:6] = T_rel.translation
+            m.eq_data[eq, 6:10] = _quat(T_rel.rotation)
+            m.eq_data[eq, 10] = 1.0
+        mujoco.mj_forward(m, d)
+
+    def _measure(self) -> None:
+        """q, v (the system's layout) from MuJoCo's state; the lateral slip of diff drives."""
+        d = self.data
+        q, v = self._q, self._v
+        q[self._arm_q] = d.qpos[self._arm_qadr]
+        v[self._arm_v] = d.qvel[self._arm_dadr]
+        for i, ((_, base, qs, vs), idx) in enumerate(zip(self._bases, self._base_idx, strict=True)):
+            if idx is None:
+                continue
+            q[qs] = d.qpos[idx[0]]
+            xd, yd, wd = d.qvel[idx[1]]
+            c, s = math.cos(q[qs][2]), math.sin(q[qs][2])
+            fwd, lat = c * xd + s * yd, -s * xd + c * yd
+            if base.kind == "diff_drive":
+                v[vs] = (fwd, wd)
+                self.lateral_slip[i] = lat
+            else:
+                v[vs] = (fwd, lat, wd)
+
+    # -- the loop --------------------------------------------------------------------------
+    def read(self) -> tuple[np.ndarray, np.ndarray, float]:
+        return self._q.copy(), self._v.copy(), self.t
+
+    def send(self, v: np.ndarray) -> None:
+        v = self.system.check_v(v, "v")
+        self.v_cmd = v.copy()
+        d = self.data
+        d.ctrl[self._pos_act] = v[self._arm_v]
+        d.ctrl[self._vel_act] = v[self._arm_v]
+
+    def advance(self, dt: float) -> None:
+        if abs(dt - self.dt) > 1e-12:
+            raise DualArmError(
+                f"argument 'dt': this MuJoCo plant was built for dt = {self.dt}, got {dt}"
+            )
+        m, d = self.model, self.data
+        self._command_bases()
+        saturated = np.zeros(self._limited.size, bool)
+        for _ in range(self.substeps):
+            mujoco.mj_step(m, d)
+            if self._limited.size:
+                saturated |= np.abs(d.qfrc_actuator[self._sat_dofs]) >= self._effort
+        self.saturations += int(saturated.sum())
+        self.saturation_counts[self._limited] += saturated
+        self.t += dt
+        bad = sum(d.warning[int(w)].number for w in _INSTABILITY)
+        if bad or not (np.isfinite(d.qpos).all() and np.isfinite(d.qvel).all()):
+            self.fault = f"MuJoCo: the simulation diverged at t = {self.t:.3f} s"
+            # Back to the last good configuration at rest, so read() stays finite.
+            mujoco.mj_resetData(m, d)
+            self._set_qpos(self._q)
+            d.act[self._act_adr(self._pos_act)] = self._q[self._arm_q]
+            mujoco.mj_forward(m, d)
+            self._v[:] = 0.0
+            return
+        self._measure()
+        if self.held is not None:
+            self._object_wrench()
+
+    def _command_bases(self) -> None:
+        """Each base's velocity servo: the command plus the integrated-pose error in the base
+        frame (a diff drive corrects along its forward axis and in yaw only)."""
+        d, dt = self.data, self.dt
+        for i, ((_, base, qs, vs), idx) in enumerate(zip(self._bases, self._base_idx, strict=True)):
+            if idx is None:
+                continue
+            vb = self.v_cmd[vs]
+            cmd = self._base_cmd[i]
+            x, y, yaw = self._q[qs]
+            ex, ey = cmd[0] - x, cmd[1] - y
+            c, s = math.cos(yaw), math.sin(yaw)
+            e_fwd, e_lat = c * ex + s * ey, -s * ex + c * ey
+            e_yaw = math.remainder(cmd[2] - yaw, 2 * math.pi)
+            k = self._base_gain[i]
+            if base.kind == "diff_drive":
+                u = (vb[0] + k * e_fwd, 0.0, vb[1] + k * e_yaw)
+            else:
+                u = (vb[0] + k * e_fwd, vb[1] + k * e_lat, vb[2] + k * e_yaw)
+            d.ctrl[idx[2]] = u
+            self._base_cmd[i] = base.integrate(cmd, vb, dt)
+
+    def _object_wrench(self) -> None:
+        """``w_int = (w_A - w_B) / 2`` from the two welds' constraint forces on the box."""
+        m, d = self.model, self.data
+        # MuJoCo puts equality rows first, in equality order: the two welds' 6 rows each (the
+        # only equalities of this model; the tests check the layout).
+        J = d.efc_J[: 12 * m.nv].reshape(12, m.nv)[:, self._box_dadr : self._box_dadr + 6]
+        f = d.efc_force[:12]
+        R = d.xmat[self._box_body].reshape(3, 3)
+        w = []
+        for r in (slice(0, 6), slice(6, 12)):
+            g = J[r].T @ f[r]  # on the free joint: force (world axes), torque (box axes)
+            w.append(np.r_[R.T @ g[:3], g[3:]])
+        self.internal_wrench = 0.5 * (w[0] - w[1])
+        self.object_wrenches = w
+
+    @property
+    def rate_hz(self) -> float:
+        return 1.0 / self.h
+
+    def describe(self) -> str:
+        hz = 1.0 / self.h
+        text = f"mujoco {hz:.0f} Hz ({self.substeps} substeps), servos {self.servo_hz:g} Hz"
+        if self.held is not None:
+            text += f", box {self.held['mass']:g} kg held"
+        return text
+
+
+def _check_object(held):
+    if held is None:
+        return None
+    if not isinstance(held, dict):
+        raise DualArmError(f"argument 'held_object' must be a table (mass, size), got {held!r}")
+    keys = {"mass", "size", "grasp", "grasp_stiffness"}
+    unknown = set(held) - keys
+    if unknown:
+        raise DualArmError(
+            f"argument 'held_object': unknown keys {sorted(unknown)}; expected {sorted(keys)}"
+        )
+    mass = _positive("held_object.mass", held.get("mass", 1.0))
+    size = np.asarray(held.get("size", (0.1, 0.06, 0.06)), dtype=float)
+    if size.shape != (3,) or not np.isfinite(size).all() or (size <= 0).any():
+        raise DualArmError(f"argument 'held_object.size' must be 3 positive lengths, got {size}")
+    grasp = held.get("grasp", "compliant")
+    if grasp not in GRASPS:
+        raise DualArmError(f"argument 'held_object.grasp' must be one of {GRASPS}, got {grasp!r}")
+    k = np.asarray(held.get("grasp_stiffness", GRASP_STIFFNESS), dtype=float)
+    if k.shape != (2,) or not np.isfinite(k).all() or (k <= 0).any():
+        raise DualArmError(
+            "argument 'held_object.grasp_stiffness' must be 2 positive numbers "
+            f"(N/m, N m/rad), got {held.get('grasp_stiffness')!r}"
+        )
+    return {
+        "mass": mass,
+        "size": tuple(size.tolist()),
+        "grasp": grasp,
+        "grasp_stiffness": tuple(k.tolist()),
+    }
