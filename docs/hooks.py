@@ -2,8 +2,7 @@
 the top-level README); and the small Markdown reader ``tests/test_docs.py`` shares.
 
 On GitHub such a link (``../dualarm_qp/plants/plant.py``) opens the file. MkDocs only knows the
-files
-in docs/ it builds, so for the site the hook rewrites every relative link whose target exists
+files in docs/ it builds, so for the site the hook rewrites every relative link whose target exists
 but is not on the site (outside docs/, or excluded from it, as the figure scripts are): to
 ``<repo_url>/blob/main/<path>`` when mkdocs.yml sets ``repo_url``, else to its text alone. A
 target that does not exist is left as it is, so ``mkdocs build --strict`` reports it.

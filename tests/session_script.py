@@ -1,6 +1,5 @@
 """A scripted operator session through the recorder's contract (dualarm_qp.sessions.recording),
-shared
-by tests/sessions/test_recording.py, test_replay.py and test_export.py.
+shared by tests/sessions/test_recording.py, test_replay.py and test_export.py.
 
 The loop is the one the teleop loop and the viewer's control process run: read the plant,
 give the taped controller this tick's commands, step (or stop), send, advance, ``tick()``.

@@ -204,9 +204,9 @@ class Controller:
     Args:
         system: the two robots.
         dt: control period in seconds.
-        tasks: list of :class:`~dualarm_qp.control.tasks.Task`; default: relative pose (level 1,
-        hard),
-            reference pose (level 2), posture, base regularisation and damping (level 3).
+        tasks: list of :class:`~dualarm_qp.control.tasks.Task`; default: relative pose
+            (level 1, hard), reference pose (level 2), posture, base regularisation and damping
+            (level 3).
         limits: list of :class:`~dualarm_qp.control.limits.Limit`; default: joint velocity, base
             velocity and joint position limits.
         hierarchy: ``"weighted"``, ``"strict"`` or ``"eq18"`` (see the module docstring).
@@ -214,8 +214,8 @@ class Controller:
             :class:`~dualarm_qp.control.solvers.QPSolver` factory ``f(n, n_eq, n_in)``.
         form: Jacobian form of the default relative task: ``exact``, ``paper`` or ``no_wrench``.
         secondary: ``"projected"`` (eq. 18) or ``"lexicographic"``, for ``hierarchy="strict"``.
-        acceleration_limit: add an :class:`~dualarm_qp.control.limits.AccelerationLimit` (or pass
-        one).
+        acceleration_limit: add an :class:`~dualarm_qp.control.limits.AccelerationLimit`
+            (or pass one).
         collision: avoid collisions between the arms, the bases and each arm itself (a
             :class:`~dualarm_qp.control.limits.CollisionLimit` with the preset's ``[collision]``
             settings, or the one you pass). ``False`` turns avoidance off, for comparison.
@@ -230,8 +230,7 @@ class Controller:
             slack, so the QP is always feasible (default). False keeps them hard, for comparison.
         tick_motion: how the pose tasks' rows account for the motion over the tick
             (:mod:`dualarm_qp.control.tick_motion`): ``"extrapolated"`` (default: second order in
-            dt;
-            the body Jacobians and target twists carried to the tick's midpoint from the
+            dt; the body Jacobians and target twists carried to the tick's midpoint from the
             previous tick's) or ``"first_order"`` (the tangent at the tick's start, for
             comparison). Every hierarchy, eq. (18) included, solves the same rows.
 

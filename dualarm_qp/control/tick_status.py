@@ -8,8 +8,7 @@ status that shows the last tick's outcome hides the safe stops between two statu
 counts every tick's outcome, so a line says ``ok`` only when no tick in its window stopped.
 
 A tick's outcome is the controller's status (:class:`~dualarm_qp.control.controller.StepInfo`):
-``ok``,
-``task_unmet``, ``hold`` (the operator's hold) and ``idle`` are not safe stops; every other
+``ok``, ``task_unmet``, ``hold`` (the operator's hold) and ``idle`` are not safe stops; every other
 status (``solver_failed``, ``solver_timeout``, ``plant_fault``, a viewer's ``error``, and any
 status added later) is counted as one, by its name. Two statuses are neither ``ok`` nor a stop,
 and are counted and shown apart (:data:`DEGRADED`): ``deadline_hold`` (a missed deadline

@@ -32,8 +32,7 @@ here), it is what ROS 2 records by default, Foxglove opens it directly, and a fi
 stays readable. Rerun's own documentation does not promise that an ``.rrd`` written by one
 version opens in another, and its SDK is a large dependency with a viewer binary inside. A
 session itself stays in its own format (:mod:`dualarm_qp.sessions.recording`): exact float64 bits
-at a
-few microseconds a tick, where JSON messages would cost tens.
+at a few microseconds a tick, where JSON messages would cost tens.
 """
 
 from __future__ import annotations

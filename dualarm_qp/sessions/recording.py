@@ -419,8 +419,7 @@ def _thaw(frozen: list, kinds: str) -> list:
 def controller_options(ctrl) -> dict[str, Any]:
     """The :class:`~dualarm_qp.teleop.options.TeleopOptions` a controller built by
     :func:`~dualarm_qp.teleop.options.build_controller` has now, read from it (``velocity_scale``
-    from
-    its joint-velocity limit's box; None where it cannot be read)."""
+    from its joint-velocity limit's box; None where it cannot be read)."""
     from dualarm_qp.control.limits import JointVelocityLimit
 
     rel, ref = ctrl.relative_task, ctrl.reference_task
@@ -701,8 +700,7 @@ class SessionRecorder:
 
         Tape every controller the loop builds: a replay rebuilds the controller where a new one
         was taped, with ``options`` (a :class:`~dualarm_qp.teleop.options.TeleopOptions` or its
-        dict;
-        default: read from the controller, :func:`controller_options`).
+        dict; default: read from the controller, :func:`controller_options`).
         """
         if isinstance(ctrl, TapedController):
             ctrl = ctrl.controller

@@ -5,8 +5,7 @@
 
 :func:`replay` rebuilds the teleoperation controller the session recorded
 (:func:`~dualarm_qp.teleop.options.build_controller` with the session's ``controller`` options),
-puts
-the plant at the session's ``q0``, and for each recorded tick applies that tick's calls in
+puts the plant at the session's ``q0``, and for each recorded tick applies that tick's calls in
 their recorded order, then ``step(q)`` or ``stop(q, reason)`` as recorded, with q read from
 the replay's own plant. Where the loop built a new controller (a taped controller), the replay
 builds one too; an ``"options"`` event is applied where it was recorded

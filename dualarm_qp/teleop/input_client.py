@@ -1,6 +1,5 @@
 """The sending side of the input stream (:mod:`dualarm_qp.teleop.input_stream`): what device
-adapters
-and bridges use.
+adapters and bridges use.
 
 ::
 

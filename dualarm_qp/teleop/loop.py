@@ -29,8 +29,7 @@ the ticks counted in the last second (not 1 / a period: a stalled loop shows its
 the ticks that started more than a period late, each target someone has (idle ones are left
 out), the inputs accepted and dropped, the p99 latency from a sender's stamp to the command
 sent, and the verdict of :class:`~dualarm_qp.control.tick_status.TickWindow`: ``ok`` only when no
-tick
-in the last second was a safe stop, else the safe stops by kind in that second and in total.
+tick in the last second was a safe stop, else the safe stops by kind in that second and in total.
 The summary printed at the end has every counter and the latency per stage.
 
 Latency stages, for every accepted input that reaches the controller (all s, reported in ms):
@@ -41,10 +40,9 @@ command sent to the plant; ``total`` stamp -> sent. A pose stream's goal also tr
 device by one sample interval by design (the :class:`~dualarm_qp.control.goal_interpolator.
 GoalInterpolator`'s first-order hold); that smoothing is not in these stages.
 
-Recorder (duck-typed; :mod:`dualarm_qp.sessions.recording` provides one): ``ctrl =
-recorder.tape(ctrl)``
-at the start, and the returned object takes every call on the controller (setters, step, stop,
-hold, reset); ``recorder.input(msg, received)`` for each accepted input (the decoded map);
+Recorder (duck-typed; :mod:`dualarm_qp.sessions.recording` provides one):
+``ctrl = recorder.tape(ctrl)`` at the start, and the returned object takes every call on the
+controller (setters, step, stop, hold, reset); ``recorder.input(msg, received)`` for each accepted input (the decoded map);
 ``recorder.tick(t, q, v, v_measured)`` after each ``plant.send(v)``; ``recorder.event(kind,
 **fields)``: ``"latency"`` once a second, ``"options"`` when the options change; and
 ``recorder.close()`` at the end. ``t`` and ``received`` are on one clock: the loop's monotonic
@@ -108,8 +106,7 @@ class TeleopLoop:
         base: override both bases (``fixed``, ``omni``, ``diff_drive``), None: the preset's.
         rate: Hz, 1 to 10000.
         plant: ``kinematic``, ``mujoco`` or ``network``
-        (:func:`~dualarm_qp.plants.plant.make_plant`),
-            with ``plant_options``.
+            (:func:`~dualarm_qp.plants.plant.make_plant`), with ``plant_options``.
         options: the controller's :class:`~dualarm_qp.teleop.options.TeleopOptions`.
         input_host: where :class:`~dualarm_qp.teleop.input_stream.InputServer` binds (loopback by
             default; any other address needs a token).

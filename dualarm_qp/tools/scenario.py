@@ -72,8 +72,7 @@ naming the file, the key and what was expected. The format (every key optional u
 
 Imposed velocities (spins, base drives and holds) go through
 :meth:`~dualarm_qp.control.controller.Controller.set_joint_velocity`; they are excluded from the
-limit
-violation counts. Trajectory targets are continuous, so by default the tasks follow them
+limit violation counts. Trajectory targets are continuous, so by default the tasks follow them
 exactly (``max_target_speed`` unset) with their feed-forward twist.
 """
 

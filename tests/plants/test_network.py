@@ -1,8 +1,7 @@
 """The network plant against the fake driver in another process, and both against bad input.
 
 Every driver runs as ``python -m dualarm_qp.plants.drivers.fake`` on 127.0.0.1 with free ports,
-with a
-``--duration`` bound, and is killed in a ``finally``; every loop here is bounded in time. Raw
+with a ``--duration`` bound, and is killed in a ``finally``; every loop here is bounded in time. Raw
 ZeroMQ sockets play the other side where a test needs to send what no honest peer would.
 """
 

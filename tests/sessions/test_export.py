@@ -1,6 +1,5 @@
 """Session export (dualarm_qp.sessions.export): a scenario that loads, runs and asks for the
-recorded
-targets; an MCAP file that mcap's own reader reads back to the session's values."""
+recorded targets; an MCAP file that mcap's own reader reads back to the session's values."""
 
 from __future__ import annotations
 

@@ -1,6 +1,5 @@
 """Session replay (dualarm_qp.sessions.replay): the kinematic plant with the recorded options gives
-the
-recorded velocities back to the bit; another plant, base or option gives a difference, and
+the recorded velocities back to the bit; another plant, base or option gives a difference, and
 says how large."""
 
 from __future__ import annotations

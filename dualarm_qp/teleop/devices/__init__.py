@@ -1,6 +1,5 @@
 """Device adapters for the input stream (:mod:`dualarm_qp.teleop.input_stream`), each its own
-process
-sending through :class:`~dualarm_qp.teleop.input_client.InputClient`:
+process sending through :class:`~dualarm_qp.teleop.input_client.InputClient`:
 
 - :mod:`.spacemouse`: a 3Dconnexion SpaceMouse over HID (the ``spacemouse`` extra, hidapi);
 - :mod:`.keyboard`: the terminal's keyboard.
