@@ -40,17 +40,16 @@ command sent to the plant; ``total`` stamp -> sent. A pose stream's goal also tr
 device by one sample interval by design (the :class:`~dualarm_qp.control.goal_interpolator.
 GoalInterpolator`'s first-order hold); that smoothing is not in these stages.
 
-Recorder (duck-typed; :mod:`dualarm_qp.sessions.recording` provides one):
-``ctrl = recorder.tape(ctrl)`` at the start, and the returned object takes every call on the
-controller (setters, step, stop, hold, reset); ``recorder.input(msg, received)`` for each accepted input (the decoded map);
-``recorder.tick(t, q, v, v_measured)`` after each ``plant.send(v)``; ``recorder.event(kind,
-**fields)``: ``"latency"`` once a second, ``"options"`` when the options change; and
-``recorder.close()`` at the end. ``t`` and ``received`` are on one clock: the loop's monotonic
-clock in s since the loop started (``received`` < the ``t`` of the tick that used it). A
-recorder that fails (a full disk) stops recording and says so itself; the loop goes on, its
-status line says ``rec STOPPED``, its summary has the recorder's ``summary()`` under
-``recording``, and ``close()`` keeps the recorder's error there instead of raising it.
-"""
+Recorder (duck-typed; :mod:`dualarm_qp.sessions.recording` provides one): ``ctrl =
+recorder.tape(ctrl)`` at the start, and the returned object takes every call on the controller
+(setters, step, stop, hold, reset); ``recorder.input(msg, received)`` for each accepted input (the
+decoded map); ``recorder.tick(t, q, v, v_measured)`` after each ``plant.send(v)``;
+``recorder.event(kind, **fields)``: ``"latency"`` once a second, ``"options"`` when the options
+change; and ``recorder.close()`` at the end. ``t`` and ``received`` are on one clock: the loop's
+monotonic clock in s since the loop started (``received`` < the ``t`` of the tick that used it). A
+recorder that fails (a full disk) stops recording and says so itself; the loop goes on, its status
+line says ``rec STOPPED``, its summary has the recorder's ``summary()`` under ``recording``, and
+``close()`` keeps the recorder's error there instead of raising it."""
 
 from __future__ import annotations
 
