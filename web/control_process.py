@@ -46,7 +46,7 @@ from pathlib import Path
 import numpy as np
 import pinocchio as pin
 
-from dualarm_qp.control.tick_status import DEGRADED, TickWindow
+from dualarm_qp.control.tick_status import TickWindow
 from dualarm_qp.teleop.options import TeleopOptions
 from dualarm_qp.web.operator_io import DRAG_TARGETS
 from dualarm_qp.web.shared_state import (
@@ -895,10 +895,10 @@ class ControlLoop:
                 set_text(s.error, self.error)
             s.rate_hz[()] = self.rate_hz
             s.overruns[()] = self.overruns
-            events = self.window.stops(time.perf_counter())
+            now = time.perf_counter()
             # True stops first; the DEGRADED kinds (held or breached, not stopped) show only
             # when no stop happened in the window.
-            stops = {k: n for k, n in events.items() if k not in DEGRADED} or events
+            stops = self.window.stops(now) or self.window.degraded(now)
             s.stops_window[()] = sum(stops.values())
             s.stops_total[()] = self.window.total_stops
             worst = max(stops, key=stops.get) if stops else "ok"

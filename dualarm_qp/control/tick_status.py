@@ -39,11 +39,14 @@ class TickWindow:
         self.window = float(window)
         self.ticks = 0  # since the start
         self.totals: dict[str, int] = {}  # safe stops by kind since the start
+        self.degraded_totals: dict[str, int] = {}  # DEGRADED ticks by kind since the start
         self.last_status = "idle"
         self._start: float | None = None
         self._times: deque[float] = deque()
-        self._stops: deque[tuple[float, str]] = deque()
-        self._in_window: dict[str, int] = {}  # kept with the deque: reads cost O(kinds)
+        # Safe stops and DEGRADED ticks are kept apart, each deque with its per-kind counts
+        # (reads cost O(kinds)), so no reader has to split one from the other.
+        self._stops = _Events()
+        self._degraded = _Events()
 
     def add(self, now: float, status: str) -> None:
         """Count one tick that started at ``now`` with outcome ``status``."""
@@ -52,24 +55,21 @@ class TickWindow:
         self.ticks += 1
         self.last_status = status
         self._times.append(now)
-        if status not in NOT_STOPS:
-            self._stops.append((now, status))
+        if status in DEGRADED:
+            self._degraded.add(now, status)
+            self.degraded_totals[status] = self.degraded_totals.get(status, 0) + 1
+        elif status not in NOT_STOPS:
+            self._stops.add(now, status)
             self.totals[status] = self.totals.get(status, 0) + 1
-            self._in_window[status] = self._in_window.get(status, 0) + 1
         self._prune(now)
 
     def _prune(self, now: float) -> None:
         edge = now - self.window
-        times, stops = self._times, self._stops
+        times = self._times
         while times and times[0] <= edge:
             times.popleft()
-        while stops and stops[0][0] <= edge:
-            kind = stops.popleft()[1]
-            left = self._in_window[kind] - 1
-            if left:
-                self._in_window[kind] = left
-            else:
-                del self._in_window[kind]
+        self._stops.prune(edge)
+        self._degraded.prune(edge)
 
     def rate(self, now: float) -> float:
         """Ticks per second counted over the window ending at ``now`` (over the time since the
@@ -83,28 +83,32 @@ class TickWindow:
         return len(self._times) / span
 
     def stops(self, now: float) -> dict[str, int]:
-        """Safe stops by kind in the window ending at ``now``."""
+        """Safe stops by kind in the window ending at ``now`` (no :data:`DEGRADED` kind)."""
         self._prune(now)
-        return dict(self._in_window)
+        return dict(self._stops.counts)
+
+    def degraded(self, now: float) -> dict[str, int]:
+        """:data:`DEGRADED` ticks by kind in the window ending at ``now``."""
+        self._prune(now)
+        return dict(self._degraded.counts)
 
     @property
     def total_stops(self) -> int:
         """Safe stops of every kind since the start (the :data:`DEGRADED` ticks not counted)."""
-        return sum(n for k, n in self.totals.items() if k not in DEGRADED)
+        return sum(self.totals.values())
 
     def ok(self, now: float) -> bool:
-        """True when at least one tick ran in the window and none of them was a safe stop."""
+        """True when at least one tick ran in the window and every one of them was neither a
+        safe stop nor :data:`DEGRADED`."""
         self._prune(now)
-        return bool(self._times) and not self._stops
+        return bool(self._times) and not self._stops.counts and not self._degraded.counts
 
     def verdict(self, now: float) -> str:
         """A few words: ``ok``, the last status when it is not a stop and none happened
         (``hold``, ``task_unmet``, ``idle``), ``STOP kind n[, kind n] (total N)`` for the
         safe stops in the window, ``WARN kind n`` for :data:`DEGRADED` ticks in it when no stop
         was, or ``no ticks`` when none ran in it."""
-        events = self.stops(now)
-        stops = {k: n for k, n in events.items() if k not in DEGRADED}
-        degraded = {k: n for k, n in events.items() if k in DEGRADED}
+        stops, degraded = self.stops(now), self.degraded(now)
         if stops:
             kinds = ", ".join(f"{k} {n}" for k, n in sorted(stops.items(), key=lambda x: -x[1]))
             return f"STOP {kinds} (total {self.total_stops})"
@@ -115,3 +119,28 @@ class TickWindow:
             return "no ticks"
         tail = f" (stops total {self.total_stops})" if self.total_stops else ""
         return self.last_status + tail
+
+
+class _Events:
+    """Timed events of a few kinds in a sliding window: the deque and its per-kind counts."""
+
+    def __init__(self):
+        self._queue: deque[tuple[float, str]] = deque()
+        self.counts: dict[str, int] = {}
+
+    def add(self, now: float, kind: str) -> None:
+        self._queue.append((now, kind))
+        self.counts[kind] = self.counts.get(kind, 0) + 1
+
+    def __len__(self) -> int:
+        return len(self._queue)
+
+    def prune(self, edge: float) -> None:
+        queue, counts = self._queue, self.counts
+        while queue and queue[0][0] <= edge:
+            kind = queue.popleft()[1]
+            left = counts[kind] - 1
+            if left:
+                counts[kind] = left
+            else:
+                del counts[kind]

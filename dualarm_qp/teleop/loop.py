@@ -65,7 +65,7 @@ from typing import Any
 
 import numpy as np
 
-from dualarm_qp.control.tick_status import DEGRADED, TickWindow
+from dualarm_qp.control.tick_status import TickWindow
 from dualarm_qp.errors import BindError, DualArmError, printable
 from dualarm_qp.teleop.input_stream import (
     DEFAULT_INPUT_PORT,
@@ -425,9 +425,9 @@ class TeleopLoop:
                 "status": self.controller.last.status,
                 "failures": self.controller.last.failures,
                 "step_errors": self.step_errors,
-                # Counted by the tick window: the DEGRADED kinds (deadline_hold,
-                # collision_breach) are listed apart from the stops.
-                "safe_stops": {k: n for k, n in self.window.totals.items() if k not in DEGRADED},
+                # Counted by the tick window, which keeps the DEGRADED kinds (deadline_hold,
+                # collision_breach) apart from the stops.
+                "safe_stops": dict(self.window.totals),
                 "deadline_holds": self.controller.last.deadline_holds,
                 "collision_breaches": self.controller.last.breaches,
             },

@@ -138,3 +138,19 @@ def test_a_deadline_hold_is_not_ok_and_not_a_stop():
     assert w.verdict(0.7).startswith("STOP solver_timeout 1 (total 1)")
     w.add(1.65, "ok")
     assert w.verdict(1.7) == "ok (stops total 1)"  # both left the window; the total stays
+
+
+def test_degraded_ticks_are_kept_apart_from_the_stops():
+    w = TickWindow(1.0)
+    for k in range(5):
+        w.add(0.01 * k, "deadline_hold")
+    w.add(0.1, "collision_breach")
+    w.add(0.2, "solver_failed")
+    assert w.stops(0.3) == {"solver_failed": 1}
+    assert w.degraded(0.3) == {"deadline_hold": 5, "collision_breach": 1}
+    assert w.totals == {"solver_failed": 1} and w.total_stops == 1
+    assert w.degraded_totals == {"deadline_hold": 5, "collision_breach": 1}
+    w.add(1.15, "ok")  # the holds and the breach left the window, the stop is still in it
+    assert w.degraded(1.15) == {} and w.stops(1.15) == {"solver_failed": 1}
+    w.add(1.25, "ok")
+    assert w.ok(1.25) and w.degraded_totals["deadline_hold"] == 5
