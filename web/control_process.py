@@ -901,6 +901,7 @@ class ControlLoop:
             stops = self.window.stops(now) or self.window.degraded(now)
             s.stops_window[()] = sum(stops.values())
             s.stops_total[()] = self.window.total_stops
+            s.timeouts_total[()] = self.window.totals.get("solver_timeout", 0)
             worst = max(stops, key=stops.get) if stops else "ok"
             s.stop_kind[()] = STATUS_INDEX.get(worst, STATUS_INDEX["error"])
             plant = self.plant

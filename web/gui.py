@@ -658,26 +658,38 @@ class Panel:
         )
 
 
+SAFE_STOP_HELP = (
+    "*A safe stop: a tick whose QP failed or ran past its deadline (a solver timeout) sends "
+    "zero velocity, so the robot holds still for that tick. A few at start-up or under load "
+    'are the deadline at work; see docs/viewer.md, "The panel".*'
+)
+
+
 def qp_line(f, status: str) -> str:
     """The panel's QP line. It shows the last tick's status only when no tick of the last
     second was a safe stop (the control process counts them with
     :class:`~dualarm_qp.control.tick_status.TickWindow`); else the stops in that second and in
-    total, so a line never reads ``ok`` across stops between two refreshes."""
+    total, so a line never reads ``ok`` across stops between two refreshes. The total names
+    how many were solver timeouts, and once there is one the line says what a safe stop is."""
     timing = f"solve {f.solve_time[()] * 1e3:.2f} ms · tick {f.tick_time[()] * 1e3:.2f} ms"
     stops, total = int(f.stops_window[()]), int(f.stops_total[()])
+    timeouts = int(f.timeouts_total[()])
+    counted = f"safe stops {total}" + (f" (solver timeouts {timeouts})" if timeouts else "")
+    help_ = f"\n\n{SAFE_STOP_HELP}" if total else ""
     if stops:
         k = int(f.stop_kind[()])
         kind = STATUS_CODES[k] if 0 <= k < len(STATUS_CODES) else "?"
         if kind in DEGRADED:
             return (
                 f"**QP** ⚠ `{kind}`: {stops} ticks in the last second, the robot moving on "
-                f"(safe stops {total}) · " + timing
+                f"({counted}) · " + timing + help_
             )
         return (
-            f"**QP** ⚠ `{kind}`: {stops} safe stops in the last second ({total} in total) · "
+            f"**QP** ⚠ `{kind}`: {stops} safe stops in the last second ({counted} in total) · "
             + timing
+            + help_
         )
-    return f"**QP** `{status}` · {timing} · safe stops {total}"
+    return f"**QP** `{status}` · {timing} · {counted}" + help_
 
 
 def _velocity_names(m: Mirror, scene: Scene) -> list[str]:

@@ -84,6 +84,7 @@ STATE_FIELDS: list[Field] = [
     ("failures", "i8", ()),
     ("stops_window", "i8", ()),  # safe stops in the last second (dualarm_qp.control.tick_status)
     ("stops_total", "i8", ()),  # safe stops since the control process started
+    ("timeouts_total", "i8", ()),  # of which solver_timeout (a missed tick deadline)
     ("stop_kind", "i8", ()),  # index into STATUS_CODES: the commonest stop of that second
     ("rel_pos_err", "f8", ()),
     ("rel_rot_err", "f8", ()),

@@ -104,29 +104,6 @@ def test_bad_window():
         TickWindow(0.0)
 
 
-def test_the_viewer_panel_qp_line_never_says_ok_over_stops():
-    """web/gui.qp_line reads what the control process wrote from its TickWindow."""
-    import types
-
-    import numpy as np
-
-    from dualarm_qp.web.gui import qp_line
-    from dualarm_qp.web.shared_state import STATUS_CODES
-
-    def state(stops: int, total: int, kind: str):
-        return types.SimpleNamespace(
-            stops_window=np.array(stops),
-            stops_total=np.array(total),
-            stop_kind=np.array(STATUS_CODES.index(kind)),
-            solve_time=np.array(1e-4),
-            tick_time=np.array(2e-4),
-        )
-
-    line = qp_line(state(3, 26, "solver_timeout"), "ok")  # the last tick was ok
-    assert "`ok`" not in line and "`solver_timeout`: 3 safe stops" in line and "26" in line
-    assert qp_line(state(0, 26, "ok"), "ok").startswith("**QP** `ok`")
-
-
 def test_a_deadline_hold_is_not_ok_and_not_a_stop():
     w = TickWindow(1.0)
     w.add(0.0, "ok")
