@@ -39,8 +39,10 @@ os.environ.setdefault("DUALARM_TICK_BUDGET", "none")
 
 from dualarm_qp.plants.plant import KinematicPlant
 from dualarm_qp.preset import load_system
-from dualarm_qp.sessions import recording
-from dualarm_qp.sessions.recording import SessionRecorder, chunk_body, load_session, unpack
+from dualarm_qp.sessions import format as session_format
+from dualarm_qp.sessions.format import chunk_body, unpack
+from dualarm_qp.sessions.reader import load_session
+from dualarm_qp.sessions.recorder import SessionRecorder
 from dualarm_qp.teleop import options as teleop
 
 DT = 1e-3
@@ -212,21 +214,21 @@ def checksum_cost(path: Path, data: bytes, reps: int = 100) -> dict:
     import msgpack
 
     def keep_ext(code, b):  # the log's payloads stay packed, as in the recorder's memory
-        if code == recording.EXT_NDARRAY:
-            return recording._ext_hook(code, b)
+        if code == session_format.EXT_NDARRAY:
+            return session_format._ext_hook(code, b)
         return msgpack.ExtType(code, b)
 
     chunk = msgpack.unpackb(
         chunk_body(path, data), ext_hook=keep_ext, raw=False, strict_map_key=False
     )
-    packer = msgpack.Packer(default=recording._default, use_bin_type=True)
+    packer = session_format.new_packer()
     plain, crc = [], []
     for _ in range(reps):  # interleaved, so load on the machine falls on both alike
         t0 = time.perf_counter()
-        recording._write_chunk(_Sink(), chunk, packer)
+        session_format._write_map(_Sink(), chunk, packer)
         plain.append(time.perf_counter() - t0)
         t0 = time.perf_counter()
-        recording._write_verified(_Sink(), chunk, packer)
+        session_format.write_chunk(_Sink(), chunk, packer)
         crc.append(time.perf_counter() - t0)
     verify = []
     for _ in range(reps):

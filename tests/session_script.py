@@ -1,6 +1,5 @@
-"""A scripted operator session through the recorder's contract (dualarm_qp.sessions.recording),
-shared
-by tests/sessions/test_recording.py, test_replay.py and test_export.py.
+"""A scripted operator session through the recorder's contract (dualarm_qp.sessions.recorder),
+shared by the tests under tests/sessions/ (recorder, reader, replay, export).
 
 The loop is the one the teleop loop and the viewer's control process run: read the plant,
 give the taped controller this tick's commands, step (or stop), send, advance, ``tick()``.
@@ -30,7 +29,7 @@ os.environ.setdefault("DUALARM_TICK_BUDGET", "none")
 from dualarm_qp.control.goal_interpolator import GoalInterpolator
 from dualarm_qp.plants.plant import KinematicPlant
 from dualarm_qp.preset import load_system
-from dualarm_qp.sessions.recording import SessionRecorder
+from dualarm_qp.sessions.recorder import SessionRecorder
 from dualarm_qp.teleop import options as teleop
 
 DT = 0.01

@@ -164,7 +164,7 @@ def test_hostile_preset_from_dualarm_qp_web(preset_dir, kind):
 
 # -- the other readers, in process ---------------------------------------------------------------
 def test_session_meta_hostile_json(tmp_path):
-    from dualarm_qp.sessions.recording import load_session
+    from dualarm_qp.sessions.reader import load_session
 
     s = tmp_path / "session"
     s.mkdir()

@@ -5,11 +5,10 @@
   :class:`~dualarm_qp.teleop.input_stream.InputArbiter` that turns device messages into goals. The
   browser's gizmos are one more source: a drag takes its target (``take``), a device takes it
   back by engaging. While a device has a target, the gizmo is moved to follow its goal.
-- :class:`SessionLink` records the viewer's session (:mod:`dualarm_qp.sessions.recording`): started
-by
-  ``dualarm-qp web --record DIR`` or the panel's Record button, stopped by the button, and by
-  anything a replay could not follow (a reset to the start pose, a new base type, a scenario
-  taking the robot).
+- :class:`SessionLink` records the viewer's session (:mod:`dualarm_qp.sessions.recorder`):
+  started by ``dualarm-qp web --record DIR`` or the panel's Record button, stopped by the
+  button, and by anything a replay could not follow (a reset to the start pose, a new base
+  type, a scenario taking the robot).
 
 Both live in the control process, on its thread: the stream's messages and the recorder's
 calls happen between ticks, never from the viewer's process.
@@ -207,7 +206,7 @@ class SessionLink:
     def start(self, loop) -> str:
         """Begin a session: the controller is rebuilt (a replay starts from a new one) where
         the robot is, and taped from its first call."""
-        from dualarm_qp.sessions.recording import SessionRecorder
+        from dualarm_qp.sessions.recorder import SessionRecorder
         from dualarm_qp.teleop.options import session_meta
         from dualarm_qp.web.control_process import teleop_options
 

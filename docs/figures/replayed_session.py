@@ -27,7 +27,8 @@ os.environ.setdefault("DUALARM_TICK_BUDGET", "none")  # offline: no deadline, as
 from dualarm_qp.control.goal_interpolator import GoalInterpolator
 from dualarm_qp.plants.plant import KinematicPlant
 from dualarm_qp.preset import load_system
-from dualarm_qp.sessions.recording import SessionRecorder, load_session
+from dualarm_qp.sessions.reader import load_session
+from dualarm_qp.sessions.recorder import SessionRecorder
 from dualarm_qp.sessions.replay import replay, replay_plot
 from dualarm_qp.teleop import options as teleop
 

@@ -39,16 +39,8 @@ from typing import Any
 import numpy as np
 
 from dualarm_qp.errors import ConfigError, DualArmError
-from dualarm_qp.sessions.recording import (
-    STOP,
-    TAPED,
-    Call,
-    Event,
-    Session,
-    Tape,
-    Unrecorded,
-    load_session,
-)
+from dualarm_qp.sessions.format import STOP, TAPED, Unrecorded
+from dualarm_qp.sessions.reader import Call, Event, Session, Tape, load_session
 from dualarm_qp.teleop import options as teleop
 
 # A replay that ran on a session recorded on a real robot would move that robot again: unless

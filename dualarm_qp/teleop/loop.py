@@ -41,16 +41,15 @@ command sent to the plant; ``total`` stamp -> sent. A pose stream's goal also tr
 device by one sample interval by design (the :class:`~dualarm_qp.control.goal_interpolator.
 GoalInterpolator`'s first-order hold); that smoothing is not in these stages.
 
-Recorder (duck-typed; :mod:`dualarm_qp.sessions.recording` provides one): ``ctrl =
-recorder.tape(ctrl)``
-at the start, and the returned object takes every call on the controller (setters, step, stop,
-hold, reset); ``recorder.input(msg, received)`` for each accepted input (the decoded map);
-``recorder.tick(t, q, v, v_measured)`` after each ``plant.send(v)``; ``recorder.event(kind,
-**fields)``: ``"latency"`` once a second, ``"options"`` when the options change; and
-``recorder.close()`` at the end. ``t`` and ``received`` are on one clock: the loop's monotonic
-clock in s since the loop started (``received`` < the ``t`` of the tick that used it). A
-recorder that fails (a full disk) stops recording and says so itself; the loop goes on, its
-status line says ``rec STOPPED``, its summary has the recorder's ``summary()`` under
+Recorder (duck-typed; :mod:`dualarm_qp.sessions.recorder` provides one): ``ctrl =
+recorder.tape(ctrl)`` at the start, and the returned object takes every call on the controller
+(setters, step, stop, hold, reset); ``recorder.input(msg, received)`` for each accepted input
+(the decoded map); ``recorder.tick(t, q, v, v_measured)`` after each ``plant.send(v)``;
+``recorder.event(kind, **fields)``: ``"latency"`` once a second, ``"options"`` when the options
+change; and ``recorder.close()`` at the end. ``t`` and ``received`` are on one clock: the
+loop's monotonic clock in s since the loop started (``received`` < the ``t`` of the tick that
+used it). A recorder that fails (a full disk) stops recording and says so itself; the loop goes
+on, its status line says ``rec STOPPED``, its summary has the recorder's ``summary()`` under
 ``recording``, and ``close()`` keeps the recorder's error there instead of raising it.
 """
 
@@ -120,7 +119,7 @@ class TeleopLoop:
             :class:`~dualarm_qp.teleop.input_stream.InputServer`).
         q0: the start configuration (default: the preset's neutral one).
         recorder: a recorder object (see the module docstring), or
-        record_dir: a folder for :class:`dualarm_qp.sessions.recording.SessionRecorder`.
+        record_dir: a folder for :class:`dualarm_qp.sessions.recorder.SessionRecorder`.
         status: called with each status line (default: print it).
     """
 
@@ -488,12 +487,11 @@ def _local_address(host: str) -> str:
 
 def _session_recorder(record_dir, meta: dict):
     try:
-        from dualarm_qp.sessions.recording import SessionRecorder
+        from dualarm_qp.sessions.recorder import SessionRecorder
     except ImportError as exc:
         raise DualArmError(
-            "argument 'record_dir': session recording needs dualarm_qp.sessions.recording, "
-            f"which this "
-            f"installation lacks ({exc})"
+            "argument 'record_dir': session recording needs dualarm_qp.sessions.recorder, "
+            f"which this installation lacks ({exc})"
         ) from None
     return SessionRecorder(record_dir, meta=meta)
 

@@ -153,8 +153,8 @@ def session_meta(
     source: str,
 ) -> dict[str, Any]:
     """The ``meta`` a teleoperation loop gives
-    :class:`~dualarm_qp.sessions.recording.SessionRecorder`
-    (the viewer's and ``dualarm-qp teleop``'s). A plant's ``token`` is left out: a secret never
+    :class:`~dualarm_qp.sessions.recorder.SessionRecorder` (the viewer's and ``dualarm-qp
+    teleop``'s). A plant's ``token`` is left out: a secret never
     goes into a recording."""
     options = {k: v for k, v in plant_options.items() if k != "token"}
     return {

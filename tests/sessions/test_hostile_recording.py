@@ -29,16 +29,21 @@ import pytest
 
 from dualarm_qp.errors import ConfigError, DualArmError
 from dualarm_qp.preset import load_system
-from dualarm_qp.sessions import recording
-from dualarm_qp.sessions.export import MAX_JSON_DEPTH, export_mcap, export_scenario
-from dualarm_qp.sessions.recording import (
+from dualarm_qp.sessions import recorder
+from dualarm_qp.sessions.export_mcap import MAX_JSON_DEPTH, export_mcap
+from dualarm_qp.sessions.export_scenario import export_scenario
+from dualarm_qp.sessions.format import (
     MAX_RECORD_BYTES,
+    TICK_ARRAYS,
     TRAILER_SIZE,
-    SessionRecorder,
     Unrecorded,
-    load_session,
+    frame_chunk,
     meta_checksum,
+    pack,
+    tick_shape,
 )
+from dualarm_qp.sessions.reader import load_session
+from dualarm_qp.sessions.recorder import SessionRecorder
 from dualarm_qp.sessions.replay import replay
 from dualarm_qp.teleop import options as teleop
 from dualarm_qp.transport import protocol as proto
@@ -393,7 +398,7 @@ def test_an_injected_enospc_is_said_at_once_and_the_loop_summary_keeps_it(tmp_pa
     its summary (no raise) with the recording's error and what is on disk."""
     from dualarm_qp.teleop.loop import TeleopLoop
 
-    real = recording._write_atomic
+    real = recorder.write_atomic
     calls = []
 
     def full_disk(path, data, fsync):
@@ -403,7 +408,7 @@ def test_an_injected_enospc_is_said_at_once_and_the_loop_summary_keeps_it(tmp_pa
                 raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
         return real(path, data, fsync)
 
-    monkeypatch.setattr(recording, "_write_atomic", full_disk)
+    monkeypatch.setattr(recorder, "write_atomic", full_disk)
     reported: list[tuple[float, str]] = []
     loop = TeleopLoop(system="dual_ur5_omni", base="fixed", input_port=0, record_dir=tmp_path / "s")
     loop.recorder._report = lambda line: reported.append((time.monotonic(), line))
@@ -601,12 +606,12 @@ def _one_tick_chunks(d: Path, nq: int) -> None:
     """Two ticks of zeros in one valid chunk, for a session of ``nq`` positions and no v."""
     codes = ("status", "kind")
     ticks = {
-        name: np.zeros((2, *recording._shape(name, nq, 0)), np.uint8 if name in codes else float)
-        for name in recording._Rows.ARRAYS
+        name: np.zeros((2, *tick_shape(name, nq, 0)), np.uint8 if name in codes else float)
+        for name in TICK_ARRAYS
     }
     chunk = {"chunk": 0, "first_tick": 0, "n": 2, "status_names": ["ok"], "ticks": ticks, "log": []}
-    body = recording.pack(chunk)
-    (d / "chunk-000000.msgpack").write_bytes(recording.frame_chunk(body))
+    body = pack(chunk)
+    (d / "chunk-000000.msgpack").write_bytes(frame_chunk(body))
     meta = json.loads((d / "session.json").read_text())
     meta.update(ticks=2, chunks=1)
     meta["checksum"] = meta_checksum(meta)

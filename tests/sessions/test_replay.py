@@ -10,7 +10,7 @@ import json
 import numpy as np
 import pytest
 
-from dualarm_qp.sessions.recording import load_session
+from dualarm_qp.sessions.reader import load_session
 from dualarm_qp.sessions.replay import parse_overrides, replay
 from dualarm_qp.tools import cli
 

@@ -413,7 +413,7 @@ def test_teleop_record_survives_deep_and_padded_inputs(tmp_path):
     """Items 6/7: `teleop --record` with inputs nested 1000 deep (dropped, ``depth``) and
     accepted inputs padded with an unknown field (recorded without it) ends by itself, exit 0,
     with its summary."""
-    from dualarm_qp.sessions.recording import load_session
+    from dualarm_qp.sessions.reader import load_session
 
     out = tmp_path / "rec"
     proc = _teleop("--duration", "12", "--record", str(out))

@@ -277,8 +277,8 @@ def test_a_step_the_controller_refuses_is_a_zero_command():
 
 # -- record_dir -----------------------------------------------------------------------------------
 def test_record_dir_needs_the_recording_module(monkeypatch, tmp_path):
-    monkeypatch.setitem(sys.modules, "dualarm_qp.sessions.recording", None)  # as if it were missing
-    with pytest.raises(DualArmError, match="argument 'record_dir'.*dualarm_qp.sessions.recording"):
+    monkeypatch.setitem(sys.modules, "dualarm_qp.sessions.recorder", None)  # as if it were missing
+    with pytest.raises(DualArmError, match="argument 'record_dir'.*dualarm_qp.sessions.recorder"):
         make_loop(record_dir=tmp_path)
 
 
@@ -290,9 +290,9 @@ def test_record_dir_builds_a_session_recorder_with_the_meta(monkeypatch, tmp_pat
             super().__init__()
             made.update(path=path, meta=meta, rec=self)
 
-    module = types.ModuleType("dualarm_qp.sessions.recording")
+    module = types.ModuleType("dualarm_qp.sessions.recorder")
     module.SessionRecorder = SessionRecorder
-    monkeypatch.setitem(sys.modules, "dualarm_qp.sessions.recording", module)
+    monkeypatch.setitem(sys.modules, "dualarm_qp.sessions.recorder", module)
     loop = make_loop(record_dir=tmp_path, plant_options={}, rate=500.0)
     try:
         assert loop.recorder is made["rec"] and loop.ctrl is made["rec"].tape_obj
@@ -581,8 +581,8 @@ def test_teleop_cli_with_the_keyboard_on_a_pty():
 def test_teleop_cli_records_a_session_that_replays_bit_for_bit(tmp_path):
     """`dualarm-qp teleop --record DIR` with a device process: the session holds the inputs,
     and replaying it on the kinematic plant with the same options gives the same v."""
-    from dualarm_qp.sessions.export import export_scenario
-    from dualarm_qp.sessions.recording import load_session
+    from dualarm_qp.sessions.export_scenario import export_scenario
+    from dualarm_qp.sessions.reader import load_session
     from dualarm_qp.sessions.replay import replay
 
     out = tmp_path / "session"

@@ -982,7 +982,7 @@ def test_record_button_and_a_device_in_the_running_app(app, client):
     and the recording; the session replays bit for bit on the kinematic plant."""
     import re
 
-    from dualarm_qp.sessions.recording import load_session
+    from dualarm_qp.sessions.reader import load_session
     from dualarm_qp.sessions.replay import replay
     from dualarm_qp.teleop.input_client import InputClient
 

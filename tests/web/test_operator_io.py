@@ -15,7 +15,7 @@ import numpy as np
 import pinocchio as pin
 import pytest
 
-from dualarm_qp.sessions.recording import load_session
+from dualarm_qp.sessions.reader import load_session
 from dualarm_qp.sessions.replay import replay
 from dualarm_qp.teleop.input_client import InputClient
 from dualarm_qp.web.control_process import ControlLoop, ControlProcess
