@@ -380,6 +380,14 @@ def write_chunk(f: Any, chunk: dict, packer: msgpack.Packer) -> None:
 _K_SE3, _K_VEC, _K_PACKED, _K_PLAIN = "s", "a", "x", "v"
 
 
+def _plain(a: Any) -> bool:
+    # An int msgpack can encode, a string within the cap: anything else goes the packed way,
+    # to a marker, so that the writer thread never meets a value it cannot pack.
+    if type(a) is int:
+        return -(1 << 63) <= a < 1 << 64
+    return type(a) is str and len(a) <= MAX_RECORD_BYTES // 4
+
+
 def freeze_args(args: tuple) -> tuple[list, str]:
     """A command's arguments as msgpack-ready values and a kind letter each (a log's ``call``
     payload): a pose as its 4x4's bytes, a float64 vector as its bytes, None and scalars as
@@ -387,7 +395,7 @@ def freeze_args(args: tuple) -> tuple[list, str]:
     :data:`MAX_RECORD_BYTES`)."""
     out, kinds = [], []
     for a in args:
-        if a is None or type(a) in (float, int, bool, str):
+        if a is None or type(a) in (float, bool) or _plain(a):
             out.append(a)
             kinds.append(_K_PLAIN)
         elif isinstance(a, pin.SE3):
