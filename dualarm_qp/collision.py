@@ -33,6 +33,10 @@ root {1}) up to the body's joint, ``p_1`` the point in {1}, and ``Jb`` the base 
 :mod:`dualarm_qp.robot` (twist of {1} in the world). Base geometry moves with its base only.
 
 Frames: world {0}; everything returned is in world coordinates unless a name says otherwise.
+
+Three modules: this one (the configuration, the pair selection, the model's tick and the
+helpers viewers call), :mod:`dualarm_qp.collision_scene` (the scene model and its geometry's
+bookkeeping) and :mod:`dualarm_qp.collision_kernels` (the tick's compiled arithmetic).
 """
 
 from __future__ import annotations
@@ -46,107 +50,22 @@ from dataclasses import dataclass, replace
 import numpy as np
 import pinocchio as pin
 
+from dualarm_qp.collision_kernels import (
+    closest_under,
+    damper_rows,
+    robot_world_jacobian,
+    scene_configuration,
+    sphere_candidates,
+    sphere_gaps,
+)
+from dualarm_qp.collision_scene import GeomInfo, robot_scene, shape_of
 from dualarm_qp.errors import ConfigError, DualArmError
-from dualarm_qp.jit import kernel
-from dualarm_qp.lie import rotate_column
-from dualarm_qp.robot import base_columns
-from dualarm_qp.system import scatter_columns
+from dualarm_qp.robot import scatter_columns
 
 PREFIXES = ("A", "B")
 MAX_PAIRS = 1000  # collision rows a QP may have (a pair's row costs nv floats per tick)
 MAX_DISTANCE = 10.0  # m, the largest d_s / d_i: farther, every pair of links has a row
 CONFIG_KEYS = {"d_s", "d_i", "xi", "max_pairs", "self_collision", "allowed_pairs", "merge_bodies"}
-
-
-# -- per-tick kernels ----------------------------------------------------------------------------
-@kernel
-def scene_configuration(
-    q: np.ndarray, src: np.ndarray, dst: np.ndarray, yaw_src: np.ndarray, yaw_dst: np.ndarray,
-    out: np.ndarray,
-) -> None:  # fmt: skip
-    """The scene model's configuration from the system's q: ``out[dst] = q[src]``, and each
-    planar base joint's (cos, sin) of its yaw."""
-    for i in range(src.shape[0]):
-        out[dst[i]] = q[src[i]]
-    for i in range(yaw_src.shape[0]):
-        yaw = q[yaw_src[i]]
-        out[yaw_dst[i]] = math.cos(yaw)
-        out[yaw_dst[i] + 1] = math.sin(yaw)
-
-
-@kernel
-def closest_under(ds: np.ndarray, d_i: float, max_pairs: int) -> np.ndarray:
-    """Indices into ``ds`` of the (at most ``max_pairs``) distances below ``d_i``, closest
-    first."""
-    order = np.argsort(ds, kind="mergesort")
-    n = 0
-    while n < order.shape[0] and n < max_pairs and ds[order[n]] < d_i:
-        n += 1
-    return order[:n]
-
-
-@kernel
-def sphere_gaps(
-    centers: np.ndarray, i1: np.ndarray, i2: np.ndarray, rsum: np.ndarray, out: np.ndarray
-) -> None:
-    """``out[k]``: the gap between pair k's bounding spheres (centre distance minus both
-    radii), a lower bound of its distance."""
-    for k in range(i1.shape[0]):
-        a, b = i1[k], i2[k]
-        dx = centers[a, 0] - centers[b, 0]
-        dy = centers[a, 1] - centers[b, 1]
-        dz = centers[a, 2] - centers[b, 2]
-        out[k] = math.sqrt(dx * dx + dy * dy + dz * dz) - rsum[k]
-
-
-@kernel
-def sphere_candidates(gaps: np.ndarray, d_i: float, out: np.ndarray) -> int:
-    """Broad phase: the pairs whose sphere gap is below ``d_i`` into ``out[:n]``, in pair
-    order; returns n."""
-    n = 0
-    for k in range(gaps.shape[0]):
-        if gaps[k] < d_i:
-            out[n] = k
-            n += 1
-    return n
-
-
-@kernel
-def robot_world_jacobian(
-    code: int, H_w1: np.ndarray, x: float, y: float, yaw: float, J_joints: np.ndarray,
-    out: np.ndarray,
-) -> None:  # fmt: skip
-    """One robot's columns of the world twist ``[v_O; w]`` (world-origin reference) into
-    ``out`` (6, nv_robot): ``Ad(0T1) Ja`` for the arm, and for a mobile base its columns at the
-    world origin, i.e. with the lever ``O - (x, y)``."""
-    nb = out.shape[1] - J_joints.shape[1]
-    px, py, pz = H_w1[0, 3], H_w1[1, 3], H_w1[2, 3]
-    for k in range(J_joints.shape[1]):
-        u0, u1, u2 = rotate_column(H_w1, J_joints, 0, k)
-        w0, w1, w2 = rotate_column(H_w1, J_joints, 3, k)
-        out[0, nb + k] = u0 + py * w2 - pz * w1
-        out[1, nb + k] = u1 + pz * w0 - px * w2
-        out[2, nb + k] = u2 + px * w1 - py * w0
-        out[3, nb + k], out[4, nb + k], out[5, nb + k] = w0, w1, w2
-    if code != 0:
-        base_columns(code, out, math.cos(yaw), math.sin(yaw), -x, -y)
-
-
-@kernel
-def damper_rows(
-    normals: np.ndarray, points: np.ndarray, J: np.ndarray, mask_diff: np.ndarray,
-    active: np.ndarray, out: np.ndarray,
-) -> None:  # fmt: skip
-    """``out[r] = ([n; p x n]^T J) * mask_diff[active[r]]`` for each active pair r: its
-    ``d_dot`` row (see :meth:`CollisionModel.rows`)."""
-    for r in range(active.shape[0]):
-        n0, n1, n2 = normals[r, 0], normals[r, 1], normals[r, 2]
-        p0, p1, p2 = points[r, 0], points[r, 1], points[r, 2]
-        m0, m1, m2 = p1 * n2 - p2 * n1, p2 * n0 - p0 * n2, p0 * n1 - p1 * n0
-        pair = active[r]
-        for c in range(J.shape[1]):
-            val = n0 * J[0, c] + n1 * J[1, c] + n2 * J[2, c] + m0 * J[3, c] + m1 * J[4, c]
-            out[r, c] = (val + m2 * J[5, c]) * mask_diff[pair, c]
 
 
 # -- configuration -------------------------------------------------------------------------------
@@ -239,145 +158,6 @@ class Shape:
     placement: np.ndarray
 
 
-def _shape_of(geom) -> tuple[str, tuple[float, ...], float, np.ndarray]:
-    """(kind, size, bounding radius, bounding centre in the geometry frame)."""
-    import coal
-
-    zero = np.zeros(3)
-    if isinstance(geom, coal.Cylinder):
-        r, h = geom.radius, geom.halfLength
-        return "cylinder", (r, 2 * h), math.hypot(r, h), zero
-    if isinstance(geom, coal.Capsule):
-        r, h = geom.radius, geom.halfLength
-        return "capsule", (r, 2 * h), r + h, zero
-    if isinstance(geom, coal.Box):
-        half = np.asarray(geom.halfSide, float)
-        return "box", tuple(2 * half), float(np.linalg.norm(half)), zero
-    if isinstance(geom, coal.Sphere):
-        return "sphere", (geom.radius,), geom.radius, zero
-    geom.computeLocalAABB()
-    kind = "mesh" if "BVH" in type(geom).__name__ or "Convex" in type(geom).__name__ else "other"
-    return kind, (), float(geom.aabb_radius), np.array(geom.aabb_center, float)
-
-
-def _load_geometry(model: pin.Model, urdf) -> pin.GeometryModel:
-    """The URDF's collision geometry on ``model``, meshes as hulls (:mod:`dualarm_qp.geometry`);
-    a problem is a ConfigError naming the URDF and the key ``collision``."""
-    from dualarm_qp.geometry import collision_geometry
-    from dualarm_qp.urdf import Urdf
-
-    try:
-        return collision_geometry(model, urdf if isinstance(urdf, Urdf) else Urdf(urdf))[0]
-    except ConfigError as exc:
-        raise ConfigError(exc.file, "collision", f"cannot load collision geometry: {exc}") from None
-
-
-@dataclass
-class _Geom:
-    name: str  # link-level name
-    robot: int  # 0 = A, 1 = B
-    joint: int  # joint of the robot's own arm model; 0 = rigid with the base
-    on_base: bool  # a base geometry (from base_urdf)
-    edge: bool = False  # a vertical edge of a base's box (see _box_edges)
-    edged: bool = False  # a base's box with edge geometries of its own
-
-
-def _box_edges(geom, placement: pin.SE3) -> list[tuple[pin.SE3, object]]:
-    """The four vertical edges of a base's box as segments (coal capsules of radius 0), or
-    none if the geometry is not a box standing upright in its base frame.
-
-    Why: two bases' boxes facing each other flat are at their closest along a whole face, and
-    coal's one witness point on it is a corner one tick and the other corner the next. One
-    damper row linearised there sees a base's yaw as free (it swings the witness corner away)
-    while it swings the other corner in: the QP took that yaw, the witness switched, the QP
-    yawed back, and the pair closed 2 cm a second through a row that was met every tick. The
-    distance between two disjoint convex footprints is always reached at a corner of one of
-    them, so one row per edge of each box against the other box bounds every corner's
-    approach, each a smooth distance; their minimum is the boxes' distance.
-    """
-    import coal
-
-    if not isinstance(geom, coal.Box):
-        return []
-    if abs(placement.rotation[2, 2]) < 1.0 - 1e-9:
-        return []
-    hx, hy, hz = (float(h) for h in geom.halfSide)
-    return [
-        (placement * pin.SE3(np.eye(3), np.array([sx * hx, sy * hy, 0.0])), coal.Capsule(0.0, hz))
-        for sx, sy in ((1, 1), (-1, 1), (-1, -1), (1, -1))
-    ]
-
-
-def _planar_pose(x: float, y: float, yaw: float) -> pin.SE3:
-    return pin.SE3(pin.utils.rotate("z", yaw), np.array([x, y, 0.0]))
-
-
-def _robot_scene(
-    robot, prefix: str, info: dict[str, _Geom], index: int, merge: bool, base_geometry: bool = True
-):
-    """(model, geometry) of one robot: planar base joint (or fixed frame), arm at the mount.
-    ``base_geometry``: False for robot B's chain of a one-robot system (the base is A's)."""
-    base = pin.Model()
-    if robot.base.nq:
-        jb = base.addJoint(0, pin.JointModelPlanar(), pin.SE3.Identity(), f"{prefix}.base")
-        place = pin.SE3.Identity()
-    else:
-        jb, place = 0, _planar_pose(*robot.base.placement)
-    fid = base.addFrame(pin.Frame(f"{prefix}.base_frame", jb, 0, place, pin.FrameType.OP_FRAME))
-    base_geom = pin.GeometryModel()
-    if robot.base_urdf is not None and base_geometry:
-        bmodel = pin.buildModelFromUrdf(str(robot.base_urdf))
-        for g in _load_geometry(bmodel, robot.base_urdf).geometryObjects:
-            name = f"{prefix}.base/{g.name}"
-            info[name] = _Geom(f"{prefix}.base", index, 0, True)
-            base_geom.addGeometryObject(
-                pin.GeometryObject(name, jb, fid, place * g.placement, g.geometry)
-            )
-            for e, (pose, seg) in enumerate(_box_edges(g.geometry, g.placement)):
-                info[name].edged = True
-                ename = f"{name}#edge{e}"
-                info[ename] = _Geom(f"{prefix}.base", index, 0, True, edge=True)
-                base_geom.addGeometryObject(pin.GeometryObject(ename, jb, fid, place * pose, seg))
-    arm = pin.Model(robot.model)
-    for i in range(1, arm.njoints):
-        arm.names[i] = f"{prefix}.{arm.names[i]}"
-    seen = set()
-    for i, f in enumerate(arm.frames):
-        if f.name != "universe":
-            # appendModel looks frames up by name: a joint and a link of the same name would
-            # be two frames matching one name. The link (BODY) frame keeps it.
-            tag = "" if f.type == pin.BODY or f.name not in _dup_names(robot.model) else "#joint"
-            f.name = f"{prefix}.{f.name}{tag}"
-            if f.name in seen:
-                f.name = f"{f.name}#{i}"
-            seen.add(f.name)
-            arm.frames[i] = f
-    arm_geom = pin.GeometryModel()
-    for g in _robot_geometry(robot, merge).geometryObjects:
-        name = f"{prefix}.{g.name}"
-        link = robot.model.frames[g.parentFrame].name
-        info[name] = _Geom(f"{prefix}.{link}", index, int(g.parentJoint), False)
-        arm_geom.addGeometryObject(
-            pin.GeometryObject(name, g.parentJoint, g.parentFrame, g.placement, g.geometry)
-        )
-    return pin.appendModel(base, arm, base_geom, arm_geom, fid, robot.mount)
-
-
-def _dup_names(model: pin.Model) -> set[str]:
-    names = [f.name for f in model.frames]
-    return {n for n in names if names.count(n) > 1}
-
-
-def _robot_geometry(robot, merge: bool) -> pin.GeometryModel:
-    from dualarm_qp.geometry import merge_bodies
-
-    try:
-        gm = robot.collision_geometry()[0]
-    except ConfigError as exc:
-        raise ConfigError(exc.file, "collision", f"cannot load collision geometry: {exc}") from None
-    return merge_bodies(gm, robot.model) if merge else gm
-
-
 def _ancestors(model: pin.Model, j: int) -> set[int]:
     out = set()
     while j > 0:
@@ -407,18 +187,18 @@ class CollisionModel:
         self.system = system
         self.config = read_config(system) if config is None else config
         robots = (system.robot_a, system.robot_b)
-        info: dict[str, _Geom] = {}
+        info: dict[str, GeomInfo] = {}
         merge = self.config.merge_bodies
-        sa, ga = _robot_scene(robots[0], "A", info, 0, merge)
-        sb, gb = _robot_scene(robots[1], "B", info, 1, merge, not system.one_robot)
+        sa, ga = robot_scene(robots[0], "A", info, 0, merge)
+        sb, gb = robot_scene(robots[1], "B", info, 1, merge, not system.one_robot)
         self.scene, self.geom = pin.appendModel(sa, sb, ga, gb, 0, pin.SE3.Identity())
         self.scene_data = self.scene.createData()
         objs = self.geom.geometryObjects
         self.n_geom = n = len(objs)
         self.geoms = [info[o.name] for o in objs]
         self.names = [g.name for g in self.geoms]
-        shapes = [_shape_of(o.geometry) for o in objs]
-        # A box's edge rows (see _box_edges) are no shape to draw.
+        shapes = [shape_of(o.geometry) for o in objs]
+        # A box's edge rows (see box_edges) are no shape to draw.
         self.kinds = ["edge" if g.edge else s[0] for g, s in zip(self.geoms, shapes, strict=True)]
         self.sizes = [s[1] for s in shapes]
         self.radius = np.array([s[2] for s in shapes])
@@ -694,7 +474,7 @@ def select_pairs(cm: CollisionModel) -> tuple[list[Pair], list[Pair], dict[str, 
             gi, gj = geoms[i], geoms[j]
             if gi.edge or gj.edge:
                 # A base box's edges stand in for it against the other robot's base box only,
-                # and that box-box pair is replaced by them (see _box_edges); an edge is no
+                # and that box-box pair is replaced by them (see box_edges); an edge is no
                 # pair with anything else, not even a counted one.
                 other = gj if gi.edge else gi
                 if gi.robot == gj.robot or system.one_robot or other.edge or not other.on_base:

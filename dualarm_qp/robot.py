@@ -93,6 +93,16 @@ def base_columns(code: int, out: np.ndarray, c: float, s: float, lx: float, ly: 
 
 
 @kernel
+def scatter_columns(src: np.ndarray, cols: np.ndarray, dst: np.ndarray, row: int) -> None:
+    """``dst[row:row + 6, cols] = src``: a chain's whole-body Jacobian (6 rows) into its
+    columns of a system-wide one (the system's kinematics and the collision model both)."""
+    for k in range(cols.shape[0]):
+        c = cols[k]
+        for i in range(6):
+            dst[row + i, c] = src[i, k]
+
+
+@kernel
 def arm_root_pose(x: float, y: float, yaw: float, mount: np.ndarray, out: np.ndarray) -> None:
     """``0T1 = (x, y, yaw) * mount``: the arm root in the world for a base at ``(x, y, yaw)``."""
     c, s = math.cos(yaw), math.sin(yaw)

@@ -24,7 +24,7 @@ import pinocchio as pin
 from dualarm_qp.errors import DualArmError, check_vector
 from dualarm_qp.jit import kernel
 from dualarm_qp.lie import inv_mul, rotate_column
-from dualarm_qp.robot import Robot, RobotState
+from dualarm_qp.robot import Robot, RobotState, scatter_columns
 from dualarm_qp.spatial import shift_rotate_matrix
 
 FORMS = ("exact", "paper", "no_wrench")
@@ -476,15 +476,6 @@ def relative_jacobian_into(
         return out
     exact_relative_jacobian(kin.a.H_we, kin.H23, kin.W, out)
     return out
-
-
-@kernel
-def scatter_columns(src: np.ndarray, cols: np.ndarray, dst: np.ndarray, row: int) -> None:
-    """``dst[row:row + 6, cols] = src``: a chain's whole-body Jacobian into its columns."""
-    for k in range(cols.shape[0]):
-        c = cols[k]
-        for i in range(6):
-            dst[row + i, c] = src[i, k]
 
 
 @kernel

@@ -467,7 +467,7 @@ def test_strict_hierarchy_keeps_the_distance(systems):
 
 
 def test_broad_phase_and_selection_kernels_match_plain_numpy(systems, rng):
-    from dualarm_qp.collision import closest_under
+    from dualarm_qp.collision_kernels import closest_under
 
     system = systems["dual_ur5_omni", "omni"]
     cm = dq.Controller(system).collision.model

@@ -5,7 +5,7 @@ free bases. The bases' boxes met face to face; coal's one witness point on the f
 corner to corner from tick to tick, the one damper row linearised there saw a yaw as free, and
 the QP yawed the bases back and forth (+0.3 / -0.3 rad/s) while the pair closed to 60 mm of
 penetration against d_s = 20 mm, every tick ``ok``. Now each box's vertical edges get rows
-against the other box (:func:`dualarm_qp.collision._box_edges`), and a tick that finds a pair
+against the other box (:func:`dualarm_qp.collision_scene.box_edges`), and a tick that finds a pair
 inside d_s by more than a millimetre says so (``collision_breach``).
 """
 
