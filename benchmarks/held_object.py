@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from dualarm_qp.control.trajectory import imposed_velocities
-from dualarm_qp.plants.plant import make_plant
+from dualarm_qp.plants.registry import make_plant
 from dualarm_qp.tools.plots import _figure, _save
 from dualarm_qp.tools.scenario import Scenario
 

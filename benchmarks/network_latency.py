@@ -174,7 +174,7 @@ FAULT_JOINT = "A.joint2"
 
 def check_cost(args) -> dict:
     """CPU us per call of the plausibility layer (see the module docstring)."""
-    from dualarm_qp.plants.plant import StateCheck
+    from dualarm_qp.plants.state_check import StateCheck
 
     out = {}
     for base in ("fixed", "omni"):

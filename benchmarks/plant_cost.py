@@ -16,7 +16,7 @@ import time
 import numpy as np
 
 import dualarm_qp as dq
-from dualarm_qp.plants.plant import make_plant
+from dualarm_qp.plants.registry import make_plant
 
 DT = 1e-3
 

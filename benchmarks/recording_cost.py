@@ -37,7 +37,7 @@ import pinocchio as pin
 
 os.environ.setdefault("DUALARM_TICK_BUDGET", "none")
 
-from dualarm_qp.plants.plant import KinematicPlant
+from dualarm_qp.plants.kinematic import KinematicPlant
 from dualarm_qp.preset import load_system
 from dualarm_qp.sessions import recording
 from dualarm_qp.sessions.recording import SessionRecorder, chunk_body, load_session, unpack

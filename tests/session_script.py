@@ -28,7 +28,7 @@ import pinocchio as pin
 os.environ.setdefault("DUALARM_TICK_BUDGET", "none")
 
 from dualarm_qp.control.goal_interpolator import GoalInterpolator
-from dualarm_qp.plants.plant import KinematicPlant
+from dualarm_qp.plants.kinematic import KinematicPlant
 from dualarm_qp.preset import load_system
 from dualarm_qp.sessions.recording import SessionRecorder
 from dualarm_qp.teleop import options as teleop

@@ -61,6 +61,9 @@ def test_mkdocs_build_strict(tmp_path):
 ALL_MODULES = ("dualarm_qp", "dualarm_qp.control.tasks", "dualarm_qp.control.limits")
 CLASS_MODULES = (
     "dualarm_qp.plants.plant",
+    "dualarm_qp.plants.registry",
+    "dualarm_qp.plants.kinematic",
+    "dualarm_qp.plants.state_check",
     "dualarm_qp.plants.mujoco",
     "dualarm_qp.plants.network",
     "dualarm_qp.teleop.options",

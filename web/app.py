@@ -138,7 +138,7 @@ class WebApp:
         where the panel's Record button puts sessions (default: ``record``, else
         ``runs/sessions``)."""
         import dualarm_qp as dq
-        from dualarm_qp.plants.plant import PLANTS
+        from dualarm_qp.plants.registry import PLANTS
         from dualarm_qp.transport.protocol import require_token_off_loopback, resolve_token
 
         self.io: dict = {"record": None}

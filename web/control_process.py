@@ -386,7 +386,7 @@ class ControlLoop:
         """The plant for ``system``, put at ``q`` unless ``carry``. A system of the same shape
         (a rebuild for a new solver or hierarchy) keeps its plant: the physics, or the
         driver's connection, carry on; another shape (a new base type) gets a new one."""
-        from dualarm_qp.plants.plant import make_plant
+        from dualarm_qp.plants.registry import make_plant
 
         shape = (system.name, system.base_types, tuple(system.velocity_names), system.nq)
         old = self.plant
@@ -1033,7 +1033,7 @@ class ControlProcess:
         plant_options: dict | None = None,
         io: dict | None = None,
     ):
-        from dualarm_qp.plants.plant import PLANTS
+        from dualarm_qp.plants.registry import PLANTS
 
         self.io = dict(io or {})  # the input stream and recording options (ControlLoop)
 

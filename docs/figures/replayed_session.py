@@ -25,7 +25,7 @@ import pinocchio as pin
 os.environ.setdefault("DUALARM_TICK_BUDGET", "none")  # offline: no deadline, as replay runs
 
 from dualarm_qp.control.goal_interpolator import GoalInterpolator
-from dualarm_qp.plants.plant import KinematicPlant
+from dualarm_qp.plants.kinematic import KinematicPlant
 from dualarm_qp.preset import load_system
 from dualarm_qp.sessions.recording import SessionRecorder, load_session
 from dualarm_qp.sessions.replay import replay, replay_plot

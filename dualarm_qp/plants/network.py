@@ -15,7 +15,7 @@ Safety rules this side enforces:
   loopback. Messages that fail any check (frames, MAC, msgpack, type, version, schema, names,
   NaN/inf, driver session, duplicate or out-of-order seq) are dropped and counted in
   :attr:`NetworkPlant.dropped`, never applied.
-- Plausibility (:class:`~dualarm_qp.plants.plant.StateCheck`): a state of the driver's session
+- Plausibility (:class:`~dualarm_qp.plants.state_check.StateCheck`): a state of the driver's session
   that is broken (wrong length, NaN), goes back in time, is far past a joint limit, jumps
   further than the velocity limits allow, or moves otherwise than commanded (a frozen
   encoder, drift) sets :attr:`fault` naming the kind, is never applied, and no later state is
@@ -53,7 +53,8 @@ import time
 import numpy as np
 
 from dualarm_qp.errors import DualArmError
-from dualarm_qp.plants.plant import Plant, StateCheck
+from dualarm_qp.plants.plant import Plant
+from dualarm_qp.plants.state_check import StateCheck
 from dualarm_qp.transport import protocol as proto
 from dualarm_qp.transport.budget import WIRE_BUDGET, BudgetedSocket
 from dualarm_qp.transport.protocol import Dropped
@@ -96,8 +97,8 @@ class NetworkPlant(Plant):
     - ``reset_tolerance``: rad or m, how far the measured configuration may be from the one
       :meth:`reset` asks for, per entry (default 0.05);
     - ``latency_samples``: length of the round-trip ring buffer (default 10000);
-    - the plausibility of the states (:class:`~dualarm_qp.plants.plant.StateCheck`, where the rules
-      and the defaults' reasons are): ``jump_margin`` (s, default 0.02), ``limit_margin``
+    - the plausibility of the states (:class:`~dualarm_qp.plants.state_check.StateCheck`, where
+      the rules and the defaults' reasons are): ``jump_margin`` (s, default 0.02), ``limit_margin``
       (rad or m, 0.1), ``motion_window`` (s, 0.2), ``motion_tolerance`` (rad or m, 0.01),
       ``motion_relative`` (0.5).
 
@@ -292,8 +293,8 @@ class NetworkPlant(Plant):
 
     @property
     def implausible(self) -> dict[str, int]:
-        """States found implausible since construction, by kind (:data:`~dualarm_qp.plants.plant.
-        IMPLAUSIBLE`); none was applied, and each faulted the plant."""
+        """States found implausible since construction, by kind (:data:`~dualarm_qp.plants.
+        state_check.IMPLAUSIBLE`); none was applied, and each faulted the plant."""
         return dict(self.check.rejected)
 
     @property

@@ -225,8 +225,8 @@ def replay(
     """Re-run ``session`` (a :class:`Session` or its path), see the module docstring.
 
     Args:
-        plant: a plant name (:data:`~dualarm_qp.plants.plant.PLANTS`); default the recorded one (but
-            a session recorded on the network plant replays on the kinematic one).
+        plant: a plant name (:data:`~dualarm_qp.plants.registry.PLANTS`); default the recorded
+            one (but a session recorded on the network plant replays on the kinematic one).
         plant_options: merged over the recorded plant's options if it is the same plant,
             else the new plant's options.
         base: replay with this base type for both robots (default the recorded one).
@@ -235,7 +235,7 @@ def replay(
         replay_timeouts: replay the recorded ``solver_timeout`` ticks as timeouts.
         progress: ``progress(tick, ticks)`` every 500 ticks.
     """
-    from dualarm_qp.plants.plant import make_plant
+    from dualarm_qp.plants.registry import make_plant
 
     if not isinstance(session, Session):
         session = load_session(session)
@@ -536,7 +536,7 @@ def replay_plot(
 
 def main(args) -> int:
     """``dualarm-qp replay`` (see the module docstring)."""
-    from dualarm_qp.plants.plant import check_plant_available
+    from dualarm_qp.plants.registry import check_plant_available
     from dualarm_qp.tools.cli import plant_options
     from dualarm_qp.tools.playback import write_json_atomic
 

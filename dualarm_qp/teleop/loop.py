@@ -108,7 +108,7 @@ class TeleopLoop:
         base: override both bases (``fixed``, ``omni``, ``diff_drive``), None: the preset's.
         rate: Hz, 1 to 10000.
         plant: ``kinematic``, ``mujoco`` or ``network``
-        (:func:`~dualarm_qp.plants.plant.make_plant`),
+        (:func:`~dualarm_qp.plants.registry.make_plant`),
             with ``plant_options``.
         options: the controller's :class:`~dualarm_qp.teleop.options.TeleopOptions`.
         input_host: where :class:`~dualarm_qp.teleop.input_stream.InputServer` binds (loopback by
@@ -143,7 +143,7 @@ class TeleopLoop:
         status: Callable[[str], None] | None = None,
     ):
         import dualarm_qp as dq
-        from dualarm_qp.plants.plant import make_plant
+        from dualarm_qp.plants.registry import make_plant
 
         if not isinstance(rate, (int, float)) or not 1.0 <= rate <= 10000.0:
             raise DualArmError(f"argument 'rate' must be a number of Hz in [1, 10000], got {rate}")

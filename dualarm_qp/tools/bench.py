@@ -58,7 +58,7 @@ from dualarm_qp.control.tasks import (
     RelativePoseTask,
 )
 from dualarm_qp.errors import DualArmError
-from dualarm_qp.plants.plant import KinematicPlant
+from dualarm_qp.plants.kinematic import KinematicPlant
 from dualarm_qp.preset import load_system
 from dualarm_qp.robot import Robot, make_base
 from dualarm_qp.system import DualArmSystem

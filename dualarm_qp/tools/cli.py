@@ -12,7 +12,7 @@ import sys
 
 from dualarm_qp import __version__
 from dualarm_qp.errors import DualArmError
-from dualarm_qp.plants.plant import PLANTS
+from dualarm_qp.plants.registry import PLANTS
 
 
 class HelpFormatter(argparse.HelpFormatter):

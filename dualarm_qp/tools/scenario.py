@@ -12,7 +12,7 @@ naming the file, the key and what was expected. The format (every key optional u
     dt = 0.001                      # s, control period (required)
     duration = 10.0                 # s (required)
 
-    plant = "kinematic"             # kinematic | mujoco | network (dualarm_qp.plants.plant)
+    plant = "kinematic"             # kinematic | mujoco | network (dualarm_qp.plants.registry)
     [plant_options]                 # keyword arguments of the plant, e.g. servo_hz = 20.0
     [object]                        # a box both hands hold (plant = "mujoco" only)
     mass = 1.0                      # kg
@@ -345,7 +345,7 @@ class Scenario:
     initial_q: np.ndarray | None = None
     settle: bool = False
     metrics_window: tuple[float, float] | None = None
-    plant: str = "kinematic"  # kinematic | mujoco | network (dualarm_qp.plants.plant)
+    plant: str = "kinematic"  # kinematic | mujoco | network (dualarm_qp.plants.registry)
     plant_options: dict = field(default_factory=dict)
     held_object: dict | None = None  # {"mass", "size"}: a box both hands hold (mujoco)
 
@@ -378,9 +378,9 @@ class Scenario:
         plant_options: dict | None = None,
     ) -> ScenarioResult:
         """Play every variant (or the named ones); ``progress(variant, tick, ticks)`` is called
-        every 100 ticks. ``plant`` overrides the file's (:data:`dualarm_qp.plants.plant.PLANTS`; the
-        file's ``[plant_options]`` then no longer apply), ``plant_options`` are merged over
-        them."""
+        every 100 ticks. ``plant`` overrides the file's
+        (:data:`dualarm_qp.plants.registry.PLANTS`; the file's ``[plant_options]`` then no
+        longer apply), ``plant_options`` are merged over them."""
         if plant is not None or plant_options is not None:
             return self.with_plant(plant, plant_options).run(variants, progress)
         if not self.ticks <= MAX_TICKS:  # also for a dt or duration changed after load()
@@ -413,7 +413,7 @@ class Scenario:
     def with_plant(self, plant: str | None = None, options: dict | None = None) -> Scenario:
         """This scenario on another plant (its ``[plant_options]`` dropped) and/or with
         ``options`` merged over the plant options."""
-        from dualarm_qp.plants.plant import PLANTS
+        from dualarm_qp.plants.registry import PLANTS
 
         new = self.plant if plant is None else plant
         if new not in PLANTS:
@@ -467,7 +467,7 @@ class Scenario:
 
     def make_plant(self):
         """A fresh plant of this scenario's kind (and its held object, if any)."""
-        from dualarm_qp.plants.plant import make_plant
+        from dualarm_qp.plants.registry import make_plant
 
         options = dict(self.plant_options)
         if self.held_object is not None:
@@ -1016,7 +1016,8 @@ def load_scenario(path: str | Path) -> Scenario:
             except DualArmError as exc:
                 raise br.error(None, str(exc)) from None
 
-    from dualarm_qp.plants.plant import GRASP_STIFFNESS, GRASPS, PLANTS
+    from dualarm_qp.plants.plant import GRASP_STIFFNESS, GRASPS
+    from dualarm_qp.plants.registry import PLANTS
 
     plant = top.string("plant", "kinematic", choices=PLANTS)
     plant_options = top.raw("plant_options", {})

@@ -22,7 +22,7 @@ gigabyte. :class:`MessageBudget` closes that class at four depths, cheapest firs
 
 The network plant's per-tick drain keeps a budget of its own on top (at most
 ``DRAIN_MAX`` states and half a tick of CPU time, the states checked as one batch by
-:class:`dualarm_qp.plants.plant.StateCheck`); its socket limits, decoder limits and reset drain are
+:class:`dualarm_qp.plants.state_check.StateCheck`); its socket limits, decoder limits and reset drain are
 these.
 
 Each drop is counted by its reason by the receiver that owns the socket (the reasons

@@ -9,7 +9,7 @@ import pytest
 import dualarm_qp as dq
 from dualarm_qp.control.controller import Controller
 from dualarm_qp.errors import ConfigError, DualArmError
-from dualarm_qp.plants.plant import make_plant
+from dualarm_qp.plants.registry import make_plant
 from dualarm_qp.resources import scenarios_dir
 from dualarm_qp.robot import BASE_TYPES
 from dualarm_qp.tools.scenario import STATUSES, Scenario

@@ -31,7 +31,7 @@ import pytest
 import dualarm_qp
 from dualarm_qp.errors import ConfigError, DualArmError
 from dualarm_qp.plants.network import NetworkPlant
-from dualarm_qp.plants.plant import make_plant
+from dualarm_qp.plants.registry import make_plant
 from dualarm_qp.preset import load_system
 from dualarm_qp.tools.scenario import STATUSES, Scenario
 from dualarm_qp.transport import protocol as proto

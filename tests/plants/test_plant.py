@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 
 from dualarm_qp.errors import ConfigError, DualArmError
-from dualarm_qp.plants.plant import PLANTS, KinematicPlant, make_plant
+from dualarm_qp.plants.kinematic import KinematicPlant
+from dualarm_qp.plants.registry import PLANTS, make_plant
 from dualarm_qp.preset import load_system
 from dualarm_qp.resources import scenarios_dir
 from dualarm_qp.tools.scenario import STATUSES, Scenario, imposed_velocities

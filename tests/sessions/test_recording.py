@@ -18,7 +18,7 @@ import pinocchio as pin
 import pytest
 
 from dualarm_qp.errors import ConfigError, DualArmError
-from dualarm_qp.plants.plant import KinematicPlant
+from dualarm_qp.plants.kinematic import KinematicPlant
 from dualarm_qp.preset import load_system
 from dualarm_qp.sessions.recording import (
     STOP,

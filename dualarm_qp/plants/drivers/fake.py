@@ -19,8 +19,8 @@ keeps the token out of ``ps``), and then, every ``1 / --rate`` seconds of its ow
    on its last command. The fake robot stops at once; a real driver would decelerate within
    its limits. The state says so (``hold``);
 3. clips the command to the system's velocity limits (counted: ``clipped``, the plant's
-   ``saturations``), steps the simulation (:func:`dualarm_qp.plants.plant.make_plant` of ``--sim``)
-   and publishes the state.
+   ``saturations``), steps the simulation (:func:`dualarm_qp.plants.registry.make_plant` of
+   ``--sim``) and publishes the state.
 
 A command is valid only if it echoes a state of this driver's session younger than the
 command timeout: commands computed from an old state, and replays, are dropped (``stale``).
@@ -419,7 +419,7 @@ def _parse_q(text: str) -> list[float]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from dualarm_qp.plants.plant import make_plant
+    from dualarm_qp.plants.registry import make_plant
     from dualarm_qp.preset import DEFAULT_PRESET, load_system
     from dualarm_qp.robot import BASE_TYPES
 
