@@ -3,11 +3,19 @@
 from __future__ import annotations
 
 import os
+import site
 import subprocess
 import sys
+import sysconfig
+import time
 from pathlib import Path
 
 from dualarm_qp.source_tree import SourceTreeFinder, install
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pragma: no cover
+    import tomli as tomllib
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -52,3 +60,105 @@ def test_the_finder_maps_web_only_in_a_checkout(tmp_path, monkeypatch):
     assert install(tmp_path / "dualarm_qp") and not install(tmp_path / "dualarm_qp")  # once
     (tmp_path / "dualarm_qp" / "web").mkdir()  # a wheel: web inside the package
     assert not install(tmp_path / "dualarm_qp")
+
+
+def _build_requirements_present() -> str | None:
+    """None if this environment can build the wheel offline, else what it lacks."""
+    try:
+        import setuptools
+        import wheel  # noqa: F401
+    except ImportError as exc:
+        return f"{exc.name} is not installed"
+    if int(setuptools.__version__.split(".")[0]) < 77:
+        return f"setuptools {setuptools.__version__} < 77"
+    return None
+
+
+def test_a_fresh_clone_installed_without_editable_runs_from_its_root(tmp_path):
+    """The README's install, in a clone of the committed tree: ``git clone``, a venv, ``pip
+    install --no-deps .`` (a wheel, not editable), then from the clone's root
+    ``python -m dualarm_qp --version`` and ``import dualarm_qp.web``. Python puts the root
+    first on the path, so the clone's own source tree is what imports, and dualarm_qp.web must
+    come from its web/ (dualarm_qp.source_tree); the wheel must hold every package pyproject
+    lists, and pyproject must list every package folder.
+
+    Offline: the build uses this environment's setuptools and wheel (``--no-build-isolation``,
+    ``--no-index``; the ``test`` extra installs them), and the venv sees this environment's
+    packages through a ``.pth`` file (its dependencies; the project itself comes from the
+    clone)."""
+    missing = _build_requirements_present()
+    assert missing is None, (
+        f"the fresh-clone test builds offline with this environment's build backend, and "
+        f"{missing}: pip install 'setuptools>=77' wheel (the test extra lists both)"
+    )
+    t0 = time.monotonic()
+    clone, venv = tmp_path / "clone", tmp_path / "venv"
+    env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "PYTHONHOME")}
+    env["PIP_NO_INDEX"] = "1"  # nothing from the network
+    env["PIP_DISABLE_PIP_VERSION_CHECK"] = "1"
+
+    def run(*cmd, cwd=tmp_path, timeout=120):
+        out = subprocess.run(
+            [str(c) for c in cmd], cwd=cwd, env=env, capture_output=True, text=True, timeout=timeout
+        )
+        assert out.returncode == 0, f"{' '.join(map(str, cmd))}:\n{out.stdout}\n{out.stderr}"
+        return out.stdout
+
+    run("git", "clone", "-q", "--no-hardlinks", ROOT, clone)
+    run(sys.executable, "-m", "venv", "--system-site-packages", "--without-pip", venv)
+    py = venv / ("Scripts/python.exe" if os.name == "nt" else "bin/python")
+    purelib = Path(
+        run(py, "-c", "import sysconfig; print(sysconfig.get_paths()['purelib'])").strip()
+    )
+    # This environment's packages (the dependencies, pip, the build backend) after the venv's
+    # own: a .pth line is appended when the venv's site folder is read, before the system's.
+    ours = [
+        p for p in (*site.getsitepackages(), sysconfig.get_paths()["purelib"]) if Path(p).is_dir()
+    ]
+    (purelib / "_outer_environment.pth").write_text("\n".join(dict.fromkeys(ours)) + "\n")
+    run(
+        py,
+        "-m",
+        "pip",
+        "install",
+        "-q",
+        "--no-deps",
+        "--no-build-isolation",
+        ".",
+        cwd=clone,
+        timeout=300,
+    )
+
+    # The wheel holds every package pyproject lists, and nothing is left out of pyproject.
+    meta = tomllib.loads((clone / "pyproject.toml").read_text())["tool"]["setuptools"]
+    listed = set(meta["packages"])
+    for pkg in sorted(listed):
+        assert (purelib / Path(*pkg.split(".")) / "__init__.py").is_file(), f"{pkg} not installed"
+    mapped = meta["package-dir"]
+    for init in sorted((clone / "dualarm_qp").rglob("__init__.py")):
+        pkg = ".".join(init.parent.relative_to(clone).parts)
+        assert pkg in listed, (
+            f"{init.parent.relative_to(clone)} is a package pyproject does not list"
+        )
+    for pkg, folder in mapped.items():
+        assert (clone / folder / "__init__.py").is_file(), (
+            f"package-dir {pkg} = {folder!r} is missing"
+        )
+
+    # From the clone's root: the clone's source tree imports, web/ included.
+    version = run(py, "-m", "dualarm_qp", "--version", cwd=clone)
+    assert version.startswith("dualarm-qp "), version
+    code = (
+        "import dualarm_qp, dualarm_qp.web, dualarm_qp.web.app, dualarm_qp.tools.cli; "
+        "print(dualarm_qp.__file__); print(dualarm_qp.web.__file__)"
+    )
+    pkg_file, web_file = run(py, "-c", code, cwd=clone).split()
+    assert Path(pkg_file).resolve() == (clone / "dualarm_qp" / "__init__.py").resolve()
+    assert Path(web_file).resolve() == (clone / "web" / "__init__.py").resolve()
+    # ... and away from it, the installed wheel (web inside the package).
+    installed = run(py, "-c", code, cwd=tmp_path).split()
+    assert Path(installed[0]).resolve() == (purelib / "dualarm_qp" / "__init__.py").resolve()
+    assert (
+        Path(installed[1]).resolve() == (purelib / "dualarm_qp" / "web" / "__init__.py").resolve()
+    )
+    print(f"fresh clone, venv, wheel and checks: {time.monotonic() - t0:.1f} s")
