@@ -129,21 +129,32 @@ def test_a_fresh_clone_installed_without_editable_runs_from_its_root(tmp_path):
         timeout=300,
     )
 
-    # The wheel holds every package pyproject lists, and nothing is left out of pyproject.
+    # The wheel holds every package pyproject lists (with its data files), and nothing is
+    # left out of pyproject.
     meta = tomllib.loads((clone / "pyproject.toml").read_text())["tool"]["setuptools"]
-    listed = set(meta["packages"])
+    listed, mapped = set(meta["packages"]), meta["package-dir"]
+
+    def source(pkg: str) -> Path:
+        parts = pkg.split(".")
+        for k in range(len(parts), 0, -1):
+            if ".".join(parts[:k]) in mapped:
+                return clone / mapped[".".join(parts[:k])] / Path(*parts[k:])
+        return clone / Path(*parts)
+
     for pkg in sorted(listed):
-        assert (purelib / Path(*pkg.split(".")) / "__init__.py").is_file(), f"{pkg} not installed"
-    mapped = meta["package-dir"]
+        src, dst = source(pkg), purelib / Path(*pkg.split("."))
+        assert src.is_dir(), f"pyproject lists {pkg}, but {src.relative_to(clone)} is missing"
+        for f in sorted(src.glob("*.py")):
+            assert (dst / f.name).is_file(), f"{pkg}: {f.name} is not in the wheel"
+    for pkg, patterns in meta.get("package-data", {}).items():
+        for pattern in patterns:
+            files = sorted(source(pkg).glob(pattern))
+            assert files, f"package-data {pkg} {pattern!r} matches nothing"
+            for f in files:
+                assert (purelib / Path(*pkg.split(".")) / f.name).is_file(), f"{f} not shipped"
     for init in sorted((clone / "dualarm_qp").rglob("__init__.py")):
         pkg = ".".join(init.parent.relative_to(clone).parts)
-        assert pkg in listed, (
-            f"{init.parent.relative_to(clone)} is a package pyproject does not list"
-        )
-    for pkg, folder in mapped.items():
-        assert (clone / folder / "__init__.py").is_file(), (
-            f"package-dir {pkg} = {folder!r} is missing"
-        )
+        assert pkg in listed, f"{init.parent.relative_to(clone)} is a package pyproject omits"
 
     # From the clone's root: the clone's source tree imports, web/ included.
     version = run(py, "-m", "dualarm_qp", "--version", cwd=clone)
