@@ -16,6 +16,7 @@ the failure to the first call, and the two modules cannot be understood (or spli
 from __future__ import annotations
 
 import ast
+import functools
 import sys
 from pathlib import Path
 
@@ -105,8 +106,9 @@ def imports_of(modname: str, path: Path, known: set[str]) -> set[str]:
     return out
 
 
+@functools.cache
 def import_graph() -> dict[str, set[str]]:
-    """Module -> the modules of ours it imports."""
+    """Module -> the modules of ours it imports (read once per test session; not mutated)."""
     mods = modules()
     known = set(mods)
     return {m: imports_of(m, p, known) for m, p in mods.items()}
