@@ -63,7 +63,7 @@ SPIN = 2e-4  # s: sleep until this close to a deadline, then spin (sleep oversho
 RATE_WINDOW = 0.5  # s over which rate_hz counts the valid states
 RESET_SEND_PERIOD = 0.005  # s between the zero commands reset sends while it waits
 # One drain takes at most this share of the tick in CPU time (and at least DRAIN_MIN_TIME s),
-# and at most proto.DRAIN_MAX messages; the rest wait for the next tick (counted in drain_cut).
+# and at most WIRE_BUDGET.max_per_poll messages; the rest wait for the next tick (drain_cut).
 DRAIN_SHARE = 0.5
 DRAIN_MIN_TIME = 1e-3
 RECONNECT_MS = 10  # after a lost connection (a driver restarting), try again this soon
@@ -193,15 +193,16 @@ class NetworkPlant(Plant):
         try:
             self._sub = self._socket(zmq.SUB)
             self._sub.setsockopt(zmq.SUBSCRIBE, b"")
-            # Latest wins: a deep queue would only hold old states and let a burst stall a
-            # drain; ZeroMQ drops what comes past it.
-            self._sub.setsockopt(zmq.RCVHWM, proto.RECEIVE_HWM)
             self._sub.setsockopt(zmq.RECONNECT_IVL, RECONNECT_MS)
-            # ZeroMQ drops a connection that sends a message over MAX_STATE_BYTES without a
-            # word; the monitor lets the plant count it (disconnects) and say so.
+            # ZeroMQ drops a connection that sends a message over WIRE_BUDGET.transport_bytes
+            # without a word; the monitor lets the plant count it (disconnects) and say so.
             self._mon = self._sub.get_monitor_socket(zmq.EVENT_DISCONNECTED)
             self._sub.connect(self.state_endpoint)
-            self._in = BudgetedSocket(self._sub, zmq, WIRE_BUDGET, self._rx.drop)
+            # CPU time of this thread, not the wall clock: a process descheduled mid-drain (a
+            # busy machine) has spent nothing, and must not fall behind the stream for it.
+            self._in = BudgetedSocket(
+                self._sub, zmq, WIRE_BUDGET, self._rx.drop, clock=time.thread_time
+            )
             self._pub = self._socket(zmq.PUB)
             # Commands are latest-wins: a queue of old ones would only arrive late.
             self._pub.setsockopt(zmq.SNDHWM, 16)
@@ -228,7 +229,6 @@ class NetworkPlant(Plant):
         self._latest_arrival = 0.0
         self.disconnects = 0  # the state connection dropped (e.g. an oversized message)
         self._disconnects_at_valid = 0
-        self.drain_cut = 0  # drains that stopped at their budget with messages left
         # Timing
         self._deadline = 0.0
         self.late_ticks = 0  # advance() found its deadline already past
@@ -246,7 +246,9 @@ class NetworkPlant(Plant):
         zmq = self._zmq
         s = self._ctx.socket(kind)
         s.setsockopt(zmq.LINGER, 0)
-        WIRE_BUDGET.configure(s, zmq)  # MAXMSGSIZE = proto.MAX_STATE_BYTES, RCVHWM
+        # MAXMSGSIZE and RCVHWM: latest wins, so a deep queue would only hold old states and
+        # let a burst stall a drain; ZeroMQ drops what comes past it.
+        WIRE_BUDGET.configure(s, zmq)
         if ":" in self.host.strip("[]"):
             s.setsockopt(zmq.IPV6, 1)
         return s
@@ -290,6 +292,12 @@ class NetworkPlant(Plant):
                 "max": float(lat.max()),
             }
         return out
+
+    @property
+    def drain_cut(self) -> int:
+        """Drains that stopped at their budget (messages or CPU time) with states still
+        queued, since construction; those states wait for the next tick."""
+        return self._in.cut
 
     @property
     def implausible(self) -> dict[str, int]:
@@ -458,22 +466,13 @@ class NetworkPlant(Plant):
         return c
 
     def _drain(self, dt: float) -> None:
-        """Every state that arrived, within a budget: at most proto.DRAIN_MAX messages and
-        DRAIN_SHARE of the tick (a flood waits for the next tick rather than stall this one)."""
-        zmq, rx, sub = self._zmq, self._rx, self._sub
-        # CPU time of this thread, not the wall clock: a process descheduled mid-drain (a
-        # busy machine) has spent nothing, and must not fall behind the stream for it.
-        t_end = time.thread_time() + max(DRAIN_MIN_TIME, DRAIN_SHARE * dt)
+        """Every state that arrived, within the wire budget (at most ``max_per_poll`` messages)
+        and DRAIN_SHARE of the tick in this thread's CPU time: a flood waits for the next tick
+        rather than stall this one."""
+        rx = self._rx
         batch: list[tuple[dict, object, float]] = []  # valid states, oldest first
         try:
-            for n in range(proto.DRAIN_MAX + 1):
-                if n == proto.DRAIN_MAX or (n and time.thread_time() > t_end):
-                    self.drain_cut += 1
-                    return
-                try:
-                    frames = sub.recv_multipart(zmq.NOBLOCK)
-                except zmq.Again:
-                    return
+            for frames in self._in.drain(seconds=max(DRAIN_MIN_TIME, DRAIN_SHARE * dt)):
                 try:
                     msg = rx.parse(frames)
                     if msg["session"] != rx.session:
@@ -593,7 +592,7 @@ class NetworkPlant(Plant):
         if cut:
             dropped += (
                 f"; the connection dropped {cut} times meanwhile (ZeroMQ drops a sender of a "
-                f"message over {proto.MAX_STATE_BYTES} bytes)"
+                f"message over {WIRE_BUDGET.transport_bytes} bytes)"
             )
         self.fault = (
             f"no valid state from the driver at {self.state_endpoint} for "

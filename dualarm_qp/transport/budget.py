@@ -20,10 +20,11 @@ gigabyte. :class:`MessageBudget` closes that class at four depths, cheapest firs
 4. the decoder: :meth:`MessageBudget.unpacker` bounds every string, binary, array and map
    length and the nesting depth (``depth``), so what survives the MAC is small and flat.
 
-The network plant's per-tick drain keeps a budget of its own on top (at most
-``DRAIN_MAX`` states and half a tick of CPU time, the states checked as one batch by
-:class:`dualarm_qp.plants.state_check.StateCheck`); its socket limits, decoder limits and reset drain are
-these.
+Every such receiver drains through :class:`BudgetedSocket`: the input stream's server, the fake
+driver, and the network plant, whose per-tick drain passes its own time budget (half a tick)
+on the clock of its own thread's CPU time (``clock``: a process descheduled mid-drain has spent
+nothing, and must not fall behind the stream for it). :attr:`BudgetedSocket.cut` counts the
+drains that stopped at the budget with messages still queued.
 
 Each drop is counted by its reason by the receiver that owns the socket (the reasons
 ``frames``, ``size`` and ``depth`` are in :data:`BUDGET_REASONS`), never applied.
@@ -37,7 +38,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from dualarm_qp.errors import DualArmError
-from dualarm_qp.transport.protocol import DRAIN_MAX, MAX_STATE_BYTES, RECEIVE_HWM, Dropped
+from dualarm_qp.transport.protocol import Dropped
 
 BUDGET_REASONS = ("frames", "size", "depth")
 
@@ -136,27 +137,43 @@ class BudgetedSocket:
 
     ``on_drop(Dropped)`` is called for each message the budget itself drops (``frames``,
     ``size``); :meth:`drain` yields the rest as lists of frames (bytes) for the caller's checks.
+    ``clock`` is the clock of the drain's deadlines (s; the monotonic clock unless the caller's
+    budget is in another, e.g. ``time.thread_time``). :attr:`cut` counts the drains that
+    stopped at their budget (messages or time) while a message was still queued.
     """
 
-    def __init__(self, sock, zmq, budget: MessageBudget, on_drop: Callable[[Dropped], None]):
+    def __init__(
+        self,
+        sock,
+        zmq,
+        budget: MessageBudget,
+        on_drop: Callable[[Dropped], None],
+        clock: Callable[[], float] = time.monotonic,
+    ):
         self.sock = sock
         self.budget = budget
         self.on_drop = on_drop
+        self.clock = clock
+        self.cut = 0
         self._zmq = zmq
         self._skipping = False  # inside an over-long multipart message, its rest is discarded
 
-    def drain(self, until: float | None = None) -> Iterator[list[bytes]]:
+    def drain(
+        self, until: float | None = None, seconds: float | None = None
+    ) -> Iterator[list[bytes]]:
         """The messages waiting, without blocking: at most ``max_per_poll`` of them (dropped
-        ones included) and none started after ``until`` or ``poll_seconds`` from now (the
-        monotonic clock), whichever is sooner."""
+        ones included) and none started after ``until`` or ``seconds`` (default
+        ``poll_seconds``) from now on :attr:`clock`, whichever is sooner. The time the caller
+        spends on each message yielded counts against the deadline."""
         b = self.budget
-        end = time.monotonic() + b.poll_seconds
+        end = self.clock() + (b.poll_seconds if seconds is None else seconds)
         if until is not None and until < end:
             end = until
-        zmq, sock = self._zmq, self.sock
+        zmq, sock, clock = self._zmq, self.sock, self.clock
         noblock, rcvmore = zmq.NOBLOCK, zmq.RCVMORE
         for _ in range(b.max_per_poll):
             if self._skipping and not self._skip(end):
+                self._count_cut()
                 return
             try:
                 first = sock.recv(noblock)
@@ -173,6 +190,7 @@ class BudgetedSocket:
                 self.on_drop(Dropped("frames", f"more than {b.frames} frames"))
                 self._skipping = True
                 if not self._skip(end):
+                    self._count_cut()
                     return
             elif len(frames) != b.frames:
                 self.on_drop(Dropped("frames", f"{len(frames)} frames, expected {b.frames}"))
@@ -181,8 +199,16 @@ class BudgetedSocket:
                 self.on_drop(Dropped("size", f"a {n}-byte frame, more than {b.max_bytes}"))
             else:
                 yield frames
-            if time.monotonic() >= end:
+            if clock() >= end:
+                self._count_cut()
                 return
+        self._count_cut()
+
+    def _count_cut(self) -> None:
+        """A drain stopped at its budget: a cut if a message (or a part of one) still waits."""
+        zmq = self._zmq
+        if self._skipping or self.sock.getsockopt(zmq.EVENTS) & zmq.POLLIN:
+            self.cut += 1
 
     def _skip(self, end: float) -> bool:
         """Discard the rest of an over-long multipart message; False if the deadline came
@@ -190,7 +216,7 @@ class BudgetedSocket:
         zmq, sock = self._zmq, self.sock
         while sock.getsockopt(zmq.RCVMORE):
             sock.recv(zmq.NOBLOCK)
-            if time.monotonic() >= end:
+            if self.clock() >= end:
                 return False
         self._skipping = False
         return True
@@ -199,12 +225,14 @@ class BudgetedSocket:
 # The input stream's budget: an input message is about 200 bytes (a pose, a few flags).
 INPUT_BUDGET = MessageBudget(max_bytes=2048, transport_bytes=16384)
 # The network plant's protocol (states to the plant, commands to a driver): a state of a few
-# hundred joints, names included, is a few tens of kB; the names lists are the long arrays.
+# hundred joints, names included, is a few tens of kB (300 joints pack to about 20 kB); the
+# names lists are the long arrays. Latest wins on both streams, so a queue of 64 holds only old
+# states, and a drain of 128 cannot hold a 1 kHz loop up for long.
 WIRE_BUDGET = MessageBudget(
-    max_bytes=MAX_STATE_BYTES,
-    transport_bytes=MAX_STATE_BYTES,  # ZeroMQ disconnects past it; the plant reconnects
-    hwm=RECEIVE_HWM,
-    max_per_poll=DRAIN_MAX,
+    max_bytes=1 << 16,
+    transport_bytes=1 << 16,  # ZeroMQ disconnects past it; the plant reconnects
+    hwm=64,
+    max_per_poll=128,
     poll_seconds=1e-3,
     max_str_len=4096,
     max_bin_len=4096,

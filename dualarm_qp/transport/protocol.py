@@ -28,17 +28,6 @@ DEFAULT_STATE_PORT = 5560
 DEFAULT_COMMAND_PORT = 5561
 TOKEN_ENV = "DUALARM_QP_TOKEN"  # a token from the environment stays out of `ps` and files
 MAC_SIZE = 32
-# A message bigger than this gets its sender disconnected by ZeroMQ before we parse it: a state
-# of a few hundred joints is a few kB, so nothing legitimate comes near.
-MAX_MESSAGE_BYTES = 1 << 20
-# The plant's and the drivers' own bound (states and commands): a state of 300 joints, names
-# included, packs to about 20 kB.
-MAX_STATE_BYTES = 1 << 16
-# How many messages a receiver's queue holds (ZMQ_RCVHWM; the newest win, older ones are lost)
-# and how many one drain takes at most: a burst cannot hold a loop up for long.
-RECEIVE_HWM = 64
-DRAIN_MAX = 128
-
 # Every reason a receiver drops a message, in the order the checks run.
 DROP_REASONS = (
     "frames",  # not exactly two frames

@@ -419,3 +419,88 @@ def test_static_checks_and_their_kinds(system):
 def test_bad_plausibility_options_are_named(system, option, value):
     with pytest.raises(DualArmError, match=option):
         NetworkPlant(system, **{option: value})
+
+
+# -- the wire budget: one drain for the plant, the driver and the input stream -----------------
+def _queue(n: int, extra: list | None = None):
+    """A PULL socket holding ``n`` valid two-frame messages (then ``extra``), on inproc."""
+    import zmq
+
+    ctx = zmq.Context()
+    pull, push = ctx.socket(zmq.PULL), ctx.socket(zmq.PUSH)
+    pull.bind("inproc://wire")
+    push.connect("inproc://wire")
+    for k in range(n):
+        push.send_multipart([b"%d" % k, b""])
+    for frames in extra or []:
+        push.send_multipart(frames)
+    deadline = time.monotonic() + 5.0
+    while not pull.poll(0) and time.monotonic() < deadline:
+        time.sleep(0.001)
+    return ctx, pull
+
+
+def test_a_drain_stops_at_its_count_and_counts_the_cut_only_with_messages_left():
+    import zmq
+
+    from dualarm_qp.transport.budget import WIRE_BUDGET, BudgetedSocket
+
+    n = 2 * WIRE_BUDGET.max_per_poll + 10
+    ctx, pull = _queue(n)
+    try:
+        drops = []
+        sock = BudgetedSocket(pull, zmq, WIRE_BUDGET, drops.append, clock=lambda: 0.0)
+        sizes = []
+        for _ in range(5):  # bounded: three drains empty it
+            time.sleep(0.01)  # inproc delivers the rest meanwhile
+            sizes.append(len(list(sock.drain())))
+        assert sizes[:3] == [WIRE_BUDGET.max_per_poll, WIRE_BUDGET.max_per_poll, 10]
+        assert sizes[3:] == [0, 0] and sock.cut == 2 and not drops
+    finally:
+        ctx.destroy(linger=0)
+
+
+def test_a_drain_keeps_to_its_deadline_on_the_callers_clock():
+    """The network plant drains on its thread's CPU time: the deadline is read from the clock
+    the socket was given, and the time spent on each message counts against it."""
+    import zmq
+
+    from dualarm_qp.transport.budget import WIRE_BUDGET, BudgetedSocket
+
+    ctx, pull = _queue(50, extra=[[b"x" * (WIRE_BUDGET.max_bytes + 1), b""]])
+    try:
+        ticks = iter(range(10_000))  # a clock that moves one second a reading
+        drops = []
+        sock = BudgetedSocket(pull, zmq, WIRE_BUDGET, drops.append, clock=lambda: next(ticks))
+        first = list(sock.drain(seconds=10.0))
+        assert len(first) == 10 and sock.cut == 1  # one reading per message, then stop
+        rest = list(sock.drain(seconds=1e6))
+        assert len(first) + len(rest) == 50 and sock.cut == 1  # emptied: no cut
+        assert [d.reason for d in drops] == ["size"]  # the budget's own checks still run
+    finally:
+        ctx.destroy(linger=0)
+
+
+def test_the_plants_receive_socket_takes_its_limits_from_the_wire_budget(system):
+    """One place for the state socket's limits: its queue, its largest message and the drain's
+    clock (this thread's CPU time) are the budget's, with nothing set beside it."""
+    import socket
+
+    import zmq
+
+    from dualarm_qp.transport.budget import WIRE_BUDGET
+
+    ports = []
+    for _ in range(2):  # nothing listens there: the plant connects, and the test only reads
+        with socket.socket() as s:
+            s.bind(("127.0.0.1", 0))
+            ports.append(s.getsockname()[1])
+    plant = NetworkPlant(system, state_port=ports[0], command_port=ports[1])
+    try:
+        sub = plant._in.sock
+        assert sub.getsockopt(zmq.RCVHWM) == WIRE_BUDGET.hwm
+        assert sub.getsockopt(zmq.MAXMSGSIZE) == WIRE_BUDGET.transport_bytes
+        assert plant._in.budget is WIRE_BUDGET and plant._in.clock is time.thread_time
+        assert plant.drain_cut == 0 and plant.stats()["drain_cut"] == 0
+    finally:
+        plant.close()

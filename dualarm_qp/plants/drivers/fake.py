@@ -165,7 +165,6 @@ class FakeDriver:
             self.state_endpoint = self._bind(self.pub, bind, state_port, "--state-port")
             self.sub = self._socket(zmq.SUB, bind)
             self.sub.setsockopt(zmq.SUBSCRIBE, b"")
-            self.sub.setsockopt(zmq.RCVHWM, proto.RECEIVE_HWM)
             self.command_endpoint = self._bind(self.sub, bind, command_port, "--command-port")
             self._in = BudgetedSocket(self.sub, zmq, WIRE_BUDGET, self.rx.drop)
         except BaseException:
@@ -185,7 +184,7 @@ class FakeDriver:
         zmq = self._zmq
         s = self.ctx.socket(kind)
         s.setsockopt(zmq.LINGER, 0)
-        WIRE_BUDGET.configure(s, zmq)  # MAXMSGSIZE = proto.MAX_STATE_BYTES, RCVHWM
+        WIRE_BUDGET.configure(s, zmq)  # MAXMSGSIZE and RCVHWM, the plant's
         if ":" in bind.strip("[]"):
             s.setsockopt(zmq.IPV6, 1)
         return s
