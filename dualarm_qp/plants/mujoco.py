@@ -4,7 +4,8 @@
 and steps it at 1-2 kHz under the controller's velocity commands. It needs the ``sim`` extra
 (``pip install dualarm-qp[sim]``, PyPI ``mujoco``).
 
-**Where the model comes from.** The bodies, joints, inertias and limits are the URDF's, read
+**Where the model comes from** (built by :mod:`dualarm_qp.plants.mujoco_model`; this module
+compiles and steps it). The bodies, joints, inertias and limits are the URDF's, read
 through the same Pinocchio model the controller uses (one per arm, or one tree for one robot
 with two arms): the chain the preset controls, every other joint locked at its preset value and
 folded into its parent body's inertia (``buildReducedModel``), re-rooted at ``root_link``.
@@ -78,6 +79,14 @@ import numpy as np
 import pinocchio as pin
 
 from dualarm_qp.errors import DualArmError
+from dualarm_qp.plants.mujoco_model import (
+    add_base,
+    add_object,
+    add_tree,
+    arm_joints,
+    quat,
+    tree_model,
+)
 from dualarm_qp.plants.plant import GRASP_STIFFNESS, GRASPS, Plant
 
 try:
@@ -118,44 +127,6 @@ def _positive(name: str, value, upper: float = math.inf) -> float:
     if not (0.0 < x < upper):
         raise DualArmError(f"argument '{name}' must be in (0, {upper:.4g}), got {value!r}")
     return x
-
-
-def _tree_model(chains) -> pin.Model:
-    """One Pinocchio model for the chains on one tree: a robot's arm model itself, or for one
-    robot with two arms the URDF with every joint locked that neither chain moves, re-rooted
-    like the chains (so their trunk is one set of bodies, each inertia counted once)."""
-    r0 = chains[0]
-    if len(chains) == 1:
-        return r0.model
-    from dualarm_qp.robot import _reroot
-
-    keep = set().union(*(c.joint_names for c in chains))
-    full = pin.buildModelFromXML(r0.source.kinematic_text())
-    values = {}
-    for c in chains:
-        values.update(c.locked)
-    q_ref = pin.neutral(full)
-    to_lock = []
-    for j in range(1, full.njoints):
-        if full.names[j] in keep:
-            continue
-        to_lock.append(j)
-        if full.nqs[j] == 1:
-            q_ref[full.idx_qs[j]] = values.get(full.names[j], 0.0)
-    model = pin.buildReducedModel(full, to_lock, q_ref) if to_lock else pin.Model(full)
-    if r0.root_link != r0.source.root:
-        _reroot(model, r0.T_root.inverse())
-    return model
-
-
-def _quat(R: np.ndarray) -> np.ndarray:
-    """MuJoCo's (w, x, y, z) of a rotation matrix."""
-    q = pin.Quaternion(R)
-    return np.array([q.w, q.x, q.y, q.z])
-
-
-def _yaw_quat(yaw: float) -> np.ndarray:
-    return np.array([math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2)])
 
 
 class MujocoPlant(Plant):
@@ -255,15 +226,14 @@ class MujocoPlant(Plant):
         if system.one_robot and not np.allclose(ra.mount_H, rb.mount_H):
             raise DualArmError("one robot with two arms: the two chains' mounts differ")
         self._bases = []  # (prefix, base, q slice, v slice)
-        self._arm_joints = []  # (mujoco joint name, q index, v index, velocity limit, effort)
         self._ee_sites = []  # (site name, body name, placement of the site in the body)
         bases = [(ra.base, system.q_base_a, system.v_base_a)]
         if not system.one_robot:
             bases.append((rb.base, system.q_base_b, system.v_base_b))
         for (prefix, chains), (base, qs, vs) in zip(trees, bases, strict=True):
-            root = self._add_base(spec, prefix, base, chains[0].mount)
-            model = _tree_model(chains)
-            bodies = self._add_tree(spec, root, prefix, model)
+            root = add_base(spec, prefix, base, chains[0].mount, self.base_mass)
+            model = tree_model(chains)
+            bodies = add_tree(spec, root, prefix, model, self.effort_scale, self.armature)
             for c, chain in zip(("A", "B"), (ra, rb), strict=True):
                 if chain not in chains:
                     continue
@@ -271,7 +241,7 @@ class MujocoPlant(Plant):
                 f = model.frames[fid]
                 self._ee_sites.append((c, bodies[f.parentJoint], f.placement))
             self._bases.append((prefix, base, qs, vs))
-        self._map_joints(trees)
+        self._arm_joints = arm_joints(system, self.effort_scale)
         names = system.velocity_names
         by_name = {names[iv]: n for n, _, iv, *_ in self._arm_joints}
         for n in unlimited:
@@ -284,7 +254,7 @@ class MujocoPlant(Plant):
             for n in by_name.values():
                 spec.joint(n).limited = mujoco.mjtLimited.mjLIMITED_FALSE
         if self.held is not None:
-            self._add_object(spec)
+            self._holders = add_object(spec, self.held, self._ee_sites, self.weld_timeconst)
         self.spec = spec
         try:
             self.model = spec.compile()
@@ -292,159 +262,6 @@ class MujocoPlant(Plant):
             raise DualArmError(f"MuJoCo could not compile {system.name}: {exc}") from None
         self.data = mujoco.MjData(self.model)
         self._index()
-
-    def _add_base(self, spec, prefix: str, base, mount: pin.SE3):
-        x, y, yaw = base.placement
-        body = spec.worldbody.add_body(name=f"{prefix}/base")
-        if base.nq:
-            body.mass = self.base_mass
-            izz = self.base_mass * (0.6**2 + 0.6**2) / 12.0
-            body.inertia = [izz / 2, izz / 2, izz]
-            for axis, kind, name in (
-                ([1, 0, 0], mujoco.mjtJoint.mjJNT_SLIDE, "x"),
-                ([0, 1, 0], mujoco.mjtJoint.mjJNT_SLIDE, "y"),
-                ([0, 0, 1], mujoco.mjtJoint.mjJNT_HINGE, "yaw"),
-            ):
-                body.add_joint(name=f"{prefix}/base_{name}", type=kind, axis=axis)
-            body.add_site(name=f"{prefix}/base_site")
-        else:
-            body.pos = [x, y, 0.0]
-            body.quat = _yaw_quat(yaw)
-            body.mass = self.base_mass
-            body.inertia = [1.0, 1.0, 1.0]
-        root = body.add_body(name=f"{prefix}/mount")
-        root.pos = mount.translation
-        root.quat = _quat(mount.rotation)
-        root.mass = 1e-4
-        root.inertia = [1e-8, 1e-8, 1e-8]
-        return root
-
-    def _add_tree(self, spec, root, prefix: str, model: pin.Model) -> dict[int, str]:
-        """The model's joints as bodies under ``root`` ({1}); returns joint id -> body name."""
-        data = model.createData()
-        pin.forwardKinematics(model, data, pin.neutral(model))
-        bodies = {0: root.name}
-        handles = {0: root}
-        for j in range(1, model.njoints):
-            if model.nqs[j] != 1 or model.nvs[j] != 1:
-                raise DualArmError(
-                    f"MuJoCo plant: joint '{model.names[j]}' is {model.joints[j].shortname()}; "
-                    "only 1-DoF revolute and prismatic joints are supported"
-                )
-            M = model.jointPlacements[j]
-            body = handles[model.parents[j]].add_body(name=f"{prefix}/{model.names[j]}")
-            body.pos = M.translation
-            body.quat = _quat(M.rotation)
-            inertia = model.inertias[j]
-            body.mass = max(inertia.mass, 1e-4)
-            body.ipos = inertia.lever
-            I = inertia.inertia
-            body.fullinertia = [I[0, 0], I[1, 1], I[2, 2], I[0, 1], I[0, 2], I[1, 2]]
-            body.explicitinertial = True
-            body.gravcomp = 1.0
-            S = np.asarray(data.joints[j].S).reshape(6)  # motion subspace, joint frame [v; w]
-            revolute = np.linalg.norm(S[3:]) > 0.5
-            axis = S[3:] if revolute else S[:3]
-            kind = mujoco.mjtJoint.mjJNT_HINGE if revolute else mujoco.mjtJoint.mjJNT_SLIDE
-            iq = model.idx_qs[j]
-            lo, hi = model.lowerPositionLimit[iq], model.upperPositionLimit[iq]
-            joint = body.add_joint(name=f"{prefix}/{model.names[j]}", type=kind, axis=axis)
-            if np.isfinite(lo) and np.isfinite(hi):
-                joint.limited = mujoco.mjtLimited.mjLIMITED_TRUE
-                joint.range = [lo, hi]
-            else:
-                joint.limited = mujoco.mjtLimited.mjLIMITED_FALSE
-            effort = model.effortLimit[model.idx_vs[j]] * self.effort_scale
-            if 0.0 < effort < np.inf:
-                joint.actfrclimited = mujoco.mjtLimited.mjLIMITED_TRUE
-                joint.actfrcrange = [-effort, effort]
-            joint.actgravcomp = True
-            joint.armature = self.armature
-            bodies[j] = body.name
-            handles[j] = body
-        return bodies
-
-    def _map_joints(self, trees) -> None:
-        system = self.system
-        ra, rb = system.robot_a, system.robot_b
-        seen = set()
-        for c, chain, qi, vi in (
-            ("A", ra, system.q_index_a, system.v_index_a),
-            ("B", rb, system.q_index_b, system.v_index_b),
-        ):
-            prefix = "R" if system.one_robot else c
-            nb, nvb = chain.base.nq, chain.base.nv
-            for k, name in enumerate(chain.joint_names):
-                iq, iv = int(qi[nb + k]), int(vi[nvb + k])
-                if iq in seen:
-                    continue  # a shared trunk joint: once
-                seen.add(iq)
-                jid = chain.model.getJointId(name)
-                self._arm_joints.append(
-                    (
-                        f"{prefix}/{name}",
-                        iq,
-                        iv,
-                        float(chain.model.velocityLimit[chain.model.idx_vs[jid]]),
-                        float(chain.model.effortLimit[chain.model.idx_vs[jid]]) * self.effort_scale,
-                    )
-                )
-
-    def _add_object(self, spec) -> None:
-        """The box, and what holds it: each hand's pad (a small body on three translational
-        springs and a rotational one, at the hand's end point) welded to the box; or, for a
-        rigid grasp, welds straight to the hands."""
-        held = self.held
-        m = held["mass"]
-        sx, sy, sz = held["size"]
-        box = spec.worldbody.add_body(name="object")
-        box.add_freejoint(name="object")
-        box.mass = m
-        box.inertia = [
-            m * (sy**2 + sz**2) / 12,
-            m * (sx**2 + sz**2) / 12,
-            m * (sx**2 + sy**2) / 12,
-        ]
-        box.explicitinertial = True
-        box.add_geom(type=mujoco.mjtGeom.mjGEOM_BOX, size=[sx / 2, sy / 2, sz / 2])
-        k_lin, k_rot = held["grasp_stiffness"]
-        # Critical damping of the box on the two pads' springs (each carries half the box).
-        b_lin = 2.0 * math.sqrt(k_lin * m / 2.0)
-        b_rot = 2.0 * math.sqrt(k_rot * min(box.inertia) / 2.0)
-        self._holders = {}
-        for c, body, placement in self._ee_sites:
-            holder = body
-            if held["grasp"] == "compliant":
-                pad = spec.body(body).add_body(name=f"pad_{c}")
-                pad.pos = placement.translation
-                pad.quat = _quat(placement.rotation)
-                # Gripper-sized: light enough not to matter, heavy enough that its springs stay
-                # well below the physics rate (sqrt(k/m) h < 0.2 at 2 kHz).
-                pad.mass = 0.2
-                pad.inertia = [2e-3, 2e-3, 2e-3]
-                pad.gravcomp = 1.0
-                for axis, name in (([1, 0, 0], "x"), ([0, 1, 0], "y"), ([0, 0, 1], "z")):
-                    pad.add_joint(
-                        name=f"pad_{c}_{name}",
-                        type=mujoco.mjtJoint.mjJNT_SLIDE,
-                        axis=axis,
-                        stiffness=k_lin,
-                        damping=b_lin,
-                    )
-                pad.add_joint(
-                    name=f"pad_{c}_rot",
-                    type=mujoco.mjtJoint.mjJNT_BALL,
-                    stiffness=k_rot,
-                    damping=b_rot,
-                )
-                holder = pad.name
-            self._holders[c] = holder
-            eq = spec.add_equality(name=f"hold_{c}")
-            eq.type = mujoco.mjtEq.mjEQ_WELD
-            eq.objtype = mujoco.mjtObj.mjOBJ_BODY
-            eq.name1 = "object"
-            eq.name2 = holder
-            eq.solref = [self.weld_timeconst, 1.0]
 
     def _index(self) -> None:
         m = self.model
@@ -597,7 +414,7 @@ class MujocoPlant(Plant):
         T_b, _, _ = self._site_pose("B")
         T_box = pin.SE3(T_a.rotation, 0.5 * (T_a.translation + T_b.translation))
         d.qpos[self._box_qadr : self._box_qadr + 3] = T_box.translation
-        d.qpos[self._box_qadr + 3 : self._box_qadr + 7] = _quat(T_box.rotation)
+        d.qpos[self._box_qadr + 3 : self._box_qadr + 7] = quat(T_box.rotation)
         for c, eq in zip("AB", self._welds, strict=True):
             b = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, self._holders[c])
             T_wb = pin.SE3(d.xmat[b].reshape(3, 3).copy(), d.xpos[b].copy())
@@ -606,7 +423,7 @@ class MujocoPlant(Plant):
             # (pos 3, quat 4), torque scale. Checked: the welds' residuals are 0 after this.
             m.eq_data[eq, 0:3] = 0.0
             m.eq_data[eq, 3:6] = T_rel.translation
-            m.eq_data[eq, 6:10] = _quat(T_rel.rotation)
+            m.eq_data[eq, 6:10] = quat(T_rel.rotation)
             m.eq_data[eq, 10] = 1.0
         mujoco.mj_forward(m, d)
 
