@@ -50,7 +50,7 @@ from dualarm_qp.control.limits import (
     JointVelocityLimit,
     Limit,
 )
-from dualarm_qp.control.qp import Problem
+from dualarm_qp.control.qp import Problem, clip_into, residual
 from dualarm_qp.control.solvers import FAILED, OK, SOLVER_CLASSES, TIMEOUT, QPSolver, make_solver
 from dualarm_qp.control.tasks import (
     BaseRegularizationTask,
@@ -62,7 +62,6 @@ from dualarm_qp.control.tasks import (
 )
 from dualarm_qp.control.tick_motion import SCHEMES, TickMotion
 from dualarm_qp.errors import DualArmError, check_vector
-from dualarm_qp.jit import kernel
 from dualarm_qp.system import FORMS, DualArmSystem
 
 HIERARCHIES = ("weighted", "strict", "eq18")
@@ -74,32 +73,6 @@ BREACH_TOLERANCE = 1e-3
 # tick, for at most HOLD_TICKS ticks in a row; then it stops (see Controller._deadline_hold).
 HOLD_DECAY = 0.8
 HOLD_TICKS = 10
-
-
-@kernel
-def clip_into(v: np.ndarray, lo: np.ndarray, hi: np.ndarray, out: np.ndarray) -> bool:
-    """``out = min(max(v, lo), hi)``; False if v has a non-finite entry."""
-    finite = True
-    for i in range(v.shape[0]):
-        x = v[i]
-        finite = finite and math.isfinite(x)
-        out[i] = min(max(x, lo[i]), hi[i])
-    return finite
-
-
-@kernel
-def residual(M: np.ndarray, r: np.ndarray, s: np.ndarray, v: np.ndarray) -> tuple[float, float]:
-    """``(max |M_i v - r_i| over the rows of non-zero weight, max |r_i|)``."""
-    res = 0.0
-    rmax = 0.0
-    for i in range(M.shape[0]):
-        rmax = max(rmax, abs(r[i]))
-        if s[i] > 0.0:
-            acc = -r[i]
-            for j in range(M.shape[1]):
-                acc += M[i, j] * v[j]
-            res = max(res, abs(acc))
-    return res, rmax
 
 
 def _error(task, k: int) -> float:

@@ -25,6 +25,8 @@ hard-row optimum.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from dualarm_qp.jit import kernel
@@ -340,3 +342,30 @@ class Problem:
                 lim.inequalities(kin, dt, self.C[sl], self.cl[sl], self.cu[sl])
                 row += lim.n_in
         self.soft.select(self.C, self.cl, self.cu, self.lo, self.hi)
+
+
+# -- the tick's checks of a solution, on the same rows and box ---------------------------------
+@kernel
+def clip_into(v: np.ndarray, lo: np.ndarray, hi: np.ndarray, out: np.ndarray) -> bool:
+    """``out = min(max(v, lo), hi)``; False if v has a non-finite entry."""
+    finite = True
+    for i in range(v.shape[0]):
+        x = v[i]
+        finite = finite and math.isfinite(x)
+        out[i] = min(max(x, lo[i]), hi[i])
+    return finite
+
+
+@kernel
+def residual(M: np.ndarray, r: np.ndarray, s: np.ndarray, v: np.ndarray) -> tuple[float, float]:
+    """``(max |M_i v - r_i| over the rows of non-zero weight, max |r_i|)``."""
+    res = 0.0
+    rmax = 0.0
+    for i in range(M.shape[0]):
+        rmax = max(rmax, abs(r[i]))
+        if s[i] > 0.0:
+            acc = -r[i]
+            for j in range(M.shape[1]):
+                acc += M[i, j] * v[j]
+            res = max(res, abs(acc))
+    return res, rmax
