@@ -222,6 +222,25 @@ def paths_into(graph: dict[str, set[str]], sources: set[str], banned) -> list[li
     return out
 
 
+def _tangle(graph: dict[str, set[str]], cycle: list[str]) -> list[str]:
+    """The other modules on some cycle through ``cycle[0]`` (its strongly connected component
+    less the path's modules)."""
+    start = cycle[0]
+
+    def reach(edges) -> set[str]:
+        seen, todo = {start}, [start]
+        while todo:
+            for w in edges(todo.pop()):
+                if w not in seen:
+                    seen.add(w)
+                    todo.append(w)
+        return seen
+
+    forward = reach(lambda u: graph[u])
+    backward = reach(lambda u: [v for v in graph if u in graph[v]])
+    return sorted((forward & backward) - set(cycle))
+
+
 def _under(name: str, *packages: str) -> bool:
     return any(name == p or name.startswith(p + ".") for p in packages)
 
@@ -252,6 +271,10 @@ def test_the_walk_sees_every_kind_of_import(tmp_path):
     graph = {"x": {"y"}, "y": {"z"}, "z": {"x", "w"}, "w": set(), "u": {"u2"}, "u2": {"u"}}
     assert cycles(graph) == [["u", "u2", "u"], ["x", "y", "z", "x"]]
     assert cycles({"x": {"y"}, "y": set()}) == []
+    layered = {"lib": {"mid"}, "mid": {"web.x"}, "web.x": set(), "ok": {"mid2"}, "mid2": set()}
+    assert paths_into(layered, {"lib", "ok"}, lambda m: m.startswith("web")) == [
+        ["lib", "mid", "web.x"]
+    ]
 
 
 def test_every_package_folder_is_walked():
@@ -270,8 +293,13 @@ def test_every_package_folder_is_walked():
 
 def test_no_import_cycle():
     """Every cycle in the package's import graph, each as a path ``a -> b -> ... -> a``."""
-    found = cycles(import_graph())
-    report = "\n".join(" -> ".join(c) for c in found)
+    graph = import_graph()
+    found = cycles(graph)
+    # Each path, and the whole tangle when more modules than the path's are in it.
+    report = "\n".join(
+        " -> ".join(c) + (f"   (with {', '.join(extra)})" if (extra := _tangle(graph, c)) else "")
+        for c in found
+    )
     assert not found, f"{len(found)} import cycle(s):\n{report}"
 
 
