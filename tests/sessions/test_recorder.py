@@ -16,7 +16,7 @@ import pinocchio as pin
 import pytest
 
 from dualarm_qp.errors import DualArmError
-from dualarm_qp.plants.plant import KinematicPlant
+from dualarm_qp.plants.kinematic import KinematicPlant
 from dualarm_qp.preset import load_system
 from dualarm_qp.sessions.format import STOP
 from dualarm_qp.sessions.reader import load_session
