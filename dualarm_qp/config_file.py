@@ -15,7 +15,7 @@ ConfigError` naming the file (and the key, where there is one), never a tracebac
   otherwise overflow where it is turned into a float), or with more digits than Python
   converts (4300);
 
-then the callers read each key typed and range-checked (:mod:`dualarm_qp.tools.scenario`,
+then the callers read each key typed and range-checked (:mod:`dualarm_qp.tools.scenario_file`,
 :mod:`dualarm_qp.preset`, :mod:`dualarm_qp.collision`), so that no count or duration in a file
 allocates beyond the caps written down there and in docs/scenarios.md.
 """

@@ -64,6 +64,7 @@ CLASS_MODULES = (
     "dualarm_qp.plants.mujoco",
     "dualarm_qp.plants.network",
     "dualarm_qp.teleop.options",
+    "dualarm_qp.tools.scenario_file",
     "dualarm_qp.tools.scenario",
     "dualarm_qp.teleop.input_stream",
     "dualarm_qp.teleop.input_client",

@@ -30,7 +30,7 @@ class ScenarioEntry:
 
 
 def _preset_path(file: Path, name: str) -> Path | None:
-    """The preset file a scenario names (as :mod:`dualarm_qp.tools.scenario` resolves it)."""
+    """The preset file a scenario names (as :mod:`dualarm_qp.tools.scenario_file` resolves it)."""
     from dualarm_qp.preset import resolve_preset
 
     try:

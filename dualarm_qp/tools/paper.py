@@ -32,7 +32,8 @@ from dualarm_qp.tools.playback import (
     progress_bar,
     write_json_atomic,
 )
-from dualarm_qp.tools.scenario import DT_RANGE, MAX_DURATION, MAX_TICKS, Scenario, ScenarioResult
+from dualarm_qp.tools.scenario import Scenario, ScenarioResult
+from dualarm_qp.tools.scenario_file import DT_RANGE, MAX_DURATION, MAX_TICKS
 
 SPEEDS = (0, 1, 3)
 # The paper's numbers (Section 3.2), mm: (with Psi, without Psi), "maximum RMS error".

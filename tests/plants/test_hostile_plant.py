@@ -34,7 +34,7 @@ from dualarm_qp.errors import DualArmError
 from dualarm_qp.plants.network import NetworkPlant
 from dualarm_qp.plants.plant import IMPLAUSIBLE, StateCheck
 from dualarm_qp.preset import load_system
-from dualarm_qp.tools.scenario import ControllerOptions
+from dualarm_qp.tools.scenario_file import ControllerOptions
 from dualarm_qp.transport import protocol as proto
 
 pytest.importorskip("msgpack")

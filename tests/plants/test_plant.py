@@ -5,11 +5,12 @@ import dataclasses
 import numpy as np
 import pytest
 
+from dualarm_qp.control.trajectory import imposed_velocities
 from dualarm_qp.errors import ConfigError, DualArmError
 from dualarm_qp.plants.plant import PLANTS, KinematicPlant, make_plant
 from dualarm_qp.preset import load_system
 from dualarm_qp.resources import scenarios_dir
-from dualarm_qp.tools.scenario import STATUSES, Scenario, imposed_velocities
+from dualarm_qp.tools.scenario import STATUSES, Scenario
 
 
 def _loop_before_plants(sc: Scenario, var):

@@ -11,7 +11,7 @@ from dualarm_qp.errors import ConfigError
 from dualarm_qp.preset import resolve_preset
 from dualarm_qp.resources import robots_dir, scenarios_dir
 from dualarm_qp.tools import catalog, cli
-from dualarm_qp.tools.scenario import resolve_scenario
+from dualarm_qp.tools.scenario_file import resolve_scenario
 
 
 def _words(text: str) -> list[str]:
