@@ -13,7 +13,8 @@ A loop to profile (one row's closed loop, untimed), e.g. with py-spy::
 
     py-spy record -r 1000 -o tick.svg -- python benchmarks/bench_tick.py profile weighted daqp 20000
 
-Every benchmark is one row of :mod:`dualarm_qp.tools.bench`: the same workload and closed loop.
+Every benchmark is one row of :mod:`dualarm_qp.tools.bench`: the same workload and closed loop
+(:mod:`dualarm_qp.tools.bench_runners`).
 pytest-benchmark times ``tick`` only; the simulation step (``advance``) and the next targets run
 in its untimed ``setup``.
 """
@@ -24,7 +25,8 @@ import sys
 
 import pytest
 
-from dualarm_qp.tools import bench
+from dualarm_qp.preset import load_system
+from dualarm_qp.tools import bench, bench_runners
 
 ROUNDS = 2000
 WARMUP = 200
@@ -44,60 +46,68 @@ def _pedantic(benchmark, runner, workload):
 
 @pytest.fixture(scope="module")
 def system():
-    return bench.load_system()
+    return load_system()
 
 
 @pytest.mark.parametrize("solver", bench.SOLVERS)
 @pytest.mark.parametrize("hierarchy", bench.HIERARCHIES)
 def test_tick_ours(benchmark, system, hierarchy, solver):
-    wl = bench.Workload.for_system(system)
+    wl = bench_runners.Workload.for_system(system)
     benchmark.group = "tick"
-    _pedantic(benchmark, bench.OursRunner(system, wl, hierarchy, solver), wl)
+    _pedantic(benchmark, bench_runners.OursRunner(system, wl, hierarchy, solver), wl)
 
 
 @pytest.mark.parametrize("solver", bench.PINK_SOLVERS)
 def test_tick_pink(benchmark, system, solver):
     pytest.importorskip("pink")
-    wl = bench.Workload.for_system(system, feedforward=False)
-    ours = bench.OursRunner(system, wl)
+    wl = bench_runners.Workload.for_system(system, feedforward=False)
+    ours = bench_runners.OursRunner(system, wl)
     benchmark.group = "tick"
-    _pedantic(benchmark, bench.PinkRunner(system, wl, solver, ours.ctrl), wl)
+    _pedantic(benchmark, bench_runners.PinkRunner(system, wl, solver, ours.ctrl), wl)
 
 
 @pytest.fixture(scope="module")
 def recorded(system):
     """The weighted controller's QPs and configurations over ROUNDS + WARMUP ticks."""
-    wl = bench.Workload.for_system(system)
+    wl = bench_runners.Workload.for_system(system)
     n = ROUNDS + WARMUP
-    r = bench.OursRunner(system, wl, record=n)
-    bench._run(r, wl, n, [], timed=False)
+    r = bench_runners.OursRunner(system, wl, record=n)
+    bench_runners.run_ticks(r, wl, n, [], timed=False)
     return r.qps
 
 
 def test_floor_kinematics(benchmark, system, recorded):
     benchmark.group = "floor"
-    _pedantic(benchmark, bench.KinematicsFloor(system, recorded), bench.Workload.for_system(system))
+    _pedantic(
+        benchmark,
+        bench_runners.KinematicsFloor(system, recorded),
+        bench_runners.Workload.for_system(system),
+    )
 
 
 @pytest.mark.parametrize("solver", ["proxsuite", "daqp"])
 def test_floor_qp(benchmark, system, recorded, solver):
     benchmark.group = "floor"
-    _pedantic(benchmark, bench.QPFloor(recorded, solver), bench.Workload.for_system(system))
+    _pedantic(
+        benchmark,
+        bench_runners.QPFloor(recorded, solver),
+        bench_runners.Workload.for_system(system),
+    )
 
 
 def profile_loop(
     hierarchy: str = "weighted", solver: str = "proxsuite", ticks: int = 20000
 ) -> None:
     """Run one row's closed loop for ``ticks`` ticks, untimed: the thing to point a profiler at."""
-    system = bench.load_system()
-    wl = bench.Workload.for_system(system)
+    system = load_system()
+    wl = bench_runners.Workload.for_system(system)
     if solver.startswith("pink"):
-        ours = bench.OursRunner(system, wl)
-        wl = bench.Workload.for_system(system, feedforward=False)
-        runner = bench.PinkRunner(system, wl, solver.split(":", 1)[-1] or "daqp", ours.ctrl)
+        ours = bench_runners.OursRunner(system, wl)
+        wl = bench_runners.Workload.for_system(system, feedforward=False)
+        runner = bench_runners.PinkRunner(system, wl, solver.split(":", 1)[-1] or "daqp", ours.ctrl)
     else:
-        runner = bench.OursRunner(system, wl, hierarchy, solver)
-    bench._run(runner, wl, ticks, [], timed=False)
+        runner = bench_runners.OursRunner(system, wl, hierarchy, solver)
+    bench_runners.run_ticks(runner, wl, ticks, [], timed=False)
 
 
 if __name__ == "__main__":

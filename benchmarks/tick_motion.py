@@ -8,12 +8,13 @@
 
 ``--schemes a,b`` picks the schemes (default: all of
 :data:`~dualarm_qp.control.tick_motion.SCHEMES`).
-The timing mode runs the bench's own closed loop (:class:`dualarm_qp.tools.bench.OursRunner`) once
-per scheme and row in interleaved rounds in one process, so that this shared VM's drifting
-speed hits every scheme alike; the ratios to ``first_order`` are the numbers to read. With
-``--baseline DIR`` (a checkout of another commit, e.g. ``git worktree add DIR main``) it runs
-that commit's controller beside this one's default, in the same process and rounds: its
-package is copied under another name (``dualarm_qp_baseline``; its imports are relative).
+The timing mode runs the bench's own closed loop
+(:class:`dualarm_qp.tools.bench_runners.OursRunner`) once per scheme and row in interleaved
+rounds in one process, so that this shared VM's drifting speed hits every scheme alike; the
+ratios to ``first_order`` are the numbers to read. With ``--baseline DIR`` (a checkout of
+another commit, e.g. ``git worktree add DIR main``) it runs that commit's controller beside this
+one's default, in the same process and rounds: its package is copied under another name
+(``dualarm_qp_baseline``; its imports are relative).
 """
 
 from __future__ import annotations
@@ -30,7 +31,7 @@ import numpy as np
 
 from dualarm_qp.control.tick_motion import SCHEMES
 from dualarm_qp.preset import load_system
-from dualarm_qp.tools import bench
+from dualarm_qp.tools import bench_runners
 from dualarm_qp.tools.scenario import Scenario
 
 PAPER = ("paper_spin0", "paper_spin1", "paper_spin3")
@@ -134,14 +135,14 @@ def timing_against(checkout: Path, ticks, rounds) -> None:
         ("weighted", None, True),
     ]
     sys_new, sys_old = load_system(), base.load_system()
-    wl_new = bench.Workload.for_system(sys_new)
+    wl_new = bench_runners.Workload.for_system(sys_new)
     wl_old = base_bench.Workload.for_system(sys_old)
     runners, wls = [], []
     for h, s, c in rows:
         runners.append(base_bench.OursRunner(sys_old, wl_old, h, s, collision=c))
-        runners.append(bench.OursRunner(sys_new, wl_new, h, s, collision=c))
+        runners.append(bench_runners.OursRunner(sys_new, wl_new, h, s, collision=c))
         wls += [wl_old, wl_new]
-    res = bench.measure(runners, wls, ticks, bench.WARMUP, rounds)
+    res = bench_runners.measure(runners, wls, ticks, bench_runners.WARMUP, rounds)
     med = [float(np.median(ns) / 1e3) for ns, _ in res]
     for i in range(0, len(runners), 2):
         print(
@@ -158,14 +159,14 @@ def timing(schemes, ticks, rounds) -> None:
         ("weighted", None, True),
     ]
     system = load_system()
-    wl = bench.Workload.for_system(system)
+    wl = bench_runners.Workload.for_system(system)
     runners = []
     for h, s, c in rows:
         for scheme in schemes:
-            r = bench.OursRunner(system, wl, h, s, collision=c, tick_motion=scheme)
+            r = bench_runners.OursRunner(system, wl, h, s, collision=c, tick_motion=scheme)
             r.name += f" [{scheme}]"
             runners.append(r)
-    res = bench.measure(runners, wl, ticks, bench.WARMUP, rounds)
+    res = bench_runners.measure(runners, wl, ticks, bench_runners.WARMUP, rounds)
     med = {}
     for r, (ns, _) in zip(runners, res, strict=True):
         med[r.name] = float(np.median(ns) / 1e3)

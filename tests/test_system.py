@@ -7,7 +7,7 @@ import pytest
 import dualarm_qp as dq
 from dualarm_qp.robot import BASE_TYPES as BASES
 from dualarm_qp.system import composed_relative_jacobian
-from dualarm_qp.tools.bench import _prefixed  # names both robots' joints apart in one tree
+from dualarm_qp.tools.bench_runners import _prefixed  # names both robots' joints apart in one tree
 from dualarm_qp.tools.verify import (
     finite_difference_reference_jacobian,
     finite_difference_relative_jacobian,

@@ -42,6 +42,8 @@ from dualarm_qp.control.controller import Controller
 from dualarm_qp.errors import DualArmError
 from dualarm_qp.preset import load_system
 from dualarm_qp.robot import BASE_TYPES
+from dualarm_qp.tools.bench_runners import JitterFloor
+from dualarm_qp.tools.machine import machine, machine_line
 
 SOLVERS = ("daqp", "proxsuite", "osqp")
 HIERARCHIES = ("weighted", "strict")
@@ -108,18 +110,6 @@ def episodes(base: str) -> list[Episode]:
     return out
 
 
-class _JitterFloor:
-    """Twelve 40x40 products: about one tick of work, whatever the machine is doing."""
-
-    def __init__(self):
-        self._a = np.random.default_rng(0).random((40, 40))
-
-    def __call__(self) -> None:
-        a = self._a
-        for _ in range(12):
-            a.dot(a)
-
-
 class _GcWatch:
     """Counts and times the collections that run while it is on."""
 
@@ -178,7 +168,7 @@ def run(
     """Every episode under every (hierarchy, solver); one row each, and the floor row."""
     plan = [ep for base in bases for ep in episodes(base)]
     systems = {b: load_system(base=b) for b in bases}
-    floor = _JitterFloor()
+    floor = JitterFloor().tick  # the main bench's jitter floor: the same work, timed alike
     gc_watch = _GcWatch()
     rows = []
     floor_ns: list[int] = []
@@ -211,7 +201,7 @@ def run(
                         t0 = clock()
                         v = ctrl.step(q)
                         t1 = clock()
-                        floor()
+                        floor(None)
                         t2 = clock()
                         ns.append(t1 - t0)
                         floor_ns.append(t2 - t1)
@@ -238,8 +228,6 @@ def run(
     finally:
         gc.callbacks.remove(gc_watch)
     floor_row = _stats("floor fixed work (machine jitter)", np.asarray(floor_ns, np.int64))
-    from dualarm_qp.tools.bench import machine
-
     return {
         "ticks_per_episode": ticks,
         "episodes": [{"case": e.case, "base": e.base} for e in plan],
@@ -308,8 +296,6 @@ def _print(result: dict) -> None:
 
 
 def markdown(result: dict) -> str:
-    from dualarm_qp.tools.bench import machine_line
-
     out = [
         f"{len(result['episodes'])} adversarial episodes x {result['ticks_per_episode']} ticks "
         "per row; " + machine_line(result["machine"]),

@@ -17,7 +17,7 @@ import pytest
 from rich.console import Console
 
 from dualarm_qp.errors import DualArmError
-from dualarm_qp.tools import bench, cli, paper, playback
+from dualarm_qp.tools import bench_report, bench_runners, cli, paper, playback
 
 TINY = """
 name = "tiny"
@@ -41,7 +41,8 @@ name = "[v1]"
 
 # -- rich prints text as it is written ----------------------------------------------------------
 def _bench_result(pink_missing: str | None) -> dict:
-    """The smallest result dict ``bench._print`` reads, with brackets in every free-text field."""
+    """The smallest result dict ``bench_report.print_tables`` reads, with brackets in every
+    free-text field."""
     row = {
         "name": "ours [weighted] daqp",
         "failures": 0,
@@ -84,9 +85,9 @@ def _bench_result(pink_missing: str | None) -> dict:
 
 def test_bench_without_pink_prints_the_extra_with_its_brackets(monkeypatch, capsys):
     monkeypatch.setitem(sys.modules, "pink", None)  # `import pink` now raises ImportError
-    missing = bench._pink_available()
+    missing = bench_runners.pink_missing()
     assert missing is not None and "pip install 'dualarm-qp[bench]'" in missing
-    bench._print(_bench_result(missing))
+    bench_report.print_tables(_bench_result(missing))
     out = capsys.readouterr().out
     assert "pip install 'dualarm-qp[bench]'" in out
     # Every other free-text field keeps its brackets too.
@@ -135,7 +136,7 @@ def test_paper_table_keeps_brackets(capsys):
     assert "eq. (13) [as printed]" in capsys.readouterr().out
 
 
-@pytest.mark.parametrize("module", [bench, paper, playback])
+@pytest.mark.parametrize("module", [bench_report, paper, playback])
 def test_no_rich_markup_left_in_the_printing_modules(module):
     """A sibling guard: these modules print through consoles with markup off, so a markup tag
     in their source would print literally; none is left."""
