@@ -50,8 +50,7 @@ def reset_keeps_the_targets(mp):
     last dragged target)."""
 
     def reset(self):
-        for s in self._solvers.values():
-            s.reset()
+        self.qp_solver.reset()
         self.v_prev[:] = 0.0
 
     mp.setattr(dq.Controller, "reset", reset)

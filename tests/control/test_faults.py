@@ -405,7 +405,7 @@ def test_a_named_backend_that_fails_gets_the_other_kind_this_tick(
     systems, monkeypatch, primary, fallback
 ):
     """A failed tick of a named backend is solved again by the fallback, with no safe stop."""
-    import dualarm_qp.control.controller as controller_module
+    import dualarm_qp.control.hierarchy as hierarchy_module
 
     system = systems["dual_ur5_omni", "omni"]
     q = system.neutral()
@@ -421,7 +421,7 @@ def test_a_named_backend_that_fails_gets_the_other_kind_this_tick(
         mode = ["fail" if name == primary else None]
         return Faulty(n, n_eq, n_in, name, mode)
 
-    monkeypatch.setattr(controller_module, "make_solver", make)
+    monkeypatch.setattr(hierarchy_module, "make_solver", make)
     ctrl = dq.Controller(system, solver=primary)
     ctrl.set_relative_target(target)
     v = ctrl.step(q)
