@@ -71,6 +71,7 @@ nav:
   - Devices: devices.md
   - Recording and replay: recording.md
   - Development: development.md
+  - Changelog: changelog.md
   - API reference:
       - Systems and presets: api/system.md
       - Controller: api/controller.md
