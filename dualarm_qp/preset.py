@@ -40,6 +40,7 @@ import pinocchio as pin
 
 from dualarm_qp.config_file import load_toml
 from dualarm_qp.errors import ConfigError
+from dualarm_qp.gripper import check_on_robot, parse_gripper
 from dualarm_qp.resources import robots_dir
 from dualarm_qp.robot import BASE_TYPES, Robot, make_base
 from dualarm_qp.system import DualArmSystem
@@ -59,9 +60,10 @@ ROBOT_KEYS = {
     "root_link",
     "locked_joints",
     "srdf",
+    "gripper",
 }
 TOP_KEYS = {"name", "description", "robot_a", "robot_b", "robot", "collision", "extra"}
-ONE_ROBOT_KEYS = (ROBOT_KEYS - {"ee_frame"}) | {"a", "b"}
+ONE_ROBOT_KEYS = (ROBOT_KEYS - {"ee_frame", "gripper"}) | {"a", "b"}
 
 
 def _extra_available(extra: str) -> bool:
@@ -237,6 +239,23 @@ def _locked(path: Path, key: str, locked: Any) -> dict[str, float]:
     return {k: float(v) for k, v in locked.items()}
 
 
+def _gripper(path: Path, section: str, table: Any, parts: dict, locked: dict):
+    """(the gripper of ``[<section>.gripper]``, the locked joint values with its finger joints
+    at its start command). Reads the URDF into ``parts`` once, for the robot to reuse."""
+    from dualarm_qp.gripper import check_not_locked
+    from dualarm_qp.urdf import Urdf
+
+    if not isinstance(parts["urdf"], Urdf):
+        try:
+            parts["urdf"] = Urdf(parts["urdf"], parts["package_dirs"])
+        except ConfigError as exc:
+            raise ConfigError(path, f"{section}.{exc.key or 'urdf'}", str(exc)) from None
+    key = f"{section}.gripper"
+    gripper = parse_gripper(path, key, table, parts["urdf"])
+    check_not_locked(path, key, gripper, f"{section}.locked_joints", locked)
+    return gripper, {**locked, **gripper.joint_values(gripper.start)}
+
+
 def _make(path: Path, section: str, parts: dict, ee_frame, q_neutral, locked=None) -> Robot:
     try:
         return Robot(
@@ -265,9 +284,16 @@ def _robot(path: Path, section: str, cfg: Any, base_override: str | None) -> Rob
             q_neutral = cfg["q_neutral"]
         else:
             q_neutral = _floats(path, f"{section}.q_neutral", cfg["q_neutral"])
+    gripper, locked = None, None
+    if "gripper" in cfg:
+        gripper, locked = _gripper(path, section, cfg["gripper"], parts, parts["locked"])
     robot = _make(
-        path, section, parts, cfg["ee_frame"], q_neutral if isinstance(q_neutral, str) else None
-    )
+        path, section, parts, cfg["ee_frame"], q_neutral if isinstance(q_neutral, str) else None,
+        locked,
+    )  # fmt: skip
+    if gripper is not None:
+        check_on_robot(path, f"{section}.gripper", gripper, robot)
+        robot.gripper = gripper
     if q_neutral is not None and not isinstance(q_neutral, str):
         if q_neutral.shape != (robot.nq_arm,):
             raise ConfigError(
@@ -313,23 +339,40 @@ def _one_robot(path: Path, cfg: Any, base_override: str | None) -> tuple[Robot, 
     else:
         state = _locked(path, "robot.q_neutral", raw)
     chains = []
+    fingers: dict[str, float] = {}  # every gripper's finger joints at its start command
     for tag in ("a", "b"):
         sub = cfg.get(tag)
         key = f"robot.{tag}"
         if not isinstance(sub, dict):
             raise ConfigError(path, key, "missing, or not a table (the end point's ee_frame)")
-        unknown = set(sub) - {"ee_frame", "locked_joints"}
+        unknown = set(sub) - {"ee_frame", "locked_joints", "gripper"}
         if unknown:
             raise ConfigError(path, f"{key}.{sorted(unknown)[0]}", "unknown key; expected "
-                              "one of ['ee_frame', 'locked_joints']")  # fmt: skip
+                              "one of ['ee_frame', 'gripper', 'locked_joints']")  # fmt: skip
         if not isinstance(sub.get("ee_frame"), str):
             raise ConfigError(path, f"{key}.ee_frame", "missing, or not a string")
         locked = {
             **parts["locked"],
             **_locked(path, f"{key}.locked_joints", sub.get("locked_joints", {})),
         }
-        chains.append(_make(path, f"robot.{tag}", parts, sub["ee_frame"], dict(state), locked))
-    ra, rb = chains
+        gripper = None
+        if "gripper" in sub:
+            gripper, _ = _gripper(path, key, sub["gripper"], parts, locked)
+            fingers.update(gripper.joint_values(gripper.start))
+        chains.append((key, sub["ee_frame"], locked, gripper))
+    for key, _, locked, _ in chains:
+        for name in fingers:
+            if name in locked:
+                raise ConfigError(path, f"{key}.locked_joints.{name}",
+                                  "is a finger joint of a gripper: drop it here")  # fmt: skip
+    # Each chain's model holds both hands (the other arm's locked): both at their start command.
+    built = [_make(path, key, parts, ee, dict(state), {**locked, **fingers})
+             for key, ee, locked, _ in chains]  # fmt: skip
+    for robot, (key, _, _, gripper) in zip(built, chains, strict=True):
+        if gripper is not None:
+            check_on_robot(path, f"{key}.gripper", gripper, robot)
+            robot.gripper = gripper
+    ra, rb = built
     shared = []
     for na, nb in zip(ra.joint_names, rb.joint_names, strict=False):
         if na != nb:

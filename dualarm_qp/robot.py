@@ -317,6 +317,9 @@ class Robot:
                 f"got {self.q_arm_neutral.size}",
             )
         self._geometry = None
+        # The arm's gripper (dualarm_qp.gripper.Gripper), set by the preset; its finger joints
+        # are locked in ``model`` at its start command.
+        self.gripper = None
         # The links whose collision geometry this chain carries (None: all of them). With one
         # robot and two arms, the other arm's links hang on this chain's model, locked: they
         # are the other chain's to carry.
@@ -463,7 +466,7 @@ def _arm_model(urdf, ee_frame: str, root_link: str | None, locked: dict, state: 
         i = full.idx_qs[j]
         q_ref[i] = float(np.clip(value, full.lowerPositionLimit[i], full.upperPositionLimit[i]))
     values = {full.names[j]: float(q_ref[full.idx_qs[j]]) for j in to_lock if full.nqs[j] == 1}
-    model = pin.buildReducedModel(full, to_lock, q_ref) if to_lock else pin.Model(full)
+    model = _reduced(full, to_lock, q_ref) if to_lock else pin.Model(full)
     T_root = pin.SE3.Identity()
     if root != urdf.root:
         data = model.createData()
@@ -471,6 +474,35 @@ def _arm_model(urdf, ee_frame: str, root_link: str | None, locked: dict, state: 
         T_root = data.oMf[frame_id(model, root, path, "root_link")].copy()
         _reroot(model, T_root.inverse())
     return model, values, root, T_root
+
+
+_TWIN = "\x00joint"  # a joint frame's name suffix while it shares its name with a link
+
+
+def _reduced(full: pin.Model, to_lock: list[int], q_ref: np.ndarray) -> pin.Model:
+    """``pin.buildReducedModel``, also for a URDF where a joint and a link share a name
+    (Pinocchio's reduction looks frames up by name and refuses the twins): such joint frames
+    carry a suffix during the reduction, and their names back after it."""
+    names = [f.name for f in full.frames]
+    twins = {n for n in names if names.count(n) > 1}
+    renamed = []
+    for i, f in enumerate(full.frames):
+        if f.name in twins and f.type == pin.JOINT:
+            f.name += _TWIN
+            full.frames[i] = f
+            renamed.append(i)
+    try:
+        model = pin.buildReducedModel(full, to_lock, q_ref)
+    finally:
+        for i in renamed:
+            f = full.frames[i]
+            f.name = f.name[: -len(_TWIN)]
+            full.frames[i] = f
+    for i, f in enumerate(model.frames):
+        if f.name.endswith(_TWIN):
+            f.name = f.name[: -len(_TWIN)]
+            model.frames[i] = f
+    return model
 
 
 def _reroot(model: pin.Model, T: pin.SE3) -> None:
