@@ -110,6 +110,35 @@
     <parent link="a_link6"/><child link="tool_a"/>
     <origin xyz="0 0 0.0823" rpy="0 0 0"/>
   </joint>
+  <link name="a_gripper_palm">
+    <visual><origin xyz="0 0 0.01"/><geometry><box size="0.08 0.12 0.02"/></geometry><material name="tool"/></visual>
+    <inertial><mass value="0.06"/><origin xyz="0 0 0.01"/><inertia ixx="7.4e-05" ixy="0" ixz="0" iyy="3.4e-05" iyz="0" izz="0.000104"/></inertial>
+  </link>
+  <joint name="a_gripper_palm_joint" type="fixed">
+    <parent link="tool_a"/><child link="a_gripper_palm"/>
+    <origin xyz="0 0 0" rpy="0 0 0"/>
+  </joint>
+  <link name="a_finger_left">
+    <visual><origin xyz="0 0.005 0.03"/><geometry><box size="0.02 0.01 0.06"/></geometry><material name="body"/></visual>
+    <inertial><mass value="0.02"/><origin xyz="0 0.005 0.03"/><inertia ixx="6.17e-06" ixy="0" ixz="0" iyy="6.67e-06" iyz="0" izz="8.33e-07"/></inertial>
+  </link>
+  <joint name="a_finger_left_joint" type="prismatic">
+    <parent link="a_gripper_palm"/><child link="a_finger_left"/>
+    <origin xyz="0 0 0.02" rpy="0 0 0"/>
+    <axis xyz="0 1 0"/>
+    <limit lower="0" upper="0.04" velocity="0.1" effort="70"/>
+  </joint>
+  <link name="a_finger_right">
+    <visual><origin xyz="0 -0.005 0.03"/><geometry><box size="0.02 0.01 0.06"/></geometry><material name="body"/></visual>
+    <inertial><mass value="0.02"/><origin xyz="0 -0.005 0.03"/><inertia ixx="6.17e-06" ixy="0" ixz="0" iyy="6.67e-06" iyz="0" izz="8.33e-07"/></inertial>
+  </link>
+  <joint name="a_finger_right_joint" type="prismatic">
+    <parent link="a_gripper_palm"/><child link="a_finger_right"/>
+    <origin xyz="0 0 0.02" rpy="0 0 0"/>
+    <axis xyz="0 -1 0"/>
+    <limit lower="0" upper="0.04" velocity="0.1" effort="70"/>
+    <mimic joint="a_finger_left_joint" multiplier="1" offset="0"/>
+  </joint>
   <link name="shoulder_b">
     <visual><origin xyz="0 0 -0.04" rpy="0 0 0"/><geometry><cylinder radius="0.075" length="0.08"/></geometry><material name="body"/></visual>
     <collision><origin xyz="0 0 -0.04" rpy="0 0 0"/><geometry><cylinder radius="0.08" length="0.09"/></geometry></collision>
@@ -196,5 +225,34 @@
   <joint name="tool_b_joint" type="fixed">
     <parent link="b_link6"/><child link="tool_b"/>
     <origin xyz="0 0 0.0823" rpy="0 0 0"/>
+  </joint>
+  <link name="b_gripper_palm">
+    <visual><origin xyz="0 0 0.01"/><geometry><box size="0.08 0.12 0.02"/></geometry><material name="tool"/></visual>
+    <inertial><mass value="0.06"/><origin xyz="0 0 0.01"/><inertia ixx="7.4e-05" ixy="0" ixz="0" iyy="3.4e-05" iyz="0" izz="0.000104"/></inertial>
+  </link>
+  <joint name="b_gripper_palm_joint" type="fixed">
+    <parent link="tool_b"/><child link="b_gripper_palm"/>
+    <origin xyz="0 0 0" rpy="0 0 0"/>
+  </joint>
+  <link name="b_finger_left">
+    <visual><origin xyz="0 0.005 0.03"/><geometry><box size="0.02 0.01 0.06"/></geometry><material name="body"/></visual>
+    <inertial><mass value="0.02"/><origin xyz="0 0.005 0.03"/><inertia ixx="6.17e-06" ixy="0" ixz="0" iyy="6.67e-06" iyz="0" izz="8.33e-07"/></inertial>
+  </link>
+  <joint name="b_finger_left_joint" type="prismatic">
+    <parent link="b_gripper_palm"/><child link="b_finger_left"/>
+    <origin xyz="0 0 0.02" rpy="0 0 0"/>
+    <axis xyz="0 1 0"/>
+    <limit lower="0" upper="0.04" velocity="0.1" effort="70"/>
+  </joint>
+  <link name="b_finger_right">
+    <visual><origin xyz="0 -0.005 0.03"/><geometry><box size="0.02 0.01 0.06"/></geometry><material name="body"/></visual>
+    <inertial><mass value="0.02"/><origin xyz="0 -0.005 0.03"/><inertia ixx="6.17e-06" ixy="0" ixz="0" iyy="6.67e-06" iyz="0" izz="8.33e-07"/></inertial>
+  </link>
+  <joint name="b_finger_right_joint" type="prismatic">
+    <parent link="b_gripper_palm"/><child link="b_finger_right"/>
+    <origin xyz="0 0 0.02" rpy="0 0 0"/>
+    <axis xyz="0 -1 0"/>
+    <limit lower="0" upper="0.04" velocity="0.1" effort="70"/>
+    <mimic joint="b_finger_left_joint" multiplier="1" offset="0"/>
   </joint>
 </robot>

@@ -90,4 +90,33 @@
     <parent link="link6"/><child link="tool0"/>
     <origin xyz="0 0 0.0823" rpy="0 0 0"/>
   </joint>
+  <link name="gripper_palm">
+    <visual><origin xyz="0 0 0.01"/><geometry><box size="0.08 0.12 0.02"/></geometry><material name="tool"/></visual>
+    <inertial><mass value="0.06"/><origin xyz="0 0 0.01"/><inertia ixx="7.4e-05" ixy="0" ixz="0" iyy="3.4e-05" iyz="0" izz="0.000104"/></inertial>
+  </link>
+  <joint name="gripper_palm_joint" type="fixed">
+    <parent link="tool0"/><child link="gripper_palm"/>
+    <origin xyz="0 0 0" rpy="0 0 0"/>
+  </joint>
+  <link name="finger_left">
+    <visual><origin xyz="0 0.005 0.03"/><geometry><box size="0.02 0.01 0.06"/></geometry><material name="body"/></visual>
+    <inertial><mass value="0.02"/><origin xyz="0 0.005 0.03"/><inertia ixx="6.17e-06" ixy="0" ixz="0" iyy="6.67e-06" iyz="0" izz="8.33e-07"/></inertial>
+  </link>
+  <joint name="finger_left_joint" type="prismatic">
+    <parent link="gripper_palm"/><child link="finger_left"/>
+    <origin xyz="0 0 0.02" rpy="0 0 0"/>
+    <axis xyz="0 1 0"/>
+    <limit lower="0" upper="0.04" velocity="0.1" effort="70"/>
+  </joint>
+  <link name="finger_right">
+    <visual><origin xyz="0 -0.005 0.03"/><geometry><box size="0.02 0.01 0.06"/></geometry><material name="body"/></visual>
+    <inertial><mass value="0.02"/><origin xyz="0 -0.005 0.03"/><inertia ixx="6.17e-06" ixy="0" ixz="0" iyy="6.67e-06" iyz="0" izz="8.33e-07"/></inertial>
+  </link>
+  <joint name="finger_right_joint" type="prismatic">
+    <parent link="gripper_palm"/><child link="finger_right"/>
+    <origin xyz="0 0 0.02" rpy="0 0 0"/>
+    <axis xyz="0 -1 0"/>
+    <limit lower="0" upper="0.04" velocity="0.1" effort="70"/>
+    <mimic joint="finger_left_joint" multiplier="1" offset="0"/>
+  </joint>
 </robot>

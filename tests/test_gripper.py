@@ -57,6 +57,36 @@ def test_fingers_leave_the_collision_model_as_it_was(system):
     assert not any("finger" in n or "palm" in n for n in cm.names)
 
 
+def test_the_hand_changes_neither_kinematics_nor_collision(system, tmp_path):
+    """The default preset against the same preset on a UR5 generated without the hand."""
+    import importlib.util
+
+    from dualarm_qp.collision import CollisionModel
+
+    spec = importlib.util.spec_from_file_location("generate", robots_dir() / "generate.py")
+    gen = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(gen)
+    bare = gen.arm_urdf(
+        "ur5_dh", gen.UR5_DH, gen.UR5_RADII, gen.UR5_LIMITS, gen.UR5_VELOCITY, gen.UR5_EFFORT
+    )
+    assert "finger" not in bare
+    (tmp_path / "ur5.urdf").write_text(bare)
+    (tmp_path / "mobile_base.urdf").write_text(gen.base_urdf())
+    src = (robots_dir() / "dual_ur5_omni.toml").read_text()
+    (tmp_path / "p.toml").write_text(src.replace(GRIPPER_A, "").replace(
+        GRIPPER_A.replace("robot_a", "robot_b"), ""))  # fmt: skip
+    old = dq.load_system(tmp_path / "p.toml")
+    assert old.robot_a.gripper is None and old.robot_a.locked == {}
+    cm_old, cm_new = CollisionModel(old), CollisionModel(system)
+    assert cm_old.names == cm_new.names and cm_old.counts == cm_new.counts
+    rng = np.random.default_rng(7)
+    for _ in range(20):
+        q = system.random_configuration(rng)
+        assert np.array_equal(old.relative_pose(q).homogeneous, system.relative_pose(q).homogeneous)
+        assert np.array_equal(old.relative_jacobian(q), system.relative_jacobian(q))
+        assert cm_old.closest(q) == cm_new.closest(q)
+
+
 def test_joint_values_interpolate_and_follow_mimics(system):
     g = system.robot_a.gripper
     assert g.joint_values(0.0) == {"finger_left_joint": 0.04, "finger_right_joint": 0.04}

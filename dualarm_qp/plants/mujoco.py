@@ -127,7 +127,7 @@ def _tree_model(chains) -> pin.Model:
     r0 = chains[0]
     if len(chains) == 1:
         return r0.model
-    from dualarm_qp.robot import _reroot
+    from dualarm_qp.robot import _reduced, _reroot
 
     keep = set().union(*(c.joint_names for c in chains))
     full = pin.buildModelFromXML(r0.source.kinematic_text())
@@ -142,7 +142,7 @@ def _tree_model(chains) -> pin.Model:
         to_lock.append(j)
         if full.nqs[j] == 1:
             q_ref[full.idx_qs[j]] = values.get(full.names[j], 0.0)
-    model = pin.buildReducedModel(full, to_lock, q_ref) if to_lock else pin.Model(full)
+    model = _reduced(full, to_lock, q_ref) if to_lock else pin.Model(full)
     if r0.root_link != r0.source.root:
         _reroot(model, r0.T_root.inverse())
     return model
