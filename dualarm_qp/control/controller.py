@@ -62,6 +62,7 @@ from dualarm_qp.control.tasks import (
 )
 from dualarm_qp.control.tick_motion import SCHEMES, TickMotion
 from dualarm_qp.errors import DualArmError, check_vector
+from dualarm_qp.gripper import FROZEN, GripperPair
 from dualarm_qp.jit import kernel
 from dualarm_qp.system import FORMS, DualArmSystem
 
@@ -162,6 +163,10 @@ class StepInfo:
     # not in ``failures``: the ones that stopped instead are (solver_timeout).
     deadline_holds: int = 0
     collision: object = field(default=None, repr=False)  # the CollisionLimit, if any
+    # The grippers of arms A and B (dualarm_qp.gripper): the command, 0 open .. 1 closed, and
+    # its value moving toward it at the gripper's speed; NaN for an arm without a gripper.
+    gripper_command: np.ndarray = field(default_factory=lambda: np.full(2, np.nan))
+    gripper_value: np.ndarray = field(default_factory=lambda: np.full(2, np.nan))
     # The pose tasks: their errors are read from them on demand (they change only in a step).
     relative_task: object = field(default=None, repr=False)
     reference_task: object = field(default=None, repr=False)
@@ -339,6 +344,7 @@ class Controller:
         self._hold = False
         self._held = 0  # ticks in a row that held the last command for a missed deadline
         self._vlo, self._vhi = system.velocity_limits()
+        self.grippers = GripperPair(system)
         # ``last`` reads the command and the box in place: they describe the last tick until
         # the next one overwrites them, and copying them would cost every tick.
         self.last = StepInfo(
@@ -350,6 +356,8 @@ class Controller:
             collision=self.collision,
             relative_task=self.relative_task,
             reference_task=self.reference_task,
+            gripper_command=self.grippers.target,
+            gripper_value=self.grippers.value,
         )
         self._l1 = self.problem.levels.get(1)
         self._l2 = self.problem.levels.get(2)
@@ -455,6 +463,13 @@ class Controller:
                     f"argument 'goal' must be 3 finite numbers (x, y, yaw), got {goal}"
                 )
         task.set_goal(robot, goal)
+
+    def set_gripper(self, arm: str, value: float) -> None:
+        """Command arm ``"a"`` or ``"b"``'s gripper: 0 = open .. 1 = closed
+        (:mod:`dualarm_qp.gripper`). Each tick moves ``last.gripper_value`` toward it at the
+        gripper's speed; a hold or a safe stop freezes it. NaN, a value outside [0, 1] or an arm
+        without a gripper is a DualArmError naming the argument. :meth:`reset` keeps it."""
+        self.grippers.set(arm, value)
 
     def hold(self, on: bool = True) -> None:
         """E-stop: while on, every step commands zero velocity at once."""
@@ -897,5 +912,7 @@ class Controller:
                     status = "collision_breach"
         info.status = status
         info.message = message
+        if status not in FROZEN:
+            self.grippers.step(self.dt)
         self.v_prev[:] = self.v
         info.tick_time = time.perf_counter() - t0

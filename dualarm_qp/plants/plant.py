@@ -31,6 +31,7 @@ from collections import deque
 import numpy as np
 
 from dualarm_qp.errors import DualArmError
+from dualarm_qp.gripper import GripperPair
 
 PLANTS = ("kinematic", "mujoco", "network")
 # How the MuJoCo plant's hands hold a box (dualarm_qp.plants.mujoco): through compliant pads of
@@ -67,6 +68,14 @@ class Plant:
         """Let ``dt`` seconds pass (a simulation steps; a real robot's plant waits)."""
         raise NotImplementedError
 
+    def send_gripper(self, command) -> None:
+        """The gripper commands (A, B), 0 open .. 1 closed, NaN for none
+        (:mod:`dualarm_qp.gripper`). A plant without fingers ignores them."""
+
+    def read_gripper(self) -> np.ndarray:
+        """The measured gripper values (A, B), NaN where the plant does not measure one."""
+        return np.full(2, np.nan)
+
     def close(self) -> None:
         """Release what the plant holds (processes, sockets)."""
 
@@ -92,11 +101,19 @@ class KinematicPlant(Plant):
         self.q = system.neutral() if q is None else system.check_q(q).copy()
         self.v = np.zeros(system.nv)
         self.t = 0.0
+        self.gripper = GripperPair(system)  # the fingers, moving at their speed limit
 
     def reset(self, q: np.ndarray) -> None:
         self.q = self.system.check_q(q).copy()
         self.v = np.zeros(self.system.nv)
         self.t = 0.0
+        self.gripper.reset()
+
+    def send_gripper(self, command) -> None:
+        self.gripper.set_all(command)
+
+    def read_gripper(self) -> np.ndarray:
+        return self.gripper.value.copy()
 
     def read(self) -> tuple[np.ndarray, np.ndarray, float]:
         return self.q.copy(), self.v.copy(), self.t
@@ -106,6 +123,7 @@ class KinematicPlant(Plant):
 
     def advance(self, dt: float) -> None:
         self.q = self.system.integrate(self.q, self.v, dt)
+        self.gripper.step(dt)
         self.t += dt
         self._dt = dt
 
