@@ -60,6 +60,7 @@ nav:
   - Frames and equations: frames.md
   - The controller: controller.md
   - Collision avoidance: collision.md
+  - Grasping: grasping.md
   - Robots and presets: robots.md
   - The viewer: viewer.md
   - Scenarios: scenarios.md
