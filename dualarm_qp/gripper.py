@@ -356,3 +356,21 @@ class FingerKinematics:
             self._put(name, x)
         pin.framesForwardKinematics(self.model, self.data, self.q)
         return {n: self._root_inv * self.data.oMf[f] for n, f in self._frames.items()}
+
+    def on_arm_joints(self, value: float) -> dict[str, tuple[int, pin.SE3]]:
+        """Each finger link as the arm model carries it: ``(joint, placement)``, the arm
+        model's joint the link hangs on (0: the root {1}) and the link's placement in that
+        joint's frame at gripper command ``value``. At the start command these are the arm
+        model's own frame placements; a collision model that follows the fingers puts its
+        finger geometry at these (times each geometry's origin in its link)."""
+        arm = self.robot.model
+        placed = self.placements(self.robot.q_arm_neutral, value)
+        out = {}
+        for link, T in placed.items():
+            joint = int(arm.frames[arm.getFrameId(link, pin.BODY)].parentJoint)
+            if joint:
+                # The full model was just evaluated at the arm's neutral configuration.
+                j_full = self.model.getJointId(arm.names[joint])
+                T = (self._root_inv * self.data.oMi[j_full]).actInv(T)
+            out[link] = (joint, T)
+        return out

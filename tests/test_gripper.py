@@ -125,6 +125,22 @@ def test_finger_placements_match_the_arm_model_at_start_and_move_with_the_comman
     assert np.linalg.norm(gap) < 1e-12
 
 
+def test_finger_placements_on_the_arm_joints(system):
+    """What a collision model following the fingers needs: each finger link on the arm
+    model's joint it hangs on (joint6), the arm model's own placement at the start command."""
+    robot = system.robot_a
+    fk = FingerKinematics(robot, robot.gripper)
+    start, closed = fk.on_arm_joints(robot.gripper.start), fk.on_arm_joints(1.0)
+    j6 = robot.model.getJointId("joint6")
+    for link in ("finger_left", "finger_right"):
+        frame = robot.model.frames[robot.model.getFrameId(link, pin.BODY)]
+        joint, T = start[link]
+        assert joint == j6 == frame.parentJoint
+        assert np.allclose(T.homogeneous, frame.placement.homogeneous, atol=1e-12)
+        # Closing moves each finger 40 mm across the jaw, whatever the arm does.
+        assert np.linalg.norm(closed[link][1].translation - T.translation) == pytest.approx(0.04)
+
+
 def test_gripper_motion_moves_at_speed_and_lands_exactly(system):
     m = GripperMotion(system.robot_a.gripper)
     m.set(1.0)
@@ -318,6 +334,10 @@ def test_pr2_grippers_turn_with_their_mimics():
         for link, T in start.items():
             ref = data.oMf[robot.model.getFrameId(link, pin.BODY)]
             assert np.allclose(T.homogeneous, ref.homogeneous, atol=1e-9), link
+        for link, (joint, T) in fk.on_arm_joints(g.start).items():
+            frame = robot.model.frames[robot.model.getFrameId(link, pin.BODY)]
+            assert joint == frame.parentJoint > 0
+            assert np.allclose(T.homogeneous, frame.placement.homogeneous, atol=1e-9), link
         opened = fk.placements(q, 0.0)
         tips = [f"{side}_gripper_l_finger_tip_link", f"{side}_gripper_r_finger_tip_link"]
         assert np.linalg.norm(opened[tips[0]].translation - opened[tips[1]].translation) > (
