@@ -286,7 +286,12 @@ def _robot(path: Path, section: str, cfg: Any, base_override: str | None) -> Rob
             q_neutral = _floats(path, f"{section}.q_neutral", cfg["q_neutral"])
     gripper, locked = None, None
     if "gripper" in cfg:
-        gripper, locked = _gripper(path, section, cfg["gripper"], parts, parts["locked"])
+        try:
+            gripper, locked = _gripper(path, section, cfg["gripper"], parts, parts["locked"])
+        except ConfigError:
+            # A fault of the URDF or of the arm's chain is reported before the gripper's.
+            _make(path, section, parts, cfg["ee_frame"], None)
+            raise
     robot = _make(
         path, section, parts, cfg["ee_frame"], q_neutral if isinstance(q_neutral, str) else None,
         locked,
@@ -357,7 +362,11 @@ def _one_robot(path: Path, cfg: Any, base_override: str | None) -> tuple[Robot, 
         }
         gripper = None
         if "gripper" in sub:
-            gripper, _ = _gripper(path, key, sub["gripper"], parts, locked)
+            try:
+                gripper, _ = _gripper(path, key, sub["gripper"], parts, locked)
+            except ConfigError:
+                _make(path, key, parts, sub["ee_frame"], dict(state), locked)  # its fault first
+                raise
             fingers.update(gripper.joint_values(gripper.start))
         chains.append((key, sub["ee_frame"], locked, gripper))
     for key, _, locked, _ in chains:

@@ -278,6 +278,18 @@ def test_gripper_that_is_no_table(preset_dir):
         dq.load_system(p)
 
 
+def test_a_fault_of_the_arm_is_named_before_the_gripper_s(preset_dir):
+    src = (robots_dir() / "dual_ur5_omni.toml").read_text()
+    src = src.replace(JOINTS, 'joints = ["no_such_joint"]', 1)
+    p = preset_dir / "p.toml"
+    p.write_text(src.replace('ee_frame = "tool0"', 'ee_frame = "nowhere"', 1))
+    with pytest.raises(dq.ConfigError, match="robot_a.ee_frame.*unknown frame 'nowhere'"):
+        dq.load_system(p)
+    p.write_text(src)
+    with pytest.raises(dq.ConfigError, match=r"robot_a.gripper.joints\[0\]"):
+        dq.load_system(p)
+
+
 def test_finger_joint_also_locked_is_an_error(preset_dir):
     p = edit(
         preset_dir,

@@ -6,6 +6,7 @@ truncated URDF) with every other key's wrong type, non-finite numbers, empty and
 files, and URDFs the controller cannot drive.
 """
 
+import re
 from pathlib import Path
 
 import numpy as np
@@ -157,7 +158,8 @@ def with_urdf(preset_dir: Path, text: str | bytes, name: str = "arm.urdf") -> Pa
     """A preset whose robot A uses the URDF ``text`` (and no q_neutral of another size)."""
     f = preset_dir / name
     f.write_bytes(text if isinstance(text, bytes) else text.encode())
-    return write(preset_dir, SRC.replace(Q_NEUTRAL_A, "", 1).replace("ur5.urdf", name, 1))
+    src = re.sub(r"\[robot_a\.gripper\]\n(?:[^\[\n].*\n)*", "", SRC, count=1)  # its fingers
+    return write(preset_dir, src.replace(Q_NEUTRAL_A, "", 1).replace("ur5.urdf", name, 1))
 
 
 def test_a_one_joint_urdf_loads(preset_dir):
