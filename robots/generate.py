@@ -150,8 +150,9 @@ GRIPPER_FINGER = (0.02, 0.01, 0.06)  # m: x, y (thickness), z (length beyond the
 GRIPPER_TRAVEL = 0.04  # m per finger
 GRIPPER_SPEED = 0.1  # m/s per finger
 GRIPPER_EFFORT = 70.0  # N
-# kg, palm and each finger: a light printed hand (0.1 kg in all). The MuJoCo held-box runs load
-# B's shoulder to 0.86 of its effort limit at 3 rev/s; a 0.4 kg hand tipped it into saturation.
+# kg, palm and each finger: a light printed hand (0.1 kg in all). With a 0.4 kg hand the MuJoCo
+# held-box run at 3 rev/s with Psi hit a torque limit on 1 of its 3000 ticks (it had none, and
+# tests/plants/test_mujoco.py asks for none); B's shoulder runs close to its effort limit there.
 GRIPPER_MASS = (0.06, 0.02)
 
 
