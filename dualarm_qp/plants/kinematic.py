@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from dualarm_qp.gripper import GripperPair
 from dualarm_qp.plants.plant import Plant
 
 
@@ -23,11 +24,19 @@ class KinematicPlant(Plant):
         self.q = system.neutral() if q is None else system.check_q(q).copy()
         self.v = np.zeros(system.nv)
         self.t = 0.0
+        self.gripper = GripperPair(system)  # the fingers, moving at their speed limit
 
     def reset(self, q: np.ndarray) -> None:
         self.q = self.system.check_q(q).copy()
         self.v = np.zeros(self.system.nv)
         self.t = 0.0
+        self.gripper.reset()
+
+    def send_gripper(self, command) -> None:
+        self.gripper.set_all(command)
+
+    def read_gripper(self) -> np.ndarray:
+        return self.gripper.value.copy()
 
     def read(self) -> tuple[np.ndarray, np.ndarray, float]:
         return self.q.copy(), self.v.copy(), self.t
@@ -37,6 +46,7 @@ class KinematicPlant(Plant):
 
     def advance(self, dt: float) -> None:
         self.q = self.system.integrate(self.q, self.v, dt)
+        self.gripper.step(dt)
         self.t += dt
         self._dt = dt
 

@@ -67,6 +67,14 @@ class Plant:
         """Let ``dt`` seconds pass (a simulation steps; a real robot's plant waits)."""
         raise NotImplementedError
 
+    def send_gripper(self, command) -> None:
+        """The gripper commands (A, B), 0 open .. 1 closed, NaN for none
+        (:mod:`dualarm_qp.gripper`). A plant without fingers ignores them."""
+
+    def read_gripper(self) -> np.ndarray:
+        """The measured gripper values (A, B), NaN where the plant does not measure one."""
+        return np.full(2, np.nan)
+
     def close(self) -> None:
         """Release what the plant holds (processes, sockets)."""
 
