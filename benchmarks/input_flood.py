@@ -103,7 +103,7 @@ def loop_main(rate: float, out: str) -> None:
 def poll_cost(seconds: float, kinds: list[str]) -> dict:
     """What the viewer's control loop pays per tick: ``InputServer.poll()`` (its call, once a
     tick) timed every 1 ms under the flood, in this process."""
-    from dualarm_qp.teleop.input_stream import InputServer
+    from dualarm_qp.teleop.input_server import InputServer
 
     env = dict(os.environ)
     env.pop("DUALARM_QP_TOKEN", None)

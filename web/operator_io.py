@@ -1,15 +1,14 @@
 """The control process's operator I/O beyond the browser: device streams and session recording.
 
-- :class:`InputLink` runs the library's input stream (:mod:`dualarm_qp.teleop.input_stream`) inside
-  the control loop: an :class:`~dualarm_qp.teleop.input_stream.InputServer` polled every tick and an
-  :class:`~dualarm_qp.teleop.input_stream.InputArbiter` that turns device messages into goals. The
+- :class:`InputLink` runs the library's input stream inside the control loop: an
+  :class:`~dualarm_qp.teleop.input_server.InputServer` polled every tick and an
+  :class:`~dualarm_qp.teleop.arbiter.InputArbiter` that turns device messages into goals. The
   browser's gizmos are one more source: a drag takes its target (``take``), a device takes it
   back by engaging. While a device has a target, the gizmo is moved to follow its goal.
-- :class:`SessionLink` records the viewer's session (:mod:`dualarm_qp.sessions.recording`): started
-by
-  ``dualarm-qp web --record DIR`` or the panel's Record button, stopped by the button, and by
-  anything a replay could not follow (a reset to the start pose, a new base type, a scenario
-  taking the robot).
+- :class:`SessionLink` records the viewer's session (:mod:`dualarm_qp.sessions.recording`):
+  started by ``dualarm-qp web --record DIR`` or the panel's Record button, stopped by the
+  button, and by anything a replay could not follow (a reset to the start pose, a new base
+  type, a scenario taking the robot).
 
 Both live in the control process, on its thread: the stream's messages and the recorder's
 calls happen between ticks, never from the viewer's process.
@@ -37,7 +36,7 @@ class InputLink:
     def __init__(
         self, host: str, port: int, token: str | None, stale: float = 0.2, max_age: float = 1.0
     ):
-        from dualarm_qp.teleop.input_stream import InputServer, LatencyStats
+        from dualarm_qp.teleop.input_server import InputServer, LatencyStats
 
         # The age window on (max_age s, as in `dualarm-qp teleop`): a replayed capture is
         # refused; the poll is under the input stream's message budget (Hold stays prompt).
@@ -54,7 +53,7 @@ class InputLink:
 
     def bind(self, loop) -> None:
         """A new controller (or system) in the loop: the arbiter drives that one."""
-        from dualarm_qp.teleop.input_stream import (
+        from dualarm_qp.teleop.arbiter import (
             InputArbiter,
             available_targets,
             controller_goals,
@@ -89,8 +88,8 @@ class InputLink:
     def set_speed(self, system, linear: float, angular: float) -> None:
         """The devices' twist caps: the pose targets' at the panel's speed caps (m/s, rad/s),
         the bases' at their velocity limits
-        (:func:`~dualarm_qp.teleop.input_stream.speed_limits`)."""
-        from dualarm_qp.teleop.input_stream import speed_limits
+        (:func:`~dualarm_qp.teleop.arbiter.speed_limits`)."""
+        from dualarm_qp.teleop.arbiter import speed_limits
 
         if self.arbiter is not None:
             targets = tuple(self.arbiter.targets)

@@ -3,8 +3,10 @@
 - :mod:`~dualarm_qp.teleop.options`: the teleop controller (its tasks and the options an
   operator changes while it runs), one definition for the viewer, ``dualarm-qp teleop`` and
   replay;
-- :mod:`~dualarm_qp.teleop.input_stream`: the input messages, the server that receives them
-  and the arbiter that turns them into goals (clutch, deadman, hold on lost input);
+- the input stream, in three modules: :mod:`~dualarm_qp.teleop.messages` (the wire format of
+  an input message), :mod:`~dualarm_qp.teleop.input_server` (the server that receives and
+  checks them) and :mod:`~dualarm_qp.teleop.arbiter` (who moves what: clutch, deadman, hold on
+  lost input, the goals);
 - :mod:`~dualarm_qp.teleop.input_client` and :mod:`~dualarm_qp.teleop.devices`: the sending
   side, and the device adapters built on it;
 - :mod:`~dualarm_qp.teleop.loop`: the loop (inputs -> goals -> tick -> plant).

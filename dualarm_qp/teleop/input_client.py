@@ -1,5 +1,6 @@
-"""The sending side of the input stream (:mod:`dualarm_qp.teleop.input_stream`): what device
-adapters and bridges use.
+"""The sending side of the input stream: what device adapters and bridges use. It speaks the
+wire format of :mod:`dualarm_qp.teleop.messages` to the server of
+:mod:`dualarm_qp.teleop.input_server`.
 
 ::
 
@@ -25,7 +26,7 @@ import time
 from collections.abc import Sequence
 
 from dualarm_qp.errors import DualArmError
-from dualarm_qp.teleop.input_stream import (
+from dualarm_qp.teleop.messages import (
     BASE_TARGETS,
     DEFAULT_INPUT_PORT,
     DEVICE_ID,
@@ -47,7 +48,7 @@ class InputClient:
         token: the shared secret (default: the ``DUALARM_QP_TOKEN`` environment variable, else
             none, loopback only).
         device: this device's id, 1 to 64 ASCII letters, digits and ``_ . : @ / + -`` (a letter
-            or digit first; :data:`~dualarm_qp.teleop.input_stream.DEVICE_ID`, what the server
+            or digit first; :data:`~dualarm_qp.teleop.messages.DEVICE_ID`, what the server
             accepts): status lines name it, and ownership and sequence order are per device.
         socket: a connected ZeroMQ PUB socket to share (not closed by :meth:`close`).
     """

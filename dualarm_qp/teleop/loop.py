@@ -67,19 +67,18 @@ import numpy as np
 
 from dualarm_qp.control.tick_status import DEGRADED, TickWindow
 from dualarm_qp.errors import BindError, DualArmError, printable
-from dualarm_qp.teleop.input_stream import (
-    DEFAULT_INPUT_PORT,
-    DEFAULT_MAX_AGE,
-    MAX_AGE_RANGE,
-    STALE_FLAG_RANGE,
+from dualarm_qp.teleop.arbiter import (
     InputArbiter,
-    InputMessage,
-    InputServer,
-    LatencyStats,
     available_targets,
-    check_range,
     controller_goals,
     speed_limits,
+)
+from dualarm_qp.teleop.input_server import DEFAULT_MAX_AGE, MAX_AGE_RANGE, InputServer, LatencyStats
+from dualarm_qp.teleop.messages import (
+    DEFAULT_INPUT_PORT,
+    STALE_FLAG_RANGE,
+    InputMessage,
+    check_range,
 )
 from dualarm_qp.teleop.options import TeleopOptions, apply_options, build_controller, session_meta
 from dualarm_qp.transport import protocol as proto
@@ -107,13 +106,13 @@ class TeleopLoop:
         plant: ``kinematic``, ``mujoco`` or ``network``
             (:func:`~dualarm_qp.plants.plant.make_plant`), with ``plant_options``.
         options: the controller's :class:`~dualarm_qp.teleop.options.TeleopOptions`.
-        input_host: where :class:`~dualarm_qp.teleop.input_stream.InputServer` binds (loopback by
+        input_host: where :class:`~dualarm_qp.teleop.input_server.InputServer` binds (loopback by
             default; any other address needs a token).
         input_port: its port (0: any free one).
         token: its shared secret (default: the ``DUALARM_QP_TOKEN`` environment variable).
         stale: s without input from a target's owner before its goal holds.
         max_age: s, the input stream's age window on the senders' stamps (None: off; see
-            :class:`~dualarm_qp.teleop.input_stream.InputServer`).
+            :class:`~dualarm_qp.teleop.input_server.InputServer`).
         q0: the start configuration (default: the preset's neutral one).
         recorder: a recorder object (see the module docstring), or
         record_dir: a folder for :class:`dualarm_qp.sessions.recording.SessionRecorder`.

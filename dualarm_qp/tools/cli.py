@@ -170,7 +170,7 @@ def _teleop_arguments(add) -> None:
     (the adapters, each its own process sending to the stream)."""
     from dualarm_qp.transport.protocol import TOKEN_ENV
 
-    # 5562: input_stream.DEFAULT_INPUT_PORT (not imported here: it loads pinocchio)
+    # 5562: teleop.messages.DEFAULT_INPUT_PORT (not imported here: it loads pinocchio)
     port, token = 5562, f"the shared secret (default: ${TOKEN_ENV}, else none: loopback only)"
     p = add("teleop", "teleoperate headless: devices over the input stream, the QP, a plant")
     p.add_argument(

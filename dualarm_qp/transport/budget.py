@@ -52,7 +52,7 @@ class MessageBudget:
     ``frames``: the frame count of a valid message; ``hwm``: ``ZMQ_RCVHWM``;
     ``max_per_poll`` and ``poll_seconds``: what one drain takes at most (messages, s);
     ``wait_seconds``: what draining may cost in one wait for a tick's deadline (s; the input
-    stream's :meth:`~dualarm_qp.teleop.input_stream.InputServer.wait`), the rest of it a sleep;
+    stream's :meth:`~dualarm_qp.teleop.input_server.InputServer.wait`), the rest of it a sleep;
     ``max_str_len`` ... ``max_depth``: the decoder's limits (a map holding a list is depth 2).
     """
 

@@ -21,7 +21,8 @@ from dualarm_qp.errors import DualArmError
 from dualarm_qp.teleop.devices import keyboard, spacemouse
 from dualarm_qp.teleop.devices.keyboard import KeyboardTeleop, keys_of
 from dualarm_qp.teleop.devices.spacemouse import HidState, SpaceMouseTeleop, parse_axis_map, shape
-from dualarm_qp.teleop.input_stream import DEFAULT_INPUT_PORT, InputServer
+from dualarm_qp.teleop.input_server import InputServer
+from dualarm_qp.teleop.messages import DEFAULT_INPUT_PORT
 from dualarm_qp.tools import cli
 from dualarm_qp.transport import protocol as proto
 

@@ -516,7 +516,7 @@ def test_an_over_long_multipart_message_is_dropped_and_the_next_one_read():
 
 
 def test_sessions_are_taken_over_only_after_silence_and_old_seqs_stay_old():
-    from dualarm_qp.teleop.input_stream import InputServer
+    from dualarm_qp.teleop.input_server import InputServer
 
     with InputServer(port=0, stale=0.2) as server:
         live = _frames(n=3)
@@ -541,7 +541,7 @@ def test_sessions_are_taken_over_only_after_silence_and_old_seqs_stay_old():
 
 
 def test_an_accepted_message_carries_only_its_known_fields():
-    from dualarm_qp.teleop.input_stream import KNOWN_FIELDS, parse_input
+    from dualarm_qp.teleop.messages import KNOWN_FIELDS, parse_input
 
     m = {"type": "input", "version": 1, "session": 1, "seq": 0, "stamp": time.time(),
          "device": "d", "target": "relative", "pose": FAR, "clutch": True, "deadman": True,
@@ -562,7 +562,7 @@ def test_an_accepted_message_carries_only_its_known_fields():
 )
 def test_the_server_refuses_unbounded_times(kw, what):
     from dualarm_qp.errors import DualArmError
-    from dualarm_qp.teleop.input_stream import InputServer
+    from dualarm_qp.teleop.input_server import InputServer
 
     with pytest.raises(DualArmError, match=what):
         InputServer(port=0, **kw)

@@ -411,7 +411,7 @@ def test_status_names_a_plant_fault_and_a_refused_step():
 
 
 def test_status_line_shows_a_terminal_escape_in_a_device_id_and_never_sends_it():
-    from dualarm_qp.teleop.input_stream import TargetStatus
+    from dualarm_qp.teleop.arbiter import TargetStatus
 
     loop = make_loop()
     try:
@@ -630,7 +630,7 @@ def test_teleop_cli_records_a_session_that_replays_bit_for_bit(tmp_path):
 
 
 def test_a_busy_input_port_names_the_usual_holder():
-    from dualarm_qp.teleop.input_stream import InputServer
+    from dualarm_qp.teleop.input_server import InputServer
 
     with InputServer(port=0) as first:
         port = int(first.endpoint.rsplit(":", 1)[1])

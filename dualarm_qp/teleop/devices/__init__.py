@@ -1,4 +1,4 @@
-"""Device adapters for the input stream (:mod:`dualarm_qp.teleop.input_stream`), each its own
+"""Device adapters for the input stream (:mod:`dualarm_qp.teleop.messages`), each its own
 process sending through :class:`~dualarm_qp.teleop.input_client.InputClient`:
 
 - :mod:`.spacemouse`: a 3Dconnexion SpaceMouse over HID (the ``spacemouse`` extra, hidapi);

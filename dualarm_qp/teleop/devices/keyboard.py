@@ -43,7 +43,7 @@ import time
 from collections.abc import Callable, Iterable
 
 from dualarm_qp.errors import DualArmError
-from dualarm_qp.teleop.input_stream import BASE_TARGETS, TARGETS
+from dualarm_qp.teleop.messages import BASE_TARGETS, TARGETS
 
 # key -> (axis of [vx, vy, vz, wx, wy, wz], sign)
 MOTION_KEYS = {

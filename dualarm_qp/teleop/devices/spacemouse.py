@@ -54,7 +54,7 @@ import time
 from collections.abc import Callable, Iterable, Sequence
 
 from dualarm_qp.errors import DualArmError
-from dualarm_qp.teleop.input_stream import BASE_TARGETS, TARGETS
+from dualarm_qp.teleop.messages import BASE_TARGETS, TARGETS
 
 VENDORS = (0x046D, 0x256F)  # Logitech (older 3Dconnexion models), 3Dconnexion
 # (vendor, product): model, for --list and for choosing a device when the HID usage is unknown
