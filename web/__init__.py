@@ -3,8 +3,8 @@
 Two processes:
 
 - the *viewer* process runs viser: the scene, the GUI panel and a ~30 Hz publisher;
-- the *control* process runs the 1 kHz loop (:mod:`.control_process`) on its own interpreter,
-  so the viewer's GIL never delays a tick.
+- the *control* process (:mod:`.control_process`) runs the 1 kHz loop (:mod:`.control_loop`)
+  on its own interpreter, so the viewer's GIL never delays a tick.
 
 They share two seqlock-protected blocks of shared memory (:mod:`.shared_state`): the state the
 control process writes every tick, and the commands the viewer writes when the GUI changes.

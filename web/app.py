@@ -26,7 +26,8 @@ import threading
 import time
 from pathlib import Path
 
-from dualarm_qp.web.control_process import ControlProcess, Settings
+from dualarm_qp.web.control_process import ControlProcess
+from dualarm_qp.web.settings import Settings
 from dualarm_qp.web.shared_state import BASE_CHOICES
 
 log = logging.getLogger("dualarm_qp.web")

@@ -22,11 +22,12 @@ import viser
 
 from dualarm_qp import Controller
 from dualarm_qp.control.tick_status import DEGRADED
-from dualarm_qp.web.control_process import RANGES, SPIN_RANGE, ControlProcess, Settings
+from dualarm_qp.web.control_process import ControlProcess
 from dualarm_qp.web.guard import PanelGuard, workspace_bounds
 from dualarm_qp.web.liveness import Liveness
 from dualarm_qp.web.markdown import escape
 from dualarm_qp.web.scene import Scene, wxyz_yaw, yaw_wxyz
+from dualarm_qp.web.settings import RANGES, SPIN_RANGE, Settings
 from dualarm_qp.web.shared_state import (
     BASE_CHOICES,
     BASE_KINDS,

@@ -208,7 +208,7 @@ class SessionLink:
         the robot is, and taped from its first call."""
         from dualarm_qp.sessions.recording import SessionRecorder
         from dualarm_qp.teleop.options import session_meta
-        from dualarm_qp.web.control_process import teleop_options
+        from dualarm_qp.web.settings import teleop_options
 
         stamp = time.strftime("%Y%m%d-%H%M%S")
         path = self.folder / f"session-{stamp}"

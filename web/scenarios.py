@@ -87,7 +87,7 @@ def list_scenarios(
 
 
 class ScenarioPlayer:
-    """Plays one scenario variant inside the :class:`~.control_process.ControlLoop`."""
+    """Plays one scenario variant inside the :class:`~dualarm_qp.web.control_loop.ControlLoop`."""
 
     def __init__(self, scenario, variant):
         self.scenario = scenario

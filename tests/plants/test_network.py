@@ -677,7 +677,8 @@ def test_the_viewer_loop_drives_a_network_plant():
     from the gizmo is tracked; the panel's plant line names the network plant."""
     import time as _time
 
-    from dualarm_qp.web.control_process import ControlLoop, ControlProcess
+    from dualarm_qp.web.control_loop import ControlLoop
+    from dualarm_qp.web.control_process import ControlProcess
     from dualarm_qp.web.shared_state import pose_from7, pose_to7
 
     with fake_driver("--base", "omni") as driver:

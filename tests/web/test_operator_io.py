@@ -18,7 +18,8 @@ import pytest
 from dualarm_qp.sessions.recording import load_session
 from dualarm_qp.sessions.replay import replay
 from dualarm_qp.teleop.input_client import InputClient
-from dualarm_qp.web.control_process import ControlLoop, ControlProcess
+from dualarm_qp.web.control_loop import ControlLoop
+from dualarm_qp.web.control_process import ControlProcess
 from dualarm_qp.web.shared_state import pose_from7, pose_to7
 
 
