@@ -38,7 +38,7 @@ import pinocchio as pin
 
 from dualarm_qp.control.goal_interpolator import GoalInterpolator
 from dualarm_qp.control.tasks.base_pose import BasePoseTask
-from dualarm_qp.control.tick_status import DEGRADED, TickWindow
+from dualarm_qp.control.tick_status import TickWindow
 from dualarm_qp.web.operator_io import DRAG_TARGETS
 from dualarm_qp.web.realtime import set_timer_slack, sleep_until
 from dualarm_qp.web.settings import (
@@ -243,7 +243,7 @@ class ControlLoop:
         """The plant for ``system``, put at ``q`` unless ``carry``. A system of the same shape
         (a rebuild for a new solver or hierarchy) keeps its plant: the physics, or the
         driver's connection, carry on; another shape (a new base type) gets a new one."""
-        from dualarm_qp.plants.plant import make_plant
+        from dualarm_qp.plants.registry import make_plant
 
         shape = (system.name, system.base_types, tuple(system.velocity_names), system.nq)
         old = self.plant
@@ -752,12 +752,13 @@ class ControlLoop:
                 set_text(s.error, self.error)
             s.rate_hz[()] = self.rate_hz
             s.overruns[()] = self.overruns
-            events = self.window.stops(time.perf_counter())
+            now = time.perf_counter()
             # True stops first; the DEGRADED kinds (held or breached, not stopped) show only
             # when no stop happened in the window.
-            stops = {k: n for k, n in events.items() if k not in DEGRADED} or events
+            stops = self.window.stops(now) or self.window.degraded(now)
             s.stops_window[()] = sum(stops.values())
             s.stops_total[()] = self.window.total_stops
+            s.timeouts_total[()] = self.window.totals.get("solver_timeout", 0)
             worst = max(stops, key=stops.get) if stops else "ok"
             s.stop_kind[()] = STATUS_INDEX.get(worst, STATUS_INDEX["error"])
             plant = self.plant

@@ -99,7 +99,7 @@ class ControlProcess:
         plant_options: dict | None = None,
         io: dict | None = None,
     ):
-        from dualarm_qp.plants.plant import PLANTS
+        from dualarm_qp.plants.registry import PLANTS
 
         self.io = dict(io or {})  # the input stream and recording options (ControlLoop)
 

@@ -38,16 +38,8 @@ from typing import Any
 import numpy as np
 
 from dualarm_qp.errors import ConfigError, DualArmError
-from dualarm_qp.sessions.recording import (
-    STOP,
-    TAPED,
-    Call,
-    Event,
-    Session,
-    Tape,
-    Unrecorded,
-    load_session,
-)
+from dualarm_qp.sessions.format import STOP, TAPED, Unrecorded
+from dualarm_qp.sessions.reader import Call, Event, Session, Tape, load_session
 from dualarm_qp.teleop import options as teleop
 
 # A replay that ran on a session recorded on a real robot would move that robot again: unless
@@ -224,8 +216,8 @@ def replay(
     """Re-run ``session`` (a :class:`Session` or its path), see the module docstring.
 
     Args:
-        plant: a plant name (:data:`~dualarm_qp.plants.plant.PLANTS`); default the recorded one (but
-            a session recorded on the network plant replays on the kinematic one).
+        plant: a plant name (:data:`~dualarm_qp.plants.registry.PLANTS`); default the recorded
+            one (but a session recorded on the network plant replays on the kinematic one).
         plant_options: merged over the recorded plant's options if it is the same plant,
             else the new plant's options.
         base: replay with this base type for both robots (default the recorded one).
@@ -234,7 +226,7 @@ def replay(
         replay_timeouts: replay the recorded ``solver_timeout`` ticks as timeouts.
         progress: ``progress(tick, ticks)`` every 500 ticks.
     """
-    from dualarm_qp.plants.plant import make_plant
+    from dualarm_qp.plants.registry import make_plant
 
     if not isinstance(session, Session):
         session = load_session(session)
@@ -535,7 +527,7 @@ def replay_plot(
 
 def main(args) -> int:
     """``dualarm-qp replay`` (see the module docstring)."""
-    from dualarm_qp.plants.plant import check_plant_available
+    from dualarm_qp.plants.registry import check_plant_available
     from dualarm_qp.tools.cli import plant_options
     from dualarm_qp.tools.playback import write_json_atomic
 

@@ -40,16 +40,17 @@ command sent to the plant; ``total`` stamp -> sent. A pose stream's goal also tr
 device by one sample interval by design (the :class:`~dualarm_qp.control.goal_interpolator.
 GoalInterpolator`'s first-order hold); that smoothing is not in these stages.
 
-Recorder (duck-typed; :mod:`dualarm_qp.sessions.recording` provides one): ``ctrl =
+Recorder (duck-typed; :mod:`dualarm_qp.sessions.recorder` provides one): ``ctrl =
 recorder.tape(ctrl)`` at the start, and the returned object takes every call on the controller
-(setters, step, stop, hold, reset); ``recorder.input(msg, received)`` for each accepted input (the
-decoded map); ``recorder.tick(t, q, v, v_measured)`` after each ``plant.send(v)``;
+(setters, step, stop, hold, reset); ``recorder.input(msg, received)`` for each accepted input
+(the decoded map); ``recorder.tick(t, q, v, v_measured)`` after each ``plant.send(v)``;
 ``recorder.event(kind, **fields)``: ``"latency"`` once a second, ``"options"`` when the options
-change; and ``recorder.close()`` at the end. ``t`` and ``received`` are on one clock: the loop's
-monotonic clock in s since the loop started (``received`` < the ``t`` of the tick that used it). A
-recorder that fails (a full disk) stops recording and says so itself; the loop goes on, its status
-line says ``rec STOPPED``, its summary has the recorder's ``summary()`` under ``recording``, and
-``close()`` keeps the recorder's error there instead of raising it."""
+change; and ``recorder.close()`` at the end. ``t`` and ``received`` are on one clock: the
+loop's monotonic clock in s since the loop started (``received`` < the ``t`` of the tick that
+used it). A recorder that fails (a full disk) stops recording and says so itself; the loop goes
+on, its status line says ``rec STOPPED``, its summary has the recorder's ``summary()`` under
+``recording``, and ``close()`` keeps the recorder's error there instead of raising it.
+"""
 
 from __future__ import annotations
 
@@ -65,7 +66,7 @@ from typing import Any
 
 import numpy as np
 
-from dualarm_qp.control.tick_status import DEGRADED, TickWindow
+from dualarm_qp.control.tick_status import TickWindow
 from dualarm_qp.errors import BindError, DualArmError, printable
 from dualarm_qp.teleop.arbiter import (
     InputArbiter,
@@ -104,7 +105,7 @@ class TeleopLoop:
         base: override both bases (``fixed``, ``omni``, ``diff_drive``), None: the preset's.
         rate: Hz, 1 to 10000.
         plant: ``kinematic``, ``mujoco`` or ``network``
-            (:func:`~dualarm_qp.plants.plant.make_plant`), with ``plant_options``.
+            (:func:`~dualarm_qp.plants.registry.make_plant`), with ``plant_options``.
         options: the controller's :class:`~dualarm_qp.teleop.options.TeleopOptions`.
         input_host: where :class:`~dualarm_qp.teleop.input_server.InputServer` binds (loopback by
             default; any other address needs a token).
@@ -115,7 +116,7 @@ class TeleopLoop:
             :class:`~dualarm_qp.teleop.input_server.InputServer`).
         q0: the start configuration (default: the preset's neutral one).
         recorder: a recorder object (see the module docstring), or
-        record_dir: a folder for :class:`dualarm_qp.sessions.recording.SessionRecorder`.
+        record_dir: a folder for :class:`dualarm_qp.sessions.recorder.SessionRecorder`.
         status: called with each status line (default: print it).
     """
 
@@ -138,7 +139,7 @@ class TeleopLoop:
         status: Callable[[str], None] | None = None,
     ):
         import dualarm_qp as dq
-        from dualarm_qp.plants.plant import make_plant
+        from dualarm_qp.plants.registry import make_plant
 
         if not isinstance(rate, (int, float)) or not 1.0 <= rate <= 10000.0:
             raise DualArmError(f"argument 'rate' must be a number of Hz in [1, 10000], got {rate}")
@@ -424,9 +425,9 @@ class TeleopLoop:
                 "status": self.controller.last.status,
                 "failures": self.controller.last.failures,
                 "step_errors": self.step_errors,
-                # Counted by the tick window: the DEGRADED kinds (deadline_hold,
-                # collision_breach) are listed apart from the stops.
-                "safe_stops": {k: n for k, n in self.window.totals.items() if k not in DEGRADED},
+                # Counted by the tick window, which keeps the DEGRADED kinds (deadline_hold,
+                # collision_breach) apart from the stops.
+                "safe_stops": dict(self.window.totals),
                 "deadline_holds": self.controller.last.deadline_holds,
                 "collision_breaches": self.controller.last.breaches,
             },
@@ -483,12 +484,11 @@ def _local_address(host: str) -> str:
 
 def _session_recorder(record_dir, meta: dict):
     try:
-        from dualarm_qp.sessions.recording import SessionRecorder
+        from dualarm_qp.sessions.recorder import SessionRecorder
     except ImportError as exc:
         raise DualArmError(
-            "argument 'record_dir': session recording needs dualarm_qp.sessions.recording, "
-            f"which this "
-            f"installation lacks ({exc})"
+            "argument 'record_dir': session recording needs dualarm_qp.sessions.recorder, "
+            f"which this installation lacks ({exc})"
         ) from None
     return SessionRecorder(record_dir, meta=meta)
 
