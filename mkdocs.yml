@@ -5,7 +5,13 @@ site_description: Whole-body QP teleoperation of two arms through the relative J
 docs_dir: docs
 site_dir: site
 strict: true
-# repo_url: https://github.com/OWNER/dualarm-qp   # set it and source links point to GitHub
+# Links to repository files (source, presets) point to <repo_url>/blob/main/<path> (docs/hooks.py).
+# The project has no public address: the default is a placeholder under .invalid (a domain that
+# never resolves), and DUALARM_QP_REPO_URL sets the real one when the site is built for a hosted
+# copy (docs/README.md). No "edit this page" links: the placeholder has no editor.
+repo_url: !ENV [DUALARM_QP_REPO_URL, "https://dualarm-qp.invalid/repository"]
+repo_name: source
+edit_uri: ""
 
 theme:
   name: mkdocs
@@ -41,13 +47,18 @@ plugins:
           paths: [.]
           options:
             docstring_style: google
+            # Each module is one ":::" on its API page; its docstring carries the design.
+            show_root_heading: true
             docstring_options:
               warn_missing_types: false   # the types are in the signatures
             show_source: false
-            show_root_heading: true
             show_root_full_path: true
             show_signature_annotations: true
-            separate_signature: true
+            separate_signature: true   # formatted with ruff (the docs extra has it)
+            line_length: 88
+            signature_crossrefs: true
+            show_symbol_type_heading: true
+            show_symbol_type_toc: true
             members_order: source
             filters: ["!^_"]
             show_if_no_docstring: false
@@ -74,13 +85,14 @@ nav:
   - Development: development.md
   - Changelog: changelog.md
   - API reference:
-      - Systems and presets: api/system.md
-      - Controller: api/controller.md
+      - The model: api/system.md
+      - Control: api/controller.md
       - Tasks: api/tasks.md
       - Limits: api/limits.md
-      - Scenarios: api/scenario.md
       - Plants: api/plants.md
+      - Transport: api/transport.md
       - Teleoperation: api/teleop.md
       - Input devices: api/devices.md
-      - Recording: api/recording.md
-      - Errors: api/errors.md
+      - Sessions: api/sessions.md
+      - Scenarios: api/scenario.md
+      - Tools: api/tools.md
