@@ -6,10 +6,16 @@ files in docs/ it builds, so for the site the hook rewrites every relative link 
 but is not on the site (outside docs/, or excluded from it, as the figure scripts are): to
 ``<repo_url>/blob/main/<path>`` when mkdocs.yml sets ``repo_url``, else to its text alone. A
 target that does not exist is left as it is, so ``mkdocs build --strict`` reports it.
+
+It also lets one docstring form through the strict build: a Google ``Args:`` entry naming
+several parameters (``lin_speed, ang_speed: m/s and rad/s``), which reads and renders well but
+which griffe takes for one parameter missing from the signature. Every other griffe warning
+(a parameter really missing, a broken entry) still fails the build.
 """
 
 from __future__ import annotations
 
+import logging
 import re
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -20,6 +26,14 @@ LINK = re.compile(r"(!?)\[((?:[^\[\]]|\[[^\]]*\])*)\]\(<?([^)\s>]+)>?(?:\s+\"[^\
 FENCE = re.compile(r"^ {0,3}(`{3,}|~{3,})\s*([^`\s]*)[^`]*$")
 CODE_SPAN = re.compile(r"(`+)(?:.+?)\1")
 EXTERNAL = re.compile(r"^[a-zA-Z][a-zA-Z0-9+.-]*:")  # https:, mailto:, ...
+
+
+# griffe's warning for an entry "a, b: ..." (names joined by ", ")
+MULTI_NAME_ENTRY = re.compile(r"Parameter '\w+(?:, \w+)+' does not appear in the function")
+
+
+def _not_a_multi_name_entry(record: logging.LogRecord) -> bool:
+    return MULTI_NAME_ENTRY.search(record.getMessage()) is None
 
 
 @dataclass
@@ -121,3 +135,12 @@ def on_page_markdown(markdown, page, config, files):
         return f is not None and not f.inclusion.is_excluded()
 
     return _rewrite(markdown, page_dir, docs_dir, repo_root, config.get("repo_url"), on_site)
+
+
+def on_config(config):
+    # mkdocstrings relocates griffe's logger under mkdocs'; a filter there drops the record
+    # before the strict build counts it
+    logger = logging.getLogger("mkdocs.plugins.griffe")
+    if _not_a_multi_name_entry not in logger.filters:
+        logger.addFilter(_not_a_multi_name_entry)
+    return config

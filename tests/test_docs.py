@@ -4,6 +4,8 @@ has its command. How the pages are organised: docs/development.md."""
 
 from __future__ import annotations
 
+import ast
+import html
 import importlib
 import importlib.util
 import inspect
@@ -36,24 +38,205 @@ def _rel(path: Path) -> str:
 
 
 # -- the site ---------------------------------------------------------------------------------
-@pytest.mark.timeout(600)
-def test_mkdocs_build_strict(tmp_path):
-    """``mkdocs build --strict``: a broken link or anchor, a page missing from nav, an API
-    directive naming nothing, a docstring griffe cannot parse all fail it."""
+API = DOCS / "api"
+# A Sphinx role as it reads once rendered (":class:`Foo`" becomes ":class:Foo" in the text).
+ROLE_KINDS = r"class|meth|func|mod|data|attr|exc|obj|const|property|type|ref|doc|term"
+RAW_ROLE = re.compile(r":(?:py:)?(?:" + ROLE_KINDS + r"):[~.\w]")
+DOCSTRING_ROLE = re.compile(r":(?:py:)?(?:" + ROLE_KINDS + r"):`")
+DIRECTIVE = re.compile(r"^::: *([\w.]+)\s*$", re.M)
+# Not on the API pages: the viewer application (docs/viewer.md; the library never imports it,
+# and nothing in it is called from outside), and the package's `python -m` entry point.
+UNDOCUMENTED = ("dualarm_qp.web", "dualarm_qp.__main__")
+
+
+@pytest.fixture(scope="module")
+def site(tmp_path_factory):
+    """The site, built once for this module's checks: ``(build process, site folder)``."""
     for module in ("mkdocs", "mkdocstrings", "mkdocstrings_handlers.python"):
         if importlib.util.find_spec(module) is None:
             pytest.skip(f"{module} is not installed: pip install '.[docs]' (the test extra has it)")
-    config, site = str(ROOT / "mkdocs.yml"), str(tmp_path / "site")
+    out = tmp_path_factory.mktemp("site") / "site"
+    config = str(ROOT / "mkdocs.yml")
     run = subprocess.run(
-        [sys.executable, "-m", "mkdocs", "build", "--strict", "-f", config, "-d", site],
+        [sys.executable, "-m", "mkdocs", "build", "--strict", "-f", config, "-d", str(out)],
         cwd=ROOT,
         capture_output=True,
         text=True,
+        timeout=600,
     )
+    return run, out
+
+
+def _built(site) -> Path:
+    """The site folder, or a failure saying the build failed (test_mkdocs_build_strict says
+    why)."""
+    run, out = site
+    if not (out / "index.html").is_file():
+        pytest.fail(f"the site did not build:\n{run.stdout[-3000:]}\n{run.stderr[-3000:]}")
+    return out
+
+
+def _html_of(page: Path, out: Path) -> Path:
+    rel = page.relative_to(DOCS).with_suffix("")
+    if rel.name == "README":
+        rel = rel.parent
+    return out / rel / "index.html"
+
+
+def _text(html_source: str) -> str:
+    """A page's visible text: no script or style, tags stripped, entities decoded, one space
+    between words."""
+    body = re.sub(r"(?is)<(script|style)\b.*?</\1>", " ", html_source)
+    body = re.sub(r"<[^>]+>", "", body)
+    return " ".join(html.unescape(body).split())
+
+
+@pytest.mark.timeout(600)
+def test_mkdocs_build_strict(site):
+    """``mkdocs build --strict``: a broken link or anchor, a page missing from nav, an API
+    directive naming nothing, a docstring griffe cannot parse, a cross-reference to nothing
+    all fail it."""
+    run, out = site
     # (not --quiet: it hides the warnings that --strict counts)
     assert run.returncode == 0, f"mkdocs build --strict failed:\n{run.stdout}\n{run.stderr}"
-    assert (tmp_path / "site" / "index.html").is_file()  # docs/README.md became the index
-    assert (tmp_path / "site" / "api" / "controller" / "index.html").is_file()
+    assert (out / "index.html").is_file()  # docs/README.md became the index
+    assert (out / "api" / "controller" / "index.html").is_file()
+
+
+def test_no_raw_role_on_the_site(site):
+    """A Sphinx role renders as its raw text: docstrings cross-reference in the mkdocstrings
+    style (docs/README.md)."""
+    out = _built(site)
+    bad = []
+    for page in sorted(out.rglob("*.html")):
+        text = _text(page.read_text(encoding="utf-8"))
+        for m in RAW_ROLE.finditer(text):
+            where = page.relative_to(out).as_posix()
+            bad.append(f"{where}: ...{text[max(0, m.start() - 60) : m.end() + 40]}...")
+    assert not bad, "raw roles in the built site:\n" + "\n".join(bad)
+
+
+def _docstring_strings(path: Path):
+    """(line, text) of each string statement of a module: its docstrings, attribute ones too."""
+    tree = ast.parse(path.read_text(encoding="utf-8"))
+    for node in ast.walk(tree):
+        if (
+            isinstance(node, ast.Expr)
+            and isinstance(node.value, ast.Constant)
+            and isinstance(node.value.value, str)
+        ):
+            yield node.lineno, node.value.value
+
+
+def test_no_role_in_any_docstring():
+    """The same at the source, for the modules no API page renders (the viewer's) and so
+    that the message names the line."""
+    bad = []
+    for path in sorted([*(ROOT / "dualarm_qp").rglob("*.py"), *(ROOT / "web").rglob("*.py")]):
+        for line, text in _docstring_strings(path):
+            bad += [f"{_rel(path)}:{line}: {m.group(0)}" for m in DOCSTRING_ROLE.finditer(text)]
+    assert not bad, "Sphinx roles in docstrings (write [`Y`][dualarm_qp.x.Y]):\n" + "\n".join(bad)
+
+
+def _module_file(name: str) -> Path | None:
+    parts = name.split(".")
+    if parts[:2] == ["dualarm_qp", "web"]:
+        parts = parts[1:]
+    base = ROOT.joinpath(*parts)
+    for path in (base.with_suffix(".py"), base / "__init__.py"):
+        if path.is_file():
+            return path
+    return None
+
+
+def _package_modules() -> set[str]:
+    out = set()
+    for path in (ROOT / "dualarm_qp").rglob("*.py"):
+        parts = list(path.relative_to(ROOT).with_suffix("").parts)
+        if parts[-1] == "__init__":
+            parts.pop()
+        if any(p.startswith("_") for p in parts):
+            continue  # private modules, and __main__
+        name = ".".join(parts)
+        if not any(name == u or name.startswith(u + ".") for u in UNDOCUMENTED):
+            out.add(name)
+    return out
+
+
+def _directives() -> dict[Path, list[str]]:
+    return {
+        page: DIRECTIVE.findall(page.read_text(encoding="utf-8"))
+        for page in sorted(API.glob("*.md"))
+    }
+
+
+def _first_sentence(docstring: str) -> str:
+    """A docstring's first sentence as the site shows it: Markdown links as their text, no
+    code or emphasis marks, one space between words."""
+    para = inspect.cleandoc(docstring).split("\n\n", 1)[0]
+    text = " ".join(para.split())
+    text = re.split(r"(?<=[.!?])\s", text, maxsplit=1)[0]
+    text = re.sub(r"\[([^\]]*)\]\[[^\]]*\]", r"\1", text)  # [text][identifier]
+    text = re.sub(r"\[([^\]]*)\]\([^)]*\)", r"\1", text)  # [text](url)
+    return " ".join(text.replace("`", "").replace("**", "").split())
+
+
+def test_every_api_page_shows_its_module_docstrings(site):
+    """Each API page names modules (one ``:::`` each), and its built page shows each one's
+    docstring: they carry the design (what the module is for, its frames, its rules)."""
+    out = _built(site)
+    bad = []
+    for page, names in _directives().items():
+        if not names:
+            bad.append(f"{_rel(page)}: no ':::' directive")
+        text = _text(_html_of(page, out).read_text(encoding="utf-8"))
+        for name in names:
+            path = _module_file(name)
+            if path is None:
+                bad.append(f"{_rel(page)}: '::: {name}' is not a module (one ':::' per module)")
+                continue
+            doc = ast.get_docstring(ast.parse(path.read_text(encoding="utf-8")), clean=False)
+            if not (doc or "").strip():
+                bad.append(f"{_rel(path)}: no module docstring (shown on {_rel(page)})")
+            elif _first_sentence(doc) not in text:
+                bad.append(
+                    f"{_rel(page)}: {name}'s docstring is not shown: {_first_sentence(doc)!r}"
+                )
+    assert not bad, "\n".join(bad)
+
+
+def test_every_module_is_on_an_api_page():
+    """A module split off or added (dualarm_qp/**.py) gets its ':::' on its subpackage's page."""
+    on_pages = {name for names in _directives().values() for name in names}
+    missing = sorted(_package_modules() - on_pages)
+    assert not missing, f"modules on no API page (docs/api/*.md): {missing}"
+
+
+def test_repository_file_links_are_links_on_the_site(site):
+    """A page's link to a repository file outside docs/ becomes ``<repo_url>/blob/main/<path>``
+    in the built page (docs/hooks.py), not plain text."""
+    from mkdocs.config import load_config
+
+    out = _built(site)
+    repo_url = load_config(str(ROOT / "mkdocs.yml"))["repo_url"].rstrip("/")
+    assert repo_url, "mkdocs.yml sets no repo_url: file links would render as plain text"
+    seen, bad = 0, []
+    for page in sorted(DOCS.rglob("*.md")):
+        html_source = _html_of(page, out).read_text(encoding="utf-8")
+        for no, link in md.links(page.read_text(encoding="utf-8")):
+            target = link.group(3)
+            if md.EXTERNAL.match(target) or target.startswith(("#", "/")):
+                continue
+            dest = (page.parent / target.split("#", 1)[0]).resolve()
+            if not dest.exists() or dest.is_relative_to(DOCS):
+                continue
+            kind = "tree" if dest.is_dir() else "blob"
+            href = f'href="{repo_url}/{kind}/main/{_rel(dest)}"'
+            seen += 1
+            if href not in html_source:
+                bad.append(f"{_rel(page)}:{no}: {target} is not {href}")
+    assert seen, "no page links a repository file: this test checks nothing"
+    assert not bad, "\n".join(bad)
 
 
 # -- docstrings -------------------------------------------------------------------------------
