@@ -9,7 +9,7 @@ base (a planar joint, or a fixed frame), its arm appended at the mount, then rob
 It is used only to place geometry. The Jacobians of the witness points come from each robot's
 own arm model, mapped through its base into the world, as the rest of the package does.
 
-Pairs (fixed when the model is built, see :func:`select_pairs`):
+Pairs (fixed when the model is built, see [`select_pairs`][dualarm_qp.collision.select_pairs]):
 
 - arm A x arm B, link by link;
 - each arm x the other robot's base, and base x base;
@@ -20,23 +20,25 @@ Pairs (fixed when the model is built, see :func:`select_pairs`):
 - minus the preset's ``allowed_pairs`` (fnmatch patterns on link names such as ``"A.link6"``,
   ``"B.base"``, ``"A.*"``).
 
-Each tick (:meth:`CollisionModel.compute`): a broad phase with one bounding sphere per geometry
-keeps the pairs whose spheres are closer than the influence distance ``d_i``; coal computes the
-exact distance and witness points of those only; the ``max_pairs`` closest pairs under ``d_i``
-become rows.
+Each tick ([`CollisionModel.compute`][dualarm_qp.collision.CollisionModel.compute]): a broad phase
+with one bounding sphere per geometry keeps the pairs whose spheres are closer than the influence
+distance ``d_i``; coal computes the exact distance and witness points of those only; the
+``max_pairs`` closest pairs under ``d_i`` become rows.
 
 Rows. With ``p1``, ``p2`` the witness points on geometry 1 and 2 (world) and ``n`` the unit normal
-from 1 to 2, ``d_dot = n^T (J_p2 - J_p1) v``. A point ``p`` on a body of robot r moves with
-``J_p v = R_w1 (Jv_j - S(p_1) Jw_j) v_arm + (Jb_v - S(p - p_w1) Jb_w) v_base``: ``Jv_j, Jw_j`` are
-the columns of the arm's own Jacobian (Pinocchio ``WORLD`` frame of the arm model, i.e. the arm
-root {1}) up to the body's joint, ``p_1`` the point in {1}, and ``Jb`` the base Jacobian of
-:mod:`dualarm_qp.robot` (twist of {1} in the world). Base geometry moves with its base only.
+from 1 to 2, ``d_dot = n^T (J_p2 - J_p1) v``. A point ``p`` on a body of robot r moves with ``J_p v
+= R_w1 (Jv_j - S(p_1) Jw_j) v_arm + (Jb_v - S(p - p_w1) Jb_w) v_base``: ``Jv_j, Jw_j`` are the
+columns of the arm's own Jacobian (Pinocchio ``WORLD`` frame of the arm model, i.e. the arm root
+{1}) up to the body's joint, ``p_1`` the point in {1}, and ``Jb`` the base Jacobian of
+[`dualarm_qp.robot`][dualarm_qp.robot] (twist of {1} in the world). Base geometry moves with its
+base only.
 
 Frames: world {0}; everything returned is in world coordinates unless a name says otherwise.
 
-Three modules: this one (the configuration, the pair selection, the model's tick and the
-helpers viewers call), :mod:`dualarm_qp.collision_scene` (the scene model and its geometry's
-bookkeeping) and :mod:`dualarm_qp.collision_kernels` (the tick's compiled arithmetic).
+Three modules: this one (the configuration, the pair selection, the model's tick and the helpers
+viewers call), [`dualarm_qp.collision_scene`][dualarm_qp.collision_scene] (the scene model and its
+geometry's bookkeeping) and [`dualarm_qp.collision_kernels`][dualarm_qp.collision_kernels] (the
+tick's compiled arithmetic).
 """
 
 from __future__ import annotations
@@ -178,7 +180,7 @@ class Pair:
 
 
 class CollisionModel:
-    """Collision geometry of a :class:`~dualarm_qp.system.DualArmSystem`, with its pairs.
+    """Collision geometry of a [`DualArmSystem`][dualarm_qp.system.DualArmSystem], with its pairs.
 
     Not thread-safe: one instance per controller (build a second one for another thread).
     """
@@ -304,24 +306,28 @@ class CollisionModel:
         return centers
 
     def lower_bounds(self) -> np.ndarray:
-        """Bounding-sphere lower bound of every pair's distance (after :meth:`place`)."""
+        """Bounding-sphere lower bound of every pair's distance (after
+        [`place`][dualarm_qp.collision.CollisionModel.place])."""
         sphere_gaps(self._centers, self.i1, self.i2, self.rsum, self._gaps)
         return self._gaps.copy()
 
     def broad_phase(self) -> np.ndarray:
-        """Pairs whose bounding spheres are closer than ``d_i`` (after :meth:`place`)."""
+        """Pairs whose bounding spheres are closer than ``d_i`` (after
+        [`place`][dualarm_qp.collision.CollisionModel.place])."""
         sphere_gaps(self._centers, self.i1, self.i2, self.rsum, self._gaps)
         n = sphere_candidates(self._gaps, self.config.d_i, self._cand)
         return self._cand[:n]
 
     def exact(self, k: int) -> float:
-        """coal's distance of pair k (after :meth:`place`); witness points in the result."""
+        """coal's distance of pair k (after [`place`][dualarm_qp.collision.CollisionModel.place]);
+        witness points in the result."""
         k = int(k)
         pin.computeDistance(self.geom, self.geom_data, k)
         return self._results[k].min_distance
 
     def witness_points(self, k: int) -> tuple[np.ndarray, np.ndarray]:
-        """(p1, p2) of pair k's last :meth:`exact`, world coordinates."""
+        """(p1, p2) of pair k's last [`exact`][dualarm_qp.collision.CollisionModel.exact], world
+        coordinates."""
         res = self._results[k]
         return res.getNearestPoint1(), res.getNearestPoint2()
 
@@ -456,9 +462,9 @@ def _pair_allowed(n1: str, n2: str, allowed) -> bool:
 
 
 def select_pairs(cm: CollisionModel) -> tuple[list[Pair], list[Pair], dict[str, int]]:
-    """(inter-robot pairs, self pairs, counts) to check, before the touching-at-rest filter
-    (rules in the module docstring). ``counts``: every geometry pair, and those dropped as
-    rigid together, by ``allowed_pairs``, as adjacent, and by the robot's SRDF."""
+    """(inter-robot pairs, self pairs, counts) to check, before the touching-at-rest filter (rules
+    in [the module docstring][dualarm_qp.collision]). ``counts``: every geometry pair, and those
+    dropped as rigid together, by ``allowed_pairs``, as adjacent, and by the robot's SRDF."""
     cfg = cm.config
     system = cm.system
     robots = (system.robot_a, system.robot_b)
@@ -567,7 +573,8 @@ _LOCK = threading.Lock()
 @dataclass
 class NearPair:
     """A pair within the influence distance, for viewers: names, shape indices (into
-    :func:`collision_shapes`), distance (m) and witness points (world)."""
+    [`collision_shapes`][dualarm_qp.collision.collision_shapes]), distance (m) and witness points
+    (world)."""
 
     name1: str
     name2: str
@@ -581,7 +588,8 @@ class NearPair:
 def collision_model(system) -> CollisionModel:
     """The system's collision model with the preset's configuration (built once, then cached).
 
-    The helpers below share it under a lock; a controller's :class:`CollisionLimit` has its own.
+    The helpers below share it under a lock; a controller's
+    [`CollisionLimit`][dualarm_qp.control.limits.collision.CollisionLimit] has its own.
     """
     with _LOCK:
         cm = _MODELS.get(system)

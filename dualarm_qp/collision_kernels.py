@@ -1,11 +1,12 @@
-"""The collision model's per-tick kernels (numba, :mod:`dualarm_qp.jit`): the scene's
+"""The collision model's per-tick kernels (numba, [`dualarm_qp.jit`][dualarm_qp.jit]): the scene's
 configuration from the system's, the bounding-sphere broad phase, the closest pairs, each
 robot's world twist Jacobian and the damper rows.
 
-They are the arithmetic of :class:`dualarm_qp.collision.CollisionModel`'s tick, on the arrays
-it preallocates; what they compute, and in which frames, is written in that module's
-docstring. Apart, because they are another kind of code (compiled, no Python objects, cached
-by numba beside this file) from the model's construction and pair selection.
+They are the arithmetic of
+[`dualarm_qp.collision.CollisionModel`][dualarm_qp.collision.CollisionModel]'s tick, on the arrays
+it preallocates; what they compute, and in which frames, is written in that module's docstring.
+Apart, because they are another kind of code (compiled, no Python objects, cached by numba beside
+this file) from the model's construction and pair selection.
 
 Frames: world {0}; a twist is ``[v_O; w]`` with the world origin as reference point.
 """
@@ -100,7 +101,7 @@ def damper_rows(
     active: np.ndarray, out: np.ndarray,
 ) -> None:  # fmt: skip
     """``out[r] = ([n; p x n]^T J) * mask_diff[active[r]]`` for each active pair r: its
-    ``d_dot`` row (see :meth:`CollisionModel.rows`)."""
+    ``d_dot`` row (see [`CollisionModel.rows`][dualarm_qp.collision.CollisionModel.rows])."""
     for r in range(active.shape[0]):
         n0, n1, n2 = normals[r, 0], normals[r, 1], normals[r, 2]
         p0, p1, p2 = points[r, 0], points[r, 1], points[r, 2]

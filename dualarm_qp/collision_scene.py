@@ -1,17 +1,19 @@
-"""The two-robot collision scene: one Pinocchio model and one coal geometry model that place
-every collision geometry of both robots in the world (:mod:`dualarm_qp.collision` builds its
-pairs, distances and rows on it).
+"""The two-robot collision scene: one Pinocchio model and one coal geometry model that place every
+collision geometry of both robots in the world ([`dualarm_qp.collision`][dualarm_qp.collision]
+builds its pairs, distances and rows on it).
 
-Per robot (:func:`robot_scene`): a planar base joint (or, for a fixed base, a fixed frame at
-its placement), the base's box from the preset's ``base_urdf``, then the arm's own model
-appended at the mount, every joint and frame prefixed ``A.``/``B.``. Each geometry carries a
-:class:`GeomInfo` (its robot, the arm joint that moves it, base or not), and a base's upright
-box gets its four vertical edges as extra segment geometries (:func:`box_edges` says why).
-:func:`shape_of` gives each geometry's kind, size and bounding sphere for the broad phase and
-for viewers.
+Per robot ([`robot_scene`][dualarm_qp.collision_scene.robot_scene]): a planar base joint (or, for a
+fixed base, a fixed frame at its placement), the base's box from the preset's ``base_urdf``, then
+the arm's own model appended at the mount, every joint and frame prefixed ``A.``/``B.``. Each
+geometry carries a [`GeomInfo`][dualarm_qp.collision_scene.GeomInfo] (its robot, the arm joint that
+moves it, base or not), and a base's upright box gets its four vertical edges as extra segment
+geometries ([`box_edges`][dualarm_qp.collision_scene.box_edges] says why).
+[`shape_of`][dualarm_qp.collision_scene.shape_of] gives each geometry's kind, size and bounding
+sphere for the broad phase and for viewers.
 
 Frames: world {0}; a placement is a 4x4 or ``pin.SE3`` pose in the world unless its name says
-otherwise (``placement`` of a :class:`GeomInfo`'s object is in its parent frame).
+otherwise (``placement`` of a [`GeomInfo`][dualarm_qp.collision_scene.GeomInfo]'s object is in its
+parent frame).
 """
 
 from __future__ import annotations
@@ -49,8 +51,9 @@ def shape_of(geom) -> tuple[str, tuple[float, ...], float, np.ndarray]:
 
 
 def _load_geometry(model: pin.Model, urdf) -> pin.GeometryModel:
-    """The URDF's collision geometry on ``model``, meshes as hulls (:mod:`dualarm_qp.geometry`);
-    a problem is a ConfigError naming the URDF and the key ``collision``."""
+    """The URDF's collision geometry on ``model``, meshes as hulls
+    ([`dualarm_qp.geometry`][dualarm_qp.geometry]); a problem is a ConfigError naming the URDF and
+    the key ``collision``."""
     try:
         return collision_geometry(model, urdf if isinstance(urdf, Urdf) else Urdf(urdf))[0]
     except ConfigError as exc:

@@ -2,22 +2,25 @@
 written by hand or exported from a session), the viewer's scenario list, session metadata,
 URDFs and SRDFs, and TOML values given on the command line.
 
-Each reader turns every way a file can be hostile into one :class:`~dualarm_qp.errors.
-ConfigError` naming the file (and the key, where there is one), never a traceback:
+Each reader turns every way a file can be hostile into one
+[`ConfigError`][dualarm_qp.errors.ConfigError] naming the file (and the key, where there is one),
+never a traceback:
 
-- **size**: at most :data:`MAX_TOML_BYTES` (TOML, JSON) or :data:`MAX_XML_BYTES` (URDF,
+- **size**: at most `MAX_TOML_BYTES` (TOML, JSON) or `MAX_XML_BYTES` (URDF,
   SRDF) are read; a larger file is refused before it is parsed;
 - **decoding**: text must be UTF-8 (the error gives the byte offset);
 - **syntax**: the parser's message, on one line;
-- **depth**: tables and arrays nested deeper than :data:`MAX_DEPTH` (the parsers recurse:
+- **depth**: tables and arrays nested deeper than `MAX_DEPTH` (the parsers recurse:
   a few thousand ``[`` would otherwise end in a RecursionError);
 - **integers**: outside the 64-bit signed range (what TOML allows; ``10**400`` would
   otherwise overflow where it is turned into a float), or with more digits than Python
   converts (4300);
 
-then the callers read each key typed and range-checked (:mod:`dualarm_qp.tools.scenario_file`,
-:mod:`dualarm_qp.preset`, :mod:`dualarm_qp.collision`), so that no count or duration in a file
-allocates beyond the caps written down there and in docs/scenarios.md.
+then the callers read each key typed and range-checked
+([`dualarm_qp.tools.scenario_file`][dualarm_qp.tools.scenario_file],
+[`dualarm_qp.preset`][dualarm_qp.preset], [`dualarm_qp.collision`][dualarm_qp.collision]), so that
+no count or duration in a file allocates beyond the caps written down there and in
+docs/scenarios.md.
 """
 
 from __future__ import annotations
@@ -74,7 +77,7 @@ def decode_text(path: str | Path, data: bytes, what: str = "TOML") -> str:
 
 def check_tree(path: str | Path, data: Any, prefix: str = "") -> None:
     """Walk parsed data (dicts, lists, scalars) without recursion: depth at most
-    :data:`MAX_DEPTH`, integers within 64 bits. Errors name the dotted key."""
+    `MAX_DEPTH`, integers within 64 bits. Errors name the dotted key."""
     stack: list[tuple[Any, str, int]] = [(data, prefix, 0)]
     while stack:
         x, key, depth = stack.pop()
@@ -94,7 +97,7 @@ def check_tree(path: str | Path, data: Any, prefix: str = "") -> None:
 
 
 def loads_toml(text: str, path: str | Path = "<string>") -> dict[str, Any]:
-    """Parse TOML text (see the module docstring for what is refused)."""
+    """Parse TOML text (see [the module docstring][dualarm_qp.config_file] for what is refused)."""
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
@@ -127,9 +130,9 @@ def _find_line(text: str, bad) -> tuple[str, str | None]:
 
 def toml_value(text: str, what: str) -> Any:
     """One TOML value given on the command line (``--plant-option KEY=VALUE``, ``--set``).
-    Bad syntax raises ``tomllib.TOMLDecodeError`` (:data:`TOMLDecodeError`; the caller
+    Bad syntax raises ``tomllib.TOMLDecodeError`` (`TOMLDecodeError`; the caller
     decides what it means); a value too deep, too long or out of range raises a
-    :class:`~dualarm_qp.errors.DualArmError` naming ``what``."""
+    [`DualArmError`][dualarm_qp.errors.DualArmError] naming ``what``."""
     try:
         data = tomllib.loads(f"v = {text}")
         check_tree(what, data["v"])
@@ -154,7 +157,8 @@ def load_toml(path: str | Path, what: str = "TOML file") -> dict[str, Any]:
 
 
 def load_json(path: str | Path, what: str = "JSON file") -> Any:
-    """Read and parse a JSON file, with the same checks as :func:`load_toml`."""
+    """Read and parse a JSON file, with the same checks as
+    [`load_toml`][dualarm_qp.config_file.load_toml]."""
     text = decode_text(path, read_bytes(path, MAX_TOML_BYTES, what), "JSON")
     try:
         data = json.loads(text)
@@ -170,7 +174,7 @@ def load_json(path: str | Path, what: str = "JSON file") -> Any:
 
 
 def parse_xml(path: str | Path, what: str = "XML file") -> ET.ElementTree:
-    """Read and parse an XML file (URDF, SRDF): at most :data:`MAX_XML_BYTES`, its syntax
+    """Read and parse an XML file (URDF, SRDF): at most `MAX_XML_BYTES`, its syntax
     (expat also refuses undeclared entities and, since expat 2.4, entity expansion bombs)."""
     data = read_bytes(path, MAX_XML_BYTES, what)
     try:

@@ -9,13 +9,13 @@ bytes and its scale, so a robot loads from the cache without reading any mesh ag
 The geometry objects hang on the links' frames of the robot's (reduced, re-rooted) model, so
 locked joints and a ``root_link`` need nothing more here.
 
-One hull per body (:func:`merge_bodies`, the ``[collision] merge_bodies`` option, on by
-default): every object a moving joint carries (a link and its covers, a wrist and the locked
-hand and fingers on it) becomes the convex hull of them all, which contains them all. A TIAGo
-hand alone has 30 collision objects; merged, the wrist and hand are one, and the pairs to check
-fall from thousands to hundreds. The root body (joint 0: a mobile base, a torso column) keeps
-its objects apart: a hull of a base and the column above it would fill the space the arm works
-in.
+One hull per body ([`merge_bodies`][dualarm_qp.geometry.merge_bodies], the
+``[collision] merge_bodies`` option, on by default): every object a moving joint carries (a link and
+its covers, a wrist and the locked hand and fingers on it) becomes the convex hull of them all,
+which contains them all. A TIAGo hand alone has 30 collision objects; merged, the wrist and hand are
+one, and the pairs to check fall from thousands to hundreds. The root body (joint 0: a mobile base,
+a torso column) keeps its objects apart: a hull of a base and the column above it would fill the
+space the arm works in.
 """
 
 from __future__ import annotations
@@ -193,8 +193,9 @@ def _points(geom) -> np.ndarray:
 
 
 def merge_bodies(gm: pin.GeometryModel, model: pin.Model) -> pin.GeometryModel:
-    """One convex hull per moving body (see the module docstring): the objects on each joint
-    > 0, merged; named after the joint's own link (the body frame nearest the joint)."""
+    """One convex hull per moving body (see [the module docstring][dualarm_qp.geometry]): the
+    objects on each joint > 0, merged; named after the joint's own link (the body frame nearest the
+    joint)."""
     by_joint: dict[int, list] = {}
     for obj in gm.geometryObjects:
         by_joint.setdefault(int(obj.parentJoint), []).append(obj)

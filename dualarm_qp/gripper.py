@@ -21,12 +21,14 @@ Mimic joints whose master is a listed joint follow it (``value = multiplier * ma
 offset``); naming a mimic joint itself is an error (name its master). A listed joint must be a
 movable joint off the arm's chain, and not in ``locked_joints``: the gripper sets it.
 
-Finger joints are not QP velocities. The arm model the QP sees (:class:`~dualarm_qp.robot.Robot`)
-keeps them locked at the ``start`` command; :class:`FingerKinematics` evaluates the finger links'
-placements at any other command, on a second Pinocchio model of the whole URDF.
-:class:`GripperMotion` moves a value toward the command at the gripper's ``speed``: the
-controller steps one per arm each tick (``ctrl.set_gripper``, ``ctrl.last.gripper_value``), and
-:class:`~dualarm_qp.plants.plant.KinematicPlant` moves its fingers the same way.
+Finger joints are not QP velocities. The arm model the QP sees ([`Robot`][dualarm_qp.robot.Robot])
+keeps them locked at the ``start`` command;
+[`FingerKinematics`][dualarm_qp.gripper.FingerKinematics] evaluates the finger links' placements at
+any other command, on a second Pinocchio model of the whole URDF.
+[`GripperMotion`][dualarm_qp.gripper.GripperMotion] moves a value toward the command at the
+gripper's ``speed``: the controller steps one per arm each tick (``ctrl.set_gripper``,
+``ctrl.last.gripper_value``), and
+[`KinematicPlant`][dualarm_qp.plants.kinematic.KinematicPlant] moves its fingers the same way.
 """
 
 from __future__ import annotations
@@ -53,7 +55,8 @@ FROZEN = ("hold", "plant_fault", "solver_failed", "solver_timeout")
 
 @dataclass(frozen=True)
 class Gripper:
-    """One arm's gripper, as its preset table describes it (see the module docstring).
+    """One arm's gripper, as its preset table describes it (see
+    [the module docstring][dualarm_qp.gripper]).
 
     ``followers`` are the mimic joints that follow the listed ones: ``(joint, master,
     multiplier, offset)``.
@@ -124,7 +127,7 @@ def _values(path, key: str, value: Any, joints, urdf) -> np.ndarray:
 
 def parse_gripper(path: str | Path, key: str, table: Any, urdf) -> Gripper:
     """The gripper of preset file ``path``'s table ``key`` (e.g. ``robot_a.gripper``), checked
-    against the robot's :class:`~dualarm_qp.urdf.Urdf`. Every problem is a ConfigError naming
+    against the robot's [`Urdf`][dualarm_qp.urdf.Urdf]. Every problem is a ConfigError naming
     the file and the key."""
     if not isinstance(table, dict):
         raise ConfigError(path, key, f"expected a table with keys {list(GRIPPER_KEYS)}")
@@ -224,8 +227,8 @@ def arm_index(arm: object) -> int:
 class GripperMotion:
     """A gripper command and its value moving toward it at the gripper's speed.
 
-    ``target`` is the command (0 open .. 1 closed); :meth:`step` moves ``value`` toward it by at
-    most ``speed * dt`` and lands on it exactly.
+    ``target`` is the command (0 open .. 1 closed); [`step`][dualarm_qp.gripper.GripperMotion.step]
+    moves ``value`` toward it by at most ``speed * dt`` and lands on it exactly.
     """
 
     __slots__ = ("gripper", "target", "value")
@@ -235,7 +238,7 @@ class GripperMotion:
         self.target = self.value = gripper.start
 
     def set(self, value: object, name: str = "value") -> None:
-        """A new command (checked: :func:`check_value`)."""
+        """A new command (checked: [`check_value`][dualarm_qp.gripper.check_value])."""
         self.target = check_value(value, name)
 
     def reset(self, value: float | None = None) -> None:
@@ -251,8 +254,8 @@ class GripperMotion:
 
 
 class GripperPair:
-    """One :class:`GripperMotion` per arm that has a gripper; the two values as arrays (NaN for
-    an arm without one), read in place by whoever reports them."""
+    """One [`GripperMotion`][dualarm_qp.gripper.GripperMotion] per arm that has a gripper; the two
+    values as arrays (NaN for an arm without one), read in place by whoever reports them."""
 
     def __init__(self, system):
         self.motions = tuple(None if g is None else GripperMotion(g) for g in grippers(system))

@@ -1,10 +1,11 @@
 """SE(3) on plain arrays, compiled: composition, inverse, ``log6``, ``exp6`` and ``Jlog6``.
 
 A pose is a 4x4 homogeneous matrix ``H = [[R, p], [0, 1]]`` (float64, C order); a twist is
-``[v; w]``, linear first, as in Pinocchio and :mod:`dualarm_qp.spatial`. The functions equal
-Pinocchio's ``log6``, ``exp6`` and ``Jlog6`` to rounding (``tests/test_lie.py`` checks them
-against Pinocchio, near the identity and near a half turn). They exist because the control
-tick calls them from inside its compiled kernels, where a call into Pinocchio is not possible.
+``[v; w]``, linear first, as in Pinocchio and [`dualarm_qp.spatial`][dualarm_qp.spatial]. The
+functions equal Pinocchio's ``log6``, ``exp6`` and ``Jlog6`` to rounding (``tests/test_lie.py``
+checks them against Pinocchio, near the identity and near a half turn). They exist because the
+control tick calls them from inside its compiled kernels, where a call into Pinocchio is not
+possible.
 
 - ``log6(H)``: the twist ``xi`` with ``exp6(xi) = H``; its angular part has norm <= pi.
 - ``jlog6(H)``: ``d log6(H exp6(d)) / dd`` at ``d = 0``, the inverse right Jacobian of SE(3)

@@ -79,7 +79,8 @@ def _extra_available(extra: str) -> bool:
 
 
 def list_presets() -> list[str]:
-    """The shipped presets' names (:func:`preset_info` says which need an optional extra)."""
+    """The shipped presets' names ([`preset_info`][dualarm_qp.preset.preset_info] says which need an
+    optional extra)."""
     return sorted(p.stem for p in robots_dir().glob("*.toml"))
 
 
@@ -126,7 +127,8 @@ def resolve_preset(name_or_path: str | Path) -> Path:
 
 
 def read_toml(path: Path) -> dict[str, Any]:
-    """A preset file's table (:func:`dualarm_qp.config_file.load_toml`: size, UTF-8, syntax,
+    """A preset file's table
+    ([`dualarm_qp.config_file.load_toml`][dualarm_qp.config_file.load_toml]: size, UTF-8, syntax,
     depth and integers checked, each a ConfigError naming the file)."""
     return load_toml(path, "preset file")
 
@@ -320,7 +322,8 @@ def _robot(path: Path, section: str, cfg: Any, base_override: str | None) -> Rob
 
 def _one_robot(path: Path, cfg: Any, base_override: str | None) -> tuple[Robot, Robot, list]:
     """``[robot]`` with ``[robot.a]`` and ``[robot.b]``: one robot with two arms (see
-    :class:`~dualarm_qp.system.DualArmSystem`). Returns the two chains and the shared joints."""
+    [`DualArmSystem`][dualarm_qp.system.DualArmSystem]). Returns the two chains and the shared
+    joints."""
     parts = _parts(path, "robot", cfg, ONE_ROBOT_KEYS, base_override)
     from dualarm_qp.urdf import Urdf
 

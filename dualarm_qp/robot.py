@@ -78,7 +78,8 @@ class Base:
 
 @kernel
 def base_columns(code: int, out: np.ndarray, c: float, s: float, lx: float, ly: float) -> None:
-    """A mobile base's columns of a point's world twist (see :meth:`Base.jacobian_into`).
+    """A mobile base's columns of a point's world twist (see
+    [`Base.jacobian_into`][dualarm_qp.robot.Base.jacobian_into]).
 
     Only these entries are ever non-zero; the rest stay as allocated (zeros). Turning the base
     moves the point on its lever arm ``(lx, ly)``: ``z x lever``.
@@ -194,7 +195,8 @@ def make_base(kind: str, placement, linear: float = 0.5, angular: float = 1.0) -
 
 
 class RobotState:
-    """One robot's kinematics at one configuration, refreshed in place by :meth:`Robot.update`.
+    """One robot's kinematics at one configuration, refreshed in place by
+    [`Robot.update`][dualarm_qp.robot.Robot.update].
 
     Poses are 4x4 homogeneous arrays, filled in place (``H_w1``: arm root {1} in the world,
     ``H_we``: end-effector in the world); ``T_w1``, ``T_we`` and ``T_1e`` give them as Pinocchio
@@ -250,13 +252,13 @@ class Robot:
     Swapping the URDF changes nothing else: every size is read from the model.
 
     The arm model is the chain from the arm root {1} to ``ee_frame``, out of whatever the URDF
-    holds. ``root_link`` picks {1} (default: the URDF's root link); the joints above it are
-    locked and folded into the model's root, so {1} is that link's frame. Every movable joint
-    off the chain (fingers, head, wheels, a second arm) is locked at its ``locked_joints``
-    value, else at the start pose's (``q_neutral`` as an SRDF group state), else at 0 clipped
-    into its limits (Pinocchio's ``buildReducedModel``); a joint on the chain named in
-    ``locked_joints`` is locked too. Mimic joints off the chain follow their master's locked
-    value. A continuous joint is a revolute joint without limits (:mod:`dualarm_qp.urdf`).
+    holds. ``root_link`` picks {1} (default: the URDF's root link); the joints above it are locked
+    and folded into the model's root, so {1} is that link's frame. Every movable joint off the chain
+    (fingers, head, wheels, a second arm) is locked at its ``locked_joints`` value, else at the
+    start pose's (``q_neutral`` as an SRDF group state), else at 0 clipped into its limits
+    (Pinocchio's ``buildReducedModel``); a joint on the chain named in ``locked_joints`` is locked
+    too. Mimic joints off the chain follow their master's locked value. A continuous joint is a
+    revolute joint without limits ([`dualarm_qp.urdf`][dualarm_qp.urdf]).
 
     ``ee_frame`` may name a link, a joint or an operational frame; where a joint and a link
     share the name, the link (BODY frame) is meant.
@@ -337,7 +339,7 @@ class Robot:
 
     def collision_geometry(self):
         """``(pin.GeometryModel, GeometryReport)`` of the arm model's links, meshes as convex
-        hulls (:mod:`dualarm_qp.geometry`), built on first use and kept."""
+        hulls ([`dualarm_qp.geometry`][dualarm_qp.geometry]), built on first use and kept."""
         if self._geometry is None:
             from dualarm_qp.geometry import collision_geometry
 
@@ -413,8 +415,8 @@ def _link_of(urdf, model: pin.Model, name: str, key: str) -> str:
 
 
 def _arm_model(urdf, ee_frame: str, root_link: str | None, locked: dict, state: dict):
-    """``(model, locked values, root link, T_root)``: the chain from ``root_link`` to
-    ``ee_frame`` (see :class:`Robot`), re-rooted at ``root_link`` (``T_root``: its pose in the
+    """``(model, locked values, root link, T_root)``: the chain from ``root_link`` to ``ee_frame``
+    (see [`Robot`][dualarm_qp.robot.Robot]), re-rooted at ``root_link`` (``T_root``: its pose in the
     URDF's root frame, with the locked joints at their values)."""
     path = urdf.path
     try:

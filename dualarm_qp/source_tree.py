@@ -1,13 +1,13 @@
 """A source checkout behaves like the installed package: ``dualarm_qp.web`` imports from it.
 
-The wheel maps the repository's top-level ``web/`` into the package (pyproject's
-``package-dir``), and an editable install maps it with a finder of its own. A Python started
-at the root of a clone imports the checkout's ``dualarm_qp/`` first, even when the package is
-installed, and there ``web`` is not inside it: ``python -m dualarm_qp web`` failed with
-``No module named 'dualarm_qp.web'``. :func:`install` adds, only in that case, a finder that
-resolves ``dualarm_qp.web`` (and its modules, through its search path) to ``<root>/web``. It
-is appended to ``sys.meta_path``, so every regular or editable finder is asked first. (The
-data folders, ``robots/`` and ``scenarios/``, are found by :mod:`dualarm_qp.resources`.)
+The wheel maps the repository's top-level ``web/`` into the package (pyproject's ``package-dir``),
+and an editable install maps it with a finder of its own. A Python started at the root of a clone
+imports the checkout's ``dualarm_qp/`` first, even when the package is installed, and there ``web``
+is not inside it: ``python -m dualarm_qp web`` failed with ``No module named 'dualarm_qp.web'``.
+[`install`][dualarm_qp.source_tree.install] adds, only in that case, a finder that resolves
+``dualarm_qp.web`` (and its modules, through its search path) to ``<root>/web``. It is appended to
+``sys.meta_path``, so every regular or editable finder is asked first. (The data folders,
+``robots/`` and ``scenarios/``, are found by [`dualarm_qp.resources`][dualarm_qp.resources].)
 """
 
 from __future__ import annotations
@@ -21,7 +21,7 @@ MAPPED = {"web"}  # subpackages that live beside the package in a checkout
 
 
 class SourceTreeFinder(importlib.abc.MetaPathFinder):
-    """Finds ``dualarm_qp.<name>`` for each of :data:`MAPPED` in the checkout's root."""
+    """Finds ``dualarm_qp.<name>`` for each of `MAPPED` in the checkout's root."""
 
     def __init__(self, root: Path):
         self.root = root

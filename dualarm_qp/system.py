@@ -6,7 +6,8 @@ arm root, {3} B's tool. Robot A is the *reference* robot, robot B the *tool* rob
 Vector layouts:
 
 - ``q = [q_base_A, q_arm_A, q_base_B, q_arm_B]`` (a mobile base's part is ``(x, y, yaw)``);
-- ``v = [v_base_A, v_arm_A, v_base_B, v_arm_B]`` (base parts as in :mod:`dualarm_qp.robot`).
+- ``v = [v_base_A, v_arm_A, v_base_B, v_arm_B]`` (base parts as in
+  [`dualarm_qp.robot`][dualarm_qp.robot]).
 
 The relative velocity is ``xR_dot = [d/dt 2p3; 2w3]``: the rate of B's tool-point coordinates
 in {2}, and the angular velocity of {3} relative to {2}, both in {2} coordinates. The reference
@@ -33,9 +34,9 @@ FORMS = ("exact", "paper", "no_wrench")
 class Kinematics:
     """Everything a control tick needs, computed once from q and shared by all tasks.
 
-    Attributes after :meth:`DualArmSystem.update`:
+    Attributes after [`DualArmSystem.update`][dualarm_qp.system.DualArmSystem.update]:
         q: the configuration.
-        a, b: each robot's :class:`~dualarm_qp.robot.RobotState`.
+        a, b: each robot's [`RobotState`][dualarm_qp.robot.RobotState].
         W: (12, nv) the two robots' whole-body Jacobians at their end points, world axes:
             rows 0-5 map v to A's end-effector twist ``[0p2_dot; 0w2]`` (A's columns only),
             rows 6-11 to B's tool twist ``[0p3_dot; 0w3]`` (B's columns only).
@@ -103,7 +104,8 @@ class Kinematics:
 
 
 def _article(word: str) -> str:
-    """``"an omni"``, ``"a fixed"``: the article a base kind takes in :meth:`describe`."""
+    """``"an omni"``, ``"a fixed"``: the article a base kind takes in
+    [`describe`][dualarm_qp.system.DualArmSystem.describe]."""
     return ("an " if word[:1].lower() in "aeiou" else "a ") + word
 
 
@@ -275,12 +277,13 @@ class DualArmSystem:
         return -hi, hi
 
     def check_q(self, q: object, name: str = "q") -> np.ndarray:
-        """``q`` as a float array of length nq; a :class:`DualArmError` naming ``name`` if not
-        (wrong size, non-finite)."""
+        """``q`` as a float array of length nq; a [`DualArmError`][dualarm_qp.errors.DualArmError]
+        naming ``name`` if not (wrong size, non-finite)."""
         return check_vector(name, q, self.nq)
 
     def check_v(self, v: object, name: str = "v") -> np.ndarray:
-        """``v`` as a float array of length nv; a :class:`DualArmError` naming ``name`` if not."""
+        """``v`` as a float array of length nv; a [`DualArmError`][dualarm_qp.errors.DualArmError]
+        naming ``name`` if not."""
         return check_vector(name, v, self.nv)
 
     def integrate(self, q: np.ndarray, v: np.ndarray, dt: float) -> np.ndarray:
@@ -305,8 +308,8 @@ class DualArmSystem:
 
     # -- kinematics ------------------------------------------------------------------------
     def new_kinematics(self, form: str = "exact") -> Kinematics:
-        """An empty :class:`Kinematics` for this system, its ``JR`` in ``form``; fill it with
-        :meth:`update`."""
+        """An empty [`Kinematics`][dualarm_qp.system.Kinematics] for this system, its ``JR`` in
+        ``form``; fill it with [`update`][dualarm_qp.system.DualArmSystem.update]."""
         return Kinematics(self, form)
 
     def update(self, q: np.ndarray, kin: Kinematics) -> Kinematics:
@@ -376,9 +379,9 @@ class DualArmSystem:
     def min_distance(self, q: np.ndarray) -> tuple[float, tuple[str, str] | None]:
         """The smallest distance between any collision pair (m) and the names of that pair.
 
-        Pairs: arm A against arm B link by link, each arm against the other robot's base, and
-        each arm against itself for non-adjacent links, filtered by the preset's
-        ``[collision]`` table (see :mod:`dualarm_qp.collision`). Computed with coal.
+        Pairs: arm A against arm B link by link, each arm against the other robot's base, and each
+        arm against itself for non-adjacent links, filtered by the preset's ``[collision]`` table
+        (see [`dualarm_qp.collision`][dualarm_qp.collision]). Computed with coal.
         """
         from dualarm_qp.collision import min_distance
 
@@ -452,8 +455,9 @@ def relative_jacobian_into(
 
     with ``W_A = [X(0p2 - 0p1) JbA, 0Omega1 JA]`` and ``W_B = [X(0p3 - 0p4) JbB, 0Omega4 JB]``.
     Multiplied out, this is EQUATIONS.md's corrected eq. (13), which
-    :func:`composed_relative_jacobian` builds block by block (the two agree to rounding, a
-    test checks it, and both match finite differences). The other forms are composed.
+    [`composed_relative_jacobian`][dualarm_qp.system.composed_relative_jacobian] builds block by
+    block (the two agree to rounding, a test checks it, and both match finite differences). The
+    other forms are composed.
 
     One robot with two arms. A shared joint s (the base, a torso lift) moves the common root
     {1} = {4} and everything after it, so it moves A's end-effector {2} and B's tool {3}

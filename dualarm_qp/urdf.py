@@ -11,16 +11,17 @@ Mesh resolution. A ``package://NAME/rest`` URI resolves through, in order:
 
 A folder ``D`` of 1, 2 or 4 holds the package when ``D/NAME/rest`` exists, or when ``D`` is itself
 named ``NAME`` and ``D/rest`` exists. A plain relative filename is relative to the URDF's folder,
-and ``file://`` is a path. Pinocchio and coal (:meth:`Urdf.text`), the viewer (yourdfpy, through
-:meth:`Urdf.filename_handler`) and MuJoCo (:meth:`Urdf.resolved_file`) all use this one
-resolution. A mesh that cannot be found is a :class:`~dualarm_qp.errors.ConfigError` naming the
-URDF, the link, the URI and the folders searched.
+and ``file://`` is a path. Pinocchio and coal ([`Urdf.text`][dualarm_qp.urdf.Urdf.text]), the viewer
+(yourdfpy, through [`Urdf.filename_handler`][dualarm_qp.urdf.Urdf.filename_handler]) and MuJoCo
+([`Urdf.resolved_file`][dualarm_qp.urdf.Urdf.resolved_file]) all use this one resolution. A mesh
+that cannot be found is a [`ConfigError`][dualarm_qp.errors.ConfigError] naming the URDF, the link,
+the URI and the folders searched.
 
 Continuous joints. A ``continuous`` joint becomes a ``revolute`` joint without limits in the text
 Pinocchio reads: ``q`` then holds its angle, ``nq == nv``, and integration, neutral and random
 configurations, position limits (none), finite differences, logs, playback and the viewer
 treat it like any other revolute joint. (Pinocchio's own continuous joint keeps ``(cos, sin)`` in
-``q``, so nq != nv.) :attr:`Urdf.continuous` names them.
+``q``, so nq != nv.) `Urdf.continuous` names them.
 """
 
 from __future__ import annotations
@@ -70,7 +71,8 @@ def _ros_folders() -> list[Path]:
 
 
 def package_candidates(name: str, rest: str, base: Path, package_dirs=()) -> list[Path]:
-    """Where ``package://name/rest`` may be, in the resolution order of the module docstring."""
+    """Where ``package://name/rest`` may be, in the resolution order of
+    [the module docstring][dualarm_qp.urdf]."""
     out: list[Path] = []
     for folder in [*(Path(d) for d in package_dirs), *_ros_folders()]:
         out.append(folder / name / rest)
@@ -84,8 +86,9 @@ def package_candidates(name: str, rest: str, base: Path, package_dirs=()) -> lis
 
 
 def resolve_uri(uri: str, base: Path, package_dirs=(), link: str | None = None) -> Path:
-    """The file a URDF's ``filename`` names (see the module docstring); ``base`` is the URDF's
-    path. Raises a ConfigError naming the URDF, the link, the URI and the folders searched."""
+    """The file a URDF's ``filename`` names (see [the module docstring][dualarm_qp.urdf]); ``base``
+    is the URDF's path. Raises a ConfigError naming the URDF, the link, the URI and the folders
+    searched."""
     where = f"link '{link}': " if link else ""
     if uri.startswith("package://"):
         name, _, rest = uri[len("package://") :].partition("/")
@@ -124,8 +127,8 @@ class Urdf:
     """One URDF file, parsed and checked once.
 
     ``joints`` (by name, file order), ``links``, ``root`` (the root link), and for each link the
-    joint above it (``parent_joint``). Its meshes resolve when :meth:`text` is first asked for, so
-    a kinematics-only use never needs them.
+    joint above it (``parent_joint``). Its meshes resolve when [`text`][dualarm_qp.urdf.Urdf.text]
+    is first asked for, so a kinematics-only use never needs them.
     """
 
     def __init__(self, path: str | Path, package_dirs=()):
@@ -273,8 +276,8 @@ class Urdf:
         return ET.tostring(_unbounded(root), encoding="unicode")
 
     def resolved_file(self, cache: Path | None = None) -> Path:
-        """The resolved text (:meth:`text`) as a file, for tools that read a path (MuJoCo),
-        kept in the cache folder under its content's hash."""
+        """The resolved text ([`text`][dualarm_qp.urdf.Urdf.text]) as a file, for tools that read a
+        path (MuJoCo), kept in the cache folder under its content's hash."""
         text = self.text()
         folder = cache or cache_dir() / "urdf"
         folder.mkdir(parents=True, exist_ok=True)
@@ -286,7 +289,8 @@ class Urdf:
         return out
 
     def filename_handler(self, fname: str) -> str:
-        """yourdfpy's ``filename_handler``: the same resolution as :meth:`text`."""
+        """yourdfpy's ``filename_handler``: the same resolution as
+        [`text`][dualarm_qp.urdf.Urdf.text]."""
         return str(self.resolve(fname))
 
 

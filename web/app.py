@@ -3,7 +3,7 @@
 The viewer process holds viser (scene + GUI) and a publisher thread that, ~30 times a second,
 copies the control process's state out of shared memory and moves the scene inside
 ``server.atomic()`` (so a client never draws half an update). The control loop itself runs in
-a separate process (:mod:`.control_process`), so nothing here can delay a tick.
+a separate process (`control_process`), so nothing here can delay a tick.
 
 Browsers come and go without touching the controller: the scene and GUI are server-wide, every
 client sees the same robot, and a client that connects late gets the current state.
@@ -12,7 +12,7 @@ Who may move the robot: on a loopback address, any browser on this machine. Off 
 viewer needs a shared token (``--token`` or ``$DUALARM_QP_TOKEN``, the input stream's) and
 refuses to start without one; the URL it prints carries the token to the browser's websocket,
 and a browser that connects without it sees the robot but cannot move anything
-(:class:`~.guard.PanelGuard` refuses and counts its messages).
+(`PanelGuard` refuses and counts its messages).
 """
 
 from __future__ import annotations
@@ -111,7 +111,7 @@ def check_host(host: str) -> None:
 
 class WebApp:
     """The whole viewer. ``start()`` returns the URL to open: the real one (viser may move off
-    a busy port), with the token if there is one (:attr:`open_url`)."""
+    a busy port), with the token if there is one (`open_url`)."""
 
     def __init__(
         self,
@@ -134,7 +134,7 @@ class WebApp:
         """``input_port``: the device stream's port (0: any free one; None: no stream);
         ``token``: the shared secret of the viewer and the stream (needed off loopback, for
         either; default ``$DUALARM_QP_TOKEN``): with one, a browser must present it to move
-        anything (:attr:`open_url` carries it);
+        anything (`open_url` carries it);
         ``record``: a folder to record a session into from the start; ``record_folder``:
         where the panel's Record button puts sessions (default: ``record``, else
         ``runs/sessions``)."""
@@ -284,8 +284,8 @@ class WebApp:
 
     @property
     def open_url(self) -> str:
-        """The URL to open in a browser: :attr:`url`, with the token (if any) for the
-        browser's websocket (:func:`~.guard.url_with_token`)."""
+        """The URL to open in a browser: `url`, with the token (if any) for the
+        browser's websocket (`url_with_token`)."""
         from dualarm_qp.web.guard import url_with_token
 
         return url_with_token(self.url, self.token)

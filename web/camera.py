@@ -1,9 +1,9 @@
 """The start-up camera: both robots framed for each browser's own viewport.
 
 One fixed camera pose cannot suit a 16:10 monitor and a 390 x 844 phone: on the phone robot B
-fell off the right edge and the panel hid the rest. :func:`frame_points` finds, for a given
+fell off the right edge and the panel hid the rest. `frame_points` finds, for a given
 viewing direction, field of view and aspect ratio, the closest camera position that shows
-every point inside a chosen part of the image. :class:`CameraFramer` applies it to each browser
+every point inside a chosen part of the image. `CameraFramer` applies it to each browser
 when it connects, from the canvas size the browser reports, and again when that canvas changes
 size (the docked panel settling, a phone turned), until the user moves the camera.
 

@@ -1,11 +1,12 @@
 """The collision geometry the QP's collision rows see, drawn in the scene on request.
 
-Shapes come from :func:`dualarm_qp.collision.collision_shapes` (coal geometry from the URDFs'
-``<collision>`` elements and the bases' boxes), placed at the published q; the pairs within the
-influence distance come from :func:`dualarm_qp.collision.near_pairs`. Both are computed here in
-the viewer process, ~10 times a second and only while the checkbox is on, so the control loop
-never pays for them. Near pairs are drawn red with a line between their witness points, and the
-closest distance goes into the status text.
+Shapes come from [`dualarm_qp.collision.collision_shapes`][dualarm_qp.collision.collision_shapes]
+(coal geometry from the URDFs' ``<collision>`` elements and the bases' boxes), placed at the
+published q; the pairs within the influence distance come from
+[`dualarm_qp.collision.near_pairs`][dualarm_qp.collision.near_pairs]. Both are computed here in the
+viewer process, ~10 times a second and only while the checkbox is on, so the control loop never pays
+for them. Near pairs are drawn red with a line between their witness points, and the closest
+distance goes into the status text.
 """
 
 from __future__ import annotations
@@ -38,7 +39,7 @@ def _mesh(kind: str, size) -> trimesh.Trimesh | None:
 
 
 class CollisionView:
-    """Collision shapes as translucent meshes under ``/collision``; call :meth:`update`."""
+    """Collision shapes as translucent meshes under ``/collision``; call `update`."""
 
     def __init__(self, server: viser.ViserServer, preset: str):
         self.server = server

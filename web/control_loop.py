@@ -1,24 +1,25 @@
 """The control loop: the simulated robot, its controller, and the 1 kHz tick that connects them
 to the viewer through shared memory.
 
-It runs in the control process (:mod:`dualarm_qp.web.control_process`), on its own
-interpreter. It holds its rate with absolute deadlines (:mod:`dualarm_qp.web.realtime`); if it
+It runs in the control process (`dualarm_qp.web.control_process`), on its own
+interpreter. It holds its rate with absolute deadlines (`dualarm_qp.web.realtime`); if it
 ever falls more than a few periods behind (a rebuild, a stall) it restarts the schedule from now
 instead of bursting to catch up.
 
 Every tick:
 
 1. if the command block's sequence number moved, copy it (seqlock) and apply what changed;
-2. feed the targets: scenario playback, the device stream (:mod:`dualarm_qp.web.operator_io`),
-   or the teleop goals through :class:`~dualarm_qp.control.goal_interpolator.GoalInterpolator`
+2. feed the targets: scenario playback, the device stream (`dualarm_qp.web.operator_io`), or the
+   teleop goals through [`GoalInterpolator`][dualarm_qp.control.goal_interpolator.GoalInterpolator]
    (the watchdog holds the last target when the browser dragging a gizmo is lost);
 3. ``q = plant.read()``; ``v = ctrl.step(q)`` (or the safe stop, if the plant reports a fault);
-   ``plant.send(v)``; ``plant.advance(dt)``: the plant (:mod:`dualarm_qp.plants.plant`) is the
-   kinematic integrator by default, MuJoCo physics or a robot's driver with ``--plant``;
+   ``plant.send(v)``; ``plant.advance(dt)``: the plant
+   ([`dualarm_qp.plants.plant`][dualarm_qp.plants.plant]) is the kinematic integrator by default,
+   MuJoCo physics or a robot's driver with ``--plant``;
 4. write the state block (seqlock).
 
 Nothing the viewer sends can crash the loop: every command is validated and clamped here again
-(the viewer validates first; the settings in :mod:`dualarm_qp.web.settings`), rejected values
+(the viewer validates first; the settings in `dualarm_qp.web.settings`), rejected values
 are logged and ignored, and an exception in a tick is logged, commands a stop (zero velocity)
 and the loop carries on.
 """

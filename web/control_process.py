@@ -1,13 +1,13 @@
-"""The control process: the control loop (:mod:`dualarm_qp.web.control_loop`) on its own
+"""The control process: the control loop (`dualarm_qp.web.control_loop`) on its own
 interpreter, fed through shared memory.
 
 A control thread beside viser shares viser's GIL and showed p99 tick periods of ~5 ms; a
-separate process (``multiprocessing``, spawn) does not. :func:`run` is the process's entry
+separate process (``multiprocessing``, spawn) does not. `run` is the process's entry
 point: it attaches the two shared blocks, raises its priority
-(:func:`~dualarm_qp.web.realtime.raise_priority`) and runs the loop until it is told to quit or
+(`raise_priority`) and runs the loop until it is told to quit or
 the viewer is gone.
 
-:class:`ControlProcess` is the viewer's side: it owns the shared memory, spawns the process,
+`ControlProcess` is the viewer's side: it owns the shared memory, spawns the process,
 writes commands under a lock and reads the state.
 """
 
@@ -53,7 +53,7 @@ def run(
     plant_options: dict | None = None,
     io: dict | None = None,
 ) -> None:
-    """The control process's entry point (spawned by :class:`ControlProcess`)."""
+    """The control process's entry point (spawned by `ControlProcess`)."""
     logging.basicConfig(
         level=logging.INFO, format="dualarm-qp web [control] %(levelname)s: %(message)s"
     )
@@ -288,7 +288,7 @@ class ControlProcess:
             f.spin[()] = rev_s
 
     def update_settings(self, **changes) -> Settings:
-        """Apply validated settings (names of :class:`Settings`)."""
+        """Apply validated settings (names of `Settings`)."""
         known = {fl.name for fl in fields(Settings)}
         bad = set(changes) - known
         if bad:

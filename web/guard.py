@@ -4,24 +4,24 @@ viser applies what a browser sends before any callback of ours runs, and it cast
 a slider's value goes through ``float()`` (``true`` becomes 1.0), a checkbox's through
 ``bool()`` (``None``, ``0`` and ``""`` become False), and a gizmo's pose is stored as sent
 (``[1e300, 0, 0]`` included). A check inside a callback sees only the cast value, too late. So
-:class:`PanelGuard` sits in front of viser's own dispatch (it wraps the websocket server's
+`PanelGuard` sits in front of viser's own dispatch (it wraps the websocket server's
 ``_handle_incoming_message``, the one entry every client message goes through) and looks at
 the raw message:
 
 - **who sent it**: with a token (off loopback), a client that did not present it on its
   websocket (``?token=`` in the websocket URL, or an ``Authorization: Bearer`` header) may
-  only report its camera; anything else from it is refused and counted (:attr:`refused`);
+  only report its camera; anything else from it is refused and counted (`refused`);
 - **what it sets**: every panel control and gizmo is registered with a check. A value of the
   wrong type (a bool where a number goes, a number where a bool goes, ``None``), not finite,
   out of range, not one of a dropdown's options, a pose of the wrong shape, not a unit
-  quaternion or outside the workspace (:func:`workspace_bounds`), an id nobody registered, a
+  quaternion or outside the workspace (`workspace_bounds`), an id nobody registered, a
   property other than ``value``, or a control that is disabled or hidden (a browser shows it
   greyed out or not at all) is dropped before viser sees it: never applied, counted by
-  control and reason (:attr:`counts`), logged once per burst, and the sender's widget is put
+  control and reason (`counts`), logged once per burst, and the sender's widget is put
   back to the last good value (the server's, which the drop left untouched).
 
-A browser that floods (:data:`REFUSE_LIMIT` messages without the token, or
-:data:`DROP_LIMIT` bad values within a second) is disconnected: each of its messages costs
+A browser that floods (`REFUSE_LIMIT` messages without the token, or
+`DROP_LIMIT` bad values within a second) is disconnected: each of its messages costs
 viser's event loop, which also carries the other browsers' Hold button.
 
 Everything here runs on viser's event loop, in the order the messages arrived, and costs a
@@ -63,7 +63,7 @@ RAW_CHECKED = frozenset({"TransformControlsUpdateMessage"})  # checked as sent, 
 
 @dataclass(frozen=True)
 class Bounds:
-    """Where a plausible gizmo pose lies, in metres (see :func:`workspace_bounds`)."""
+    """Where a plausible gizmo pose lies, in metres (see `workspace_bounds`)."""
 
     relative: float  # |p| of 2T3* (B's tool in A's end-effector frame)
     world_xy: tuple[float, float, float]  # (centre x, centre y, half side) of the world square
@@ -268,14 +268,14 @@ class PanelGuard:
         self._gui[handle._impl.uuid] = _Control(label, button_check, handle)
 
     def gizmo(self, handle, label: str, kind: str, bounds: Bounds) -> None:
-        """A transform control whose pose is checked by :func:`pose_check`."""
+        """A transform control whose pose is checked by `pose_check`."""
         self._gizmos[handle._impl.name] = _Control(
             label, pose_check(kind, bounds), handle, pose=True
         )
 
     # -- state ---------------------------------------------------------------------------------
     def snapshot(self) -> tuple[dict[tuple[str, str], int], dict[str, int]]:
-        """Copies of (:attr:`counts`, :attr:`refused`)."""
+        """Copies of (`counts`, `refused`)."""
         with self._lock:
             return dict(self.counts), dict(self.refused)
 
@@ -486,7 +486,7 @@ class Undecodable:
 
 
 def _decode_softly(message_class) -> None:
-    """Make ``message_class.deserialize`` return an :class:`Undecodable` instead of raising
+    """Make ``message_class.deserialize`` return an `Undecodable` instead of raising
     (once per class; viser's receive loop calls it for every message of every client)."""
     if message_class is None or getattr(message_class.deserialize, "_dualarm_soft", False):
         return

@@ -3,12 +3,12 @@
 Every control is shared by all clients (``server.gui``), so every browser sees and drives the
 same robot. Callbacks are ``async``: viser runs them in order on its event loop, so the phases
 of a drag (start, updates, end) and fast slider moves reach the control process in the order
-they were made. Every control and gizmo is registered with the :class:`~.guard.PanelGuard`,
+they were made. Every control and gizmo is registered with the `PanelGuard`,
 which checks each raw value a browser sends before viser applies it (type, finiteness, range,
 options, pose shape, unit quaternion, workspace) and drops, counts and reverts the bad ones;
 so the callbacks here only ever see good values (and the control process checks again).
 Text from outside (device ids, file and joint names, error messages) is escaped before it
-goes into the panel's Markdown (:func:`~.markdown.escape`).
+goes into the panel's Markdown (`escape`).
 """
 
 from __future__ import annotations
@@ -63,7 +63,7 @@ def _solver_choices() -> tuple[str, ...]:
 
 
 class Panel:
-    """Builds the panel, wires every control and gizmo to the :class:`ControlProcess`, and
+    """Builds the panel, wires every control and gizmo to the `ControlProcess`, and
     refreshes the status text and plots from the published state."""
 
     def __init__(
@@ -669,7 +669,7 @@ SAFE_STOP_HELP = (
 def qp_line(f, status: str) -> str:
     """The panel's QP line. It shows the last tick's status only when no tick of the last
     second was a safe stop (the control process counts them with
-    :class:`~dualarm_qp.control.tick_status.TickWindow`); else the stops in that second and in
+    [`TickWindow`][dualarm_qp.control.tick_status.TickWindow]); else the stops in that second and in
     total, so a line never reads ``ok`` across stops between two refreshes. The total names
     how many were solver timeouts, and once there is one the line says what a safe stop is."""
     timing = f"solve {f.solve_time[()] * 1e3:.2f} ms · tick {f.tick_time[()] * 1e3:.2f} ms"

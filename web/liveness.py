@@ -4,13 +4,13 @@ A drag sends no update while the pointer is held still, and a busy client (softw
 loaded machine) sends them late, so "no update for a while" cannot tell a lost browser from a
 still or slow one. A websocket ping can: the browser's network stack answers it whatever the
 page's script is doing, and a browser whose network is gone, whose machine sleeps or whose
-process is stopped does not. :class:`Liveness` pings the browsers that hold a drag about ten
+process is stopped does not. `Liveness` pings the browsers that hold a drag about ten
 times a second and records when each was last heard from.
 
 viser has no public handle on a client's websocket; this reaches for its server's
 ``_websock_server._live_connections`` (the raw ``websockets`` connections by client id) and its
 event loop. Without them (another viser), only messages count as signs of life, and
-:attr:`Liveness.pings` is False so the viewer can say so.
+`Liveness.pings` is False so the viewer can say so.
 """
 
 from __future__ import annotations

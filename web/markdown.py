@@ -3,7 +3,7 @@ as literal text inside the panel's Markdown.
 
 viser renders Markdown with raw HTML enabled and unsanitised (script tags included), so a
 device id such as ``<img src=x onerror=...>`` or ``[click](javascript:...)`` would be markup,
-not text. :func:`escape` backslash-escapes every character that can start markup in running
+not text. `escape` backslash-escapes every character that can start markup in running
 text (CommonMark makes each an ordinary character when escaped: ``<`` and ``&`` too, so no
 tag or entity can start), folds line breaks and other control characters into spaces (a new
 line could start a heading or a list), and escapes what would start a block at the start of

@@ -1,14 +1,15 @@
 """The control process's operator I/O beyond the browser: device streams and session recording.
 
-- :class:`InputLink` runs the library's input stream inside the control loop: an
-  :class:`~dualarm_qp.teleop.input_server.InputServer` polled every tick and an
-  :class:`~dualarm_qp.teleop.arbiter.InputArbiter` that turns device messages into goals. The
-  browser's gizmos are one more source: a drag takes its target (``take``), a device takes it
+- `InputLink` runs the library's input stream inside the control loop: an
+  [`InputServer`][dualarm_qp.teleop.input_server.InputServer] polled every tick and an
+  [`InputArbiter`][dualarm_qp.teleop.arbiter.InputArbiter] that turns device messages into goals.
+  The browser's gizmos are one more source: a drag takes its target (``take``), a device takes it
   back by engaging. While a device has a target, the gizmo is moved to follow its goal.
-- :class:`SessionLink` records the viewer's session (:mod:`dualarm_qp.sessions.recorder`):
-  started by ``dualarm-qp web --record DIR`` or the panel's Record button, stopped by the
-  button, and by anything a replay could not follow (a reset to the start pose, a new base
-  type, a scenario taking the robot).
+- `SessionLink` records the viewer's session
+  ([`dualarm_qp.sessions.recorder`][dualarm_qp.sessions.recorder]): started by
+  ``dualarm-qp web --record DIR`` or the panel's Record button, stopped by the button, and by
+  anything a replay could not follow (a reset to the start pose, a new base type, a scenario taking
+  the robot).
 
 Both live in the control process, on its thread: the stream's messages and the recorder's
 calls happen between ticks, never from the viewer's process.
@@ -88,7 +89,7 @@ class InputLink:
     def set_speed(self, system, linear: float, angular: float) -> None:
         """The devices' twist caps: the pose targets' at the panel's speed caps (m/s, rad/s),
         the bases' at their velocity limits
-        (:func:`~dualarm_qp.teleop.arbiter.speed_limits`)."""
+        ([`speed_limits`][dualarm_qp.teleop.arbiter.speed_limits])."""
         from dualarm_qp.teleop.arbiter import speed_limits
 
         if self.arbiter is not None:

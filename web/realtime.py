@@ -1,8 +1,8 @@
 """How the control loop keeps its rate: the OS priority, the timer slack and the deadline sleep.
 
 The loop holds its rate with absolute deadlines (tick ``k`` starts at ``t0 + k * period``): it
-sleeps until shortly before the deadline and busy-waits the rest (:func:`sleep_until`), because
-``time.sleep`` alone wakes up tens of microseconds late. :func:`raise_priority` asks the OS to
+sleeps until shortly before the deadline and busy-waits the rest (`sleep_until`), because
+``time.sleep`` alone wakes up tens of microseconds late. `raise_priority` asks the OS to
 run it ahead of ordinary processes, so a busy browser cannot delay a wake-up.
 """
 
@@ -35,7 +35,7 @@ def raise_priority(priority: str) -> str:
     ``"realtime"``: SCHED_FIFO at priority 10, so a busy browser (or anything else at normal
     priority) cannot delay a tick's wake-up; falls back to ``"high"`` without the permission
     (root, CAP_SYS_NICE or an rtprio limit). ``"high"``: nice -10. ``"normal"``: no change.
-    Under SCHED_FIFO the loop still sleeps every tick (see :func:`sleep_until`) and the
+    Under SCHED_FIFO the loop still sleeps every tick (see `sleep_until`) and the
     kernel's RT throttling caps it at 95 % of a core, so it cannot lock a CPU.
     """
     if priority == "realtime" and hasattr(os, "sched_setscheduler"):

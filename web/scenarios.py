@@ -1,4 +1,5 @@
-"""Shipped scenarios played live in the browser, through :mod:`dualarm_qp.tools.scenario`.
+"""Shipped scenarios played live in the browser, through
+[`dualarm_qp.tools.scenario`][dualarm_qp.tools.scenario].
 
 The viewer lists the scenarios whose robots are the ones on screen (same arm and base URDFs),
 one entry per variant (e.g. the paper runs "with_psi" and "without_psi"). The control process
@@ -30,7 +31,8 @@ class ScenarioEntry:
 
 
 def _preset_path(file: Path, name: str) -> Path | None:
-    """The preset file a scenario names (as :mod:`dualarm_qp.tools.scenario_file` resolves it)."""
+    """The preset file a scenario names (as
+    [`dualarm_qp.tools.scenario_file`][dualarm_qp.tools.scenario_file] resolves it)."""
     from dualarm_qp.preset import resolve_preset
 
     try:
@@ -87,7 +89,7 @@ def list_scenarios(
 
 
 class ScenarioPlayer:
-    """Plays one scenario variant inside the :class:`~dualarm_qp.web.control_loop.ControlLoop`."""
+    """Plays one scenario variant inside the `ControlLoop`."""
 
     def __init__(self, scenario, variant):
         self.scenario = scenario

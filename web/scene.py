@@ -45,10 +45,11 @@ BASE_GIZMO_SCALE = 0.45
 
 
 def load_urdf(path, source=None, links=None) -> yourdfpy.URDF:
-    """A URDF with its visual scene, as ViserUrdf would load it; kept here so the scene can
-    ask it for its bounds (the camera framing). ``source`` (a :class:`dualarm_qp.urdf.Urdf`)
-    resolves ``package://`` meshes as the controller's models do; ``links``, if given, are the
-    only links drawn (one robot with two arms: each arm in its own colour)."""
+    """A URDF with its visual scene, as ViserUrdf would load it; kept here so the scene can ask it
+    for its bounds (the camera framing). ``source`` (a
+    [`dualarm_qp.urdf.Urdf`][dualarm_qp.urdf.Urdf]) resolves ``package://`` meshes as the
+    controller's models do; ``links``, if given, are the only links drawn (one robot with two arms:
+    each arm in its own colour)."""
     path = Path(path)
     handler = (
         source.filename_handler

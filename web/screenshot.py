@@ -34,7 +34,7 @@ CHROMIUM_FLAGS = [
 def robot_masks(rgb: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Per-pixel masks of robot A (teal) and robot B (orange), by hue and saturation.
 
-    Teal (hue ~185°) and orange (hue ~25°) are the robots' own colours (see :mod:`.scene`);
+    Teal (hue ~185°) and orange (hue ~25°) are the robots' own colours (see `scene`);
     the gizmos and frames are red, green and blue, the grid grey and the trails indigo and
     pink, so none of them falls in either band.
     """
@@ -52,7 +52,7 @@ def robot_masks(rgb: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def robot_pixels(rgb: np.ndarray) -> tuple[int, int]:
-    """How many pixels show robot A and robot B (see :func:`robot_masks`)."""
+    """How many pixels show robot A and robot B (see `robot_masks`)."""
     a, b = robot_masks(rgb)
     return int(a.sum()), int(b.sum())
 

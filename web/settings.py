@@ -2,11 +2,11 @@
 fields in the command block.
 
 Both processes use this module: the viewer writes the settings into the command block
-(:func:`write_settings`), the control loop reads them back (:func:`settings_from_commands`) and
+(`write_settings`), the control loop reads them back (`settings_from_commands`) and
 validates them again, so nothing the viewer writes can crash the loop: a value outside
-:data:`RANGES` is clamped and logged, one that is not a finite number is ignored and the previous
-value kept, a choice index out of range likewise. :func:`teleop_options` is the library's
-:class:`~dualarm_qp.teleop.options.TeleopOptions` of a :class:`Settings` (the controller the loop
+`RANGES` is clamped and logged, one that is not a finite number is ignored and the previous
+value kept, a choice index out of range likewise. `teleop_options` is the library's
+[`TeleopOptions`][dualarm_qp.teleop.options.TeleopOptions] of a `Settings` (the controller the loop
 builds, and what a recorded session stores).
 """
 
@@ -48,7 +48,8 @@ class Settings(TeleopOptions):
 
 
 def teleop_options(s: Settings) -> TeleopOptions:
-    """The library's :class:`~dualarm_qp.teleop.options.TeleopOptions` from the panel's settings."""
+    """The library's [`TeleopOptions`][dualarm_qp.teleop.options.TeleopOptions] from the panel's
+    settings."""
     names = {f.name for f in dataclasses.fields(TeleopOptions)}
     return TeleopOptions(**{k: v for k, v in dataclasses.asdict(s).items() if k in names})
 

@@ -1,10 +1,10 @@
 """Shared memory between the viewer and the control process: two structs behind seqlocks.
 
-Each :class:`SharedBlock` is one fixed layout of numpy arrays in one
+Each `SharedBlock` is one fixed layout of numpy arrays in one
 ``multiprocessing.shared_memory`` segment, with exactly **one writer process**:
 
-- the *state* block (:data:`STATE_FIELDS`): written by the control process every tick;
-- the *command* block (:data:`COMMAND_FIELDS`): written by the viewer when the GUI changes.
+- the *state* block (`STATE_FIELDS`): written by the control process every tick;
+- the *command* block (`COMMAND_FIELDS`): written by the viewer when the GUI changes.
 
 Consistency is a seqlock. The writer makes the sequence number odd, writes, and makes it even
 again. A reader copies the whole block into a private mirror and keeps the copy only if the

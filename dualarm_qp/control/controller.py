@@ -1,7 +1,7 @@
 """The whole-body controller: q -> kinematics -> task rows -> QP -> v, once per tick.
 
 This module is the tick (targets, rows, the safe stop, the deadline hold, the status);
-:mod:`dualarm_qp.control.hierarchy` solves its rows. Hierarchies:
+[`dualarm_qp.control.hierarchy`][dualarm_qp.control.hierarchy] solves its rows. Hierarchies:
 
 - ``"weighted"``: one QP, every task weighted in one cost. The fast default.
 - ``"strict"``: lexicographic levels. Level 1, the relative task, is solved first; level 2,
@@ -20,17 +20,16 @@ The controller never raises from a solver failure: it commands a safe stop (zero
 the fastest deceleration an acceleration limit allows), reports it in ``ctrl.last`` and tries
 again on the next tick.
 
-Bounded tick. Every QP is feasible (the box is never empty and inequality rows that zero
-velocity cannot meet get slacks, :mod:`dualarm_qp.control.qp`), every backend has an iteration cap,
-and a tick has a deadline, ``tick_budget`` (0.8 dt by default): before each solve attempt the
-controller checks the time left, gives it to the backends that take a time limit (DAQP, OSQP),
-and starts ProxSuite only when its ``min_budget`` is left. The budget counts the control
-thread's CPU time (``time.thread_time``): it bounds the controller's own work. Time the OS
-takes the CPU away is not the controller's to save, and a safe stop for it would only jerk the
-robot (a real-time loop is not preempted; see the viewer's control process). A miss, or an
-answer the backend did not certify (its iteration or time limit), is a safe stop reported as
-``solver_timeout``. A QP the backend proved infeasible is final; only a numerical failure gets
-a second backend.
+Bounded tick. Every QP is feasible (the box is never empty and inequality rows that zero velocity
+cannot meet get slacks, [`dualarm_qp.control.qp`][dualarm_qp.control.qp]), every backend has an
+iteration cap, and a tick has a deadline, ``tick_budget`` (0.8 dt by default): before each solve
+attempt the controller checks the time left, gives it to the backends that take a time limit (DAQP,
+OSQP), and starts ProxSuite only when its ``min_budget`` is left. The budget counts the control
+thread's CPU time (``time.thread_time``): it bounds the controller's own work. Time the OS takes the
+CPU away is not the controller's to save, and a safe stop for it would only jerk the robot (a
+real-time loop is not preempted; see the viewer's control process). A miss, or an answer the backend
+did not certify (its iteration or time limit), is a safe stop reported as ``solver_timeout``. A QP
+the backend proved infeasible is final; only a numerical failure gets a second backend.
 """
 
 from __future__ import annotations
@@ -179,40 +178,42 @@ class StepInfo:
 
 
 class Controller:
-    """Whole-body differential IK for a :class:`~dualarm_qp.system.DualArmSystem`.
+    """Whole-body differential IK for a [`DualArmSystem`][dualarm_qp.system.DualArmSystem].
 
     Args:
         system: the two robots.
         dt: control period in seconds.
-        tasks: list of :class:`~dualarm_qp.control.tasks.Task`; default: relative pose
+        tasks: list of [`Task`][dualarm_qp.control.tasks.base.Task]; default: relative pose
             (level 1, hard), reference pose (level 2), posture, base regularisation and damping
             (level 3).
-        limits: list of :class:`~dualarm_qp.control.limits.Limit`; default: joint velocity, base
-            velocity and joint position limits.
-        hierarchy: ``"weighted"``, ``"strict"`` or ``"eq18"`` (see the module docstring).
+        limits: list of [`Limit`][dualarm_qp.control.limits.base.Limit]; default: joint velocity,
+            base velocity and joint position limits.
+        hierarchy: ``"weighted"``, ``"strict"`` or ``"eq18"`` (see
+            [the module docstring][dualarm_qp.control.controller]).
         solver: ``"daqp"`` (default), ``"proxsuite"``, ``"osqp"`` or any qpsolvers name, or a
-            :class:`~dualarm_qp.control.solvers.QPSolver` factory ``f(n, n_eq, n_in)``.
+            [`QPSolver`][dualarm_qp.control.solvers.QPSolver] factory ``f(n, n_eq, n_in)``.
         form: Jacobian form of the default relative task: ``exact``, ``paper`` or ``no_wrench``.
         secondary: ``"projected"`` (eq. 18) or ``"lexicographic"``, for ``hierarchy="strict"``.
-        acceleration_limit: add an :class:`~dualarm_qp.control.limits.AccelerationLimit`
-            (or pass one).
+        acceleration_limit: add an
+            [`AccelerationLimit`][dualarm_qp.control.limits.joint.AccelerationLimit] (or pass one).
         collision: avoid collisions between the arms, the bases and each arm itself (a
-            :class:`~dualarm_qp.control.limits.CollisionLimit` with the preset's ``[collision]``
-            settings, or the one you pass). ``False`` turns avoidance off, for comparison.
+            [`CollisionLimit`][dualarm_qp.control.limits.collision.CollisionLimit] with the preset's
+            ``[collision]`` settings, or the one you pass). ``False`` turns avoidance off, for
+            comparison.
         solve_timeout: seconds; a solve slower than this is discarded for a safe stop.
-        tick_budget: seconds of CPU time a tick may take, checked before each solve attempt
-            (see the module docstring); ``"auto"`` is 0.8 dt, None turns the deadline off
-            (iteration caps still bound every solve), as offline playback does for
+        tick_budget: seconds of CPU time a tick may take, checked before each solve attempt (see
+            [the module docstring][dualarm_qp.control.controller]); ``"auto"`` is 0.8 dt, None turns
+            the deadline off (iteration caps still bound every solve), as offline playback does for
             reproducible runs. The environment variable ``DUALARM_TICK_BUDGET`` (seconds, or
-            ``none``) replaces ``"auto"``: for a debugger, a profiler or a test suite, where
-            ticks are slow for reasons that are not the controller's.
+            ``none``) replaces ``"auto"``: for a debugger, a profiler or a test suite, where ticks
+            are slow for reasons that are not the controller's.
         soft_rows: give the inequality rows that zero velocity cannot meet an exactly penalised
             slack, so the QP is always feasible (default). False keeps them hard, for comparison.
         tick_motion: how the pose tasks' rows account for the motion over the tick
-            (:mod:`dualarm_qp.control.tick_motion`): ``"extrapolated"`` (default: second order in
-            dt; the body Jacobians and target twists carried to the tick's midpoint from the
-            previous tick's) or ``"first_order"`` (the tangent at the tick's start, for
-            comparison). Every hierarchy, eq. (18) included, solves the same rows.
+            ([`dualarm_qp.control.tick_motion`][dualarm_qp.control.tick_motion]): ``"extrapolated"``
+            (default: second order in dt; the body Jacobians and target twists carried to the tick's
+            midpoint from the previous tick's) or ``"first_order"`` (the tangent at the tick's
+            start, for comparison). Every hierarchy, eq. (18) included, solves the same rows.
 
     When a named backend fails numerically on a QP, the QP is solved again with a second
     backend of another kind (ProxSuite's augmented Lagrangian for DAQP, DAQP's exact active set
@@ -379,9 +380,11 @@ class Controller:
         self.relative_task.set_target(T23, twist, "T23")
 
     def jump_relative_target(self, T23: pin.SE3) -> None:
-        """Like :meth:`set_relative_target` with no twist, but the tracked target is put at
-        ``T23`` at once instead of walking there at ``max_speed`` (e.g. an unreachable goal
-        pulled back to where the robot is: there is nothing to walk)."""
+        """Like
+        [`set_relative_target`][dualarm_qp.control.controller.Controller.set_relative_target] with
+        no twist, but the tracked target is put at ``T23`` at once instead of walking there at
+        ``max_speed`` (e.g. an unreachable goal pulled back to where the robot is: there is nothing
+        to walk)."""
         self.set_relative_target(T23)
         self.relative_task.target.current = pin.SE3(T23)
 
@@ -416,9 +419,9 @@ class Controller:
         self.last.free[list(self._imposed)] = False
 
     def set_base_goal(self, robot: int, goal) -> None:
-        """Planar goal ``(x, y, yaw)`` (m, m, rad; world) for robot 0 (A) or 1 (B)'s mobile
-        base, through this controller's :class:`~dualarm_qp.control.tasks.BasePoseTask`; None leaves
-        the base to the QP."""
+        """Planar goal ``(x, y, yaw)`` (m, m, rad; world) for robot 0 (A) or 1 (B)'s mobile base,
+        through this controller's [`BasePoseTask`][dualarm_qp.control.tasks.base_pose.BasePoseTask];
+        None leaves the base to the QP."""
         from dualarm_qp.control.tasks.base_pose import BasePoseTask
 
         task = next((t for t in self.tasks if isinstance(t, BasePoseTask)), None)
@@ -436,9 +439,10 @@ class Controller:
 
     def set_gripper(self, arm: str, value: float) -> None:
         """Command arm ``"a"`` or ``"b"``'s gripper: 0 = open .. 1 = closed
-        (:mod:`dualarm_qp.gripper`). Each tick moves ``last.gripper_value`` toward it at the
-        gripper's speed; a hold or a safe stop freezes it. NaN, a value outside [0, 1] or an arm
-        without a gripper is a DualArmError naming the argument. :meth:`reset` keeps it."""
+        ([`dualarm_qp.gripper`][dualarm_qp.gripper]). Each tick moves ``last.gripper_value`` toward
+        it at the gripper's speed; a hold or a safe stop freezes it. NaN, a value outside [0, 1] or
+        an arm without a gripper is a DualArmError naming the argument.
+        [`reset`][dualarm_qp.control.controller.Controller.reset] keeps it."""
         self.grippers.set(arm, value)
 
     def hold(self, on: bool = True) -> None:

@@ -1,10 +1,10 @@
 """Smooth targets from sparse samples: a gizmo drag at ~20 Hz, a device stream at any rate.
 
-:class:`GoalInterpolator` turns samples that arrive every few tens of ms into a target that
-moves smoothly every tick (a first-order hold, one sample interval behind), with the
-feed-forward twist of that motion. The controller's
-:class:`~dualarm_qp.control.tasks.pose.PoseTarget`
-then caps the speed (``max_speed``), so a fast drag never jerks the arms.
+[`GoalInterpolator`][dualarm_qp.control.goal_interpolator.GoalInterpolator] turns samples that
+arrive every few tens of ms into a target that moves smoothly every tick (a first-order hold, one
+sample interval behind), with the feed-forward twist of that motion. The controller's
+[`PoseTarget`][dualarm_qp.control.tasks.pose.PoseTarget] then caps the speed (``max_speed``), so a
+fast drag never jerks the arms.
 """
 
 from __future__ import annotations

@@ -1,15 +1,16 @@
 """Solving one tick's rows for a hierarchy: the QP(s), the backends, their fallback and the
 tick's deadline.
 
-:class:`HierarchySolver` takes the rows :class:`~dualarm_qp.control.qp.Problem` computed this
-tick and returns the velocity, or None with a status that says why:
+[`HierarchySolver`][dualarm_qp.control.hierarchy.HierarchySolver] takes the rows `Problem` computed
+this tick and returns the velocity, or None with a status that says why:
 
-- ``"weighted"``: one QP over every task's weighted rows (:meth:`HierarchySolver.solve`);
+- ``"weighted"``: one QP over every task's weighted rows
+  ([`HierarchySolver.solve`][dualarm_qp.control.hierarchy.HierarchySolver.solve]);
 - ``"strict"``: the levels one QP at a time, each keeping the optimum of the levels above as
   equality rows, and every limit; with ``secondary="projected"``, level 2 is eq. (18)'s
   secondary (``||v - A2^+ b2||``), first tried in one QP with level 1 as equality rows;
 - ``"eq18"``: eq. (18) itself, ``v = A1^+ b1 + (I - A1^+ A1) A2^+ b2``, no limits
-  (:meth:`HierarchySolver.solve_eq18`).
+  ([`HierarchySolver.solve_eq18`][dualarm_qp.control.hierarchy.HierarchySolver.solve_eq18]).
 
 One backend per QP shape keeps its warm start (a second one for strict mode's one-QP
 shortcut). A named backend that fails numerically gets one retry with a backend of the other
@@ -28,17 +29,17 @@ from dualarm_qp.control.solvers import FAILED, OK, SOLVER_CLASSES, TIMEOUT, QPSo
 
 
 class HierarchySolver:
-    """The QP side of :class:`~dualarm_qp.control.controller.Controller`.
+    """The QP side of [`Controller`][dualarm_qp.control.controller.Controller].
 
     Args:
         problem: the controller's rows, box and inequality rows (filled each tick).
         nv: the number of velocities.
         hierarchy: ``"weighted"``, ``"strict"`` or ``"eq18"``.
-        solver: a backend name or a :class:`~dualarm_qp.control.solvers.QPSolver` factory
+        solver: a backend name or a [`QPSolver`][dualarm_qp.control.solvers.QPSolver] factory
             ``f(n, n_eq, n_in)`` (used as it is, without the fallback).
         secondary: ``"projected"`` or ``"lexicographic"``, for ``"strict"``.
         strict_epsilon: the regularisation of each strict level's Hessian.
-        info: the :class:`~dualarm_qp.control.controller.StepInfo` whose ``iterations`` and
+        info: the [`StepInfo`][dualarm_qp.control.controller.StepInfo] whose ``iterations`` and
             ``iteration_fraction`` each solve adds to.
     """
 
@@ -113,10 +114,10 @@ class HierarchySolver:
     def _qp(self, H, g, E=None, e=None, tag: str = "", fallback: bool = True):
         """One QP over v with this tick's box and rows: ``(v, status)``.
 
-        Rows that zero velocity cannot meet become soft (:class:`~dualarm_qp.control.qp.SoftRows`).
-        A named backend that fails numerically or stops at its iteration cap gets one retry
-        with the fallback backend, within the tick's deadline; a QP it proved infeasible, or a
-        tick out of time, does not.
+        Rows that zero velocity cannot meet become soft
+        ([`SoftRows`][dualarm_qp.control.qp.SoftRows]). A named backend that fails numerically or
+        stops at its iteration cap gets one retry with the fallback backend, within the tick's
+        deadline; a QP it proved infeasible, or a tick out of time, does not.
         """
         retry = fallback and isinstance(self.solver_arg, str)
         v, status = self._attempt(H, g, E, e, tag, fallback=False, reserve=retry)
@@ -189,7 +190,7 @@ class HierarchySolver:
 
     def _backend(self, soft, n_eq: int, tag: str, fallback: bool) -> tuple[QPSolver, bool]:
         """The backend for this tick's QP shape, and whether it takes one slack per row
-        (:meth:`~dualarm_qp.control.qp.SoftRows.qp`): its class says so; a factory's backend and a
+        ([`qp`][dualarm_qp.control.qp.SoftRows.qp]): its class says so; a factory's backend and a
         qpsolvers one take one per soft row."""
         arg = self._fallback_name if fallback else self.solver_arg
         cls = SOLVER_CLASSES.get(arg) if isinstance(arg, str) else None

@@ -5,7 +5,8 @@ per-row square-root weights ``s``. The weighted cost of a set of rows is
 
     1/2 || diag(s) (M v - r) ||^2   ->   H = (sM)^T (sM),   g = -(sM)^T (s r)
 
-The box is the clipped intersection of every limit's box (see :mod:`dualarm_qp.control.limits`).
+The box is the clipped intersection of every limit's box (see
+[`dualarm_qp.control.limits`][dualarm_qp.control.limits]).
 
 Always feasible. The box is never empty, and an inequality row ``cl <= C v <= cu`` never makes
 the QP infeasible: a row that the box's point nearest zero, ``v0 = clip(0, lo, hi)``, meets is
@@ -14,13 +15,13 @@ pushed apart, a motion the box imposes) gets a slack on its violated side,
 
     C_i v + s_i >= cl_i      (or  C_i v - s_i <= cu_i),     0 <= s_i <= s0_i,
 
-with the exact penalty ``w s_i + mu/2 s_i^2`` in the cost (:class:`SoftRows`), where ``s0_i`` is
-the row's shortfall at ``v0`` plus a margin (1 cm/s and 5 %). Then ``(v0, s0)`` is feasible,
-whatever the rows say, and no row is ever met much worse than by ``v0``: a pair in penetration
-is pushed apart as far as the others allow, and never driven deeper faster than 1 cm/s beyond
-what standing still would do. The penalty is exact: when the hard
-rows are feasible and ``w`` exceeds their multipliers, the optimum has ``s = 0`` and is the
-hard-row optimum.
+with the exact penalty ``w s_i + mu/2 s_i^2`` in the cost
+([`SoftRows`][dualarm_qp.control.qp.SoftRows]), where ``s0_i`` is the row's shortfall at ``v0`` plus
+a margin (1 cm/s and 5 %). Then ``(v0, s0)`` is feasible, whatever the rows say, and no row is ever
+met much worse than by ``v0``: a pair in penetration is pushed apart as far as the others allow, and
+never driven deeper faster than 1 cm/s beyond what standing still would do. The penalty is exact:
+when the hard rows are feasible and ``w`` exceeds their multipliers, the optimum has ``s = 0`` and
+is the hard-row optimum.
 """
 
 from __future__ import annotations
@@ -93,10 +94,11 @@ def augment(
     scale: float, Ha: np.ndarray, ga: np.ndarray, loa: np.ndarray, hia: np.ndarray,
     Ca: np.ndarray,
 ) -> None:  # fmt: skip
-    """The QP over ``[v; t]`` with ``t = scale s`` (see :class:`SoftRows`): copy the v blocks;
-    soft row ``rows[r]`` gets slack column ``cols[r]`` with its +-1/scale, its cost ``w/scale``
-    and its cap, scale times the row's shortfall at v0. A slack column no soft row has is held
-    at 0 (a fixed-size layout). ``Ha``'s slack block and ``loa``'s are set once."""
+    """The QP over ``[v; t]`` with ``t = scale s`` (see
+    [`SoftRows`][dualarm_qp.control.qp.SoftRows]): copy the v blocks; soft row ``rows[r]`` gets
+    slack column ``cols[r]`` with its +-1/scale, its cost ``w/scale`` and its cap, scale times the
+    row's shortfall at v0. A slack column no soft row has is held at 0 (a fixed-size layout).
+    ``Ha``'s slack block and ``loa``'s are set once."""
     n = H.shape[0]
     for i in range(n):
         for j in range(n):
@@ -124,7 +126,8 @@ def augment(
 
 
 class SoftRows:
-    """Slacks for the inequality rows that zero velocity cannot meet (the module docstring).
+    """Slacks for the inequality rows that zero velocity cannot meet
+    ([the module docstring][dualarm_qp.control.qp]).
 
     ``weight`` ``w`` is the exact penalty's linear weight, in cost units per unit of row
     violation (m/s for collision rows). It must exceed the rows' multipliers on feasible ticks:
@@ -135,15 +138,15 @@ class SoftRows:
 
     The QP's variables are ``[v; t]`` with ``t = c s`` (``c``: ``scale``): the cost
     ``(w/c) t + mu/(2 c^2) t^2``, the row coefficient ``+-1/c``. Each backend takes the scale
-    that suits it (:attr:`~dualarm_qp.control.solvers.QPSolver.slack_scale`). With ``c = 1`` the
+    that suits it (`slack_scale`). With ``c = 1`` the
     multiplier of a slack's bound is of the order of ``w``, which ADMM (OSQP) needs thousands
     of iterations to grow to; with ``c = w`` it is below 1 (measured on a pressed drag-through
     tick: OSQP 400 iterations instead of its cap of 4000, ProxSuite 16 instead of 22-41, the
     same v to 1e-12). DAQP, an exact active set, wants ``c = 1``: scaled, its dual's tiny
     entries make it report deep-penetration QPs infeasible.
 
-    After :meth:`select`, ``k`` rows are soft; :meth:`qp` gives the QP over ``[v; t]`` from the
-    v-only one, into buffers made once per k.
+    After `select`, ``k`` rows are soft; [`qp`][dualarm_qp.control.qp.SoftRows.qp] gives the QP over
+    ``[v; t]`` from the v-only one, into buffers made once per k.
     """
 
     def __init__(self, nv: int, n_in: int, weight: float = 1e7, curvature: float = 1e6):
@@ -189,7 +192,7 @@ class SoftRows:
         return buf
 
     def scale(self, kind: str) -> float:
-        """``c`` for a backend's :attr:`~dualarm_qp.control.solvers.QPSolver.slack_scale`."""
+        """``c`` for a backend's `slack_scale`."""
         return self.weight if kind == "weight" else 1.0
 
     def qp(self, H, g, lo, hi, E, C, c: float = 1.0, fixed: bool = False):

@@ -65,7 +65,7 @@ _NULL = _Discard()
 
 class QPSolver:
     """Base class. ``solve`` returns ``(x, status)``; ``x`` is None unless the solve succeeded
-    (statuses: the module docstring)."""
+    (statuses: [the module docstring][dualarm_qp.control.solvers])."""
 
     name = "base"
     # Seconds of the tick that must remain for the controller to start this backend.

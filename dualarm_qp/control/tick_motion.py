@@ -1,9 +1,9 @@
 """The motion over one control tick, as known at its start: second-order tracking.
 
-A tick computes ``v`` at ``q_k`` and the robot holds it for ``dt``; the error that counts is
-the one at ``q_{k+1} = integrate(q_k, v, dt)`` against the target at ``t_{k+1}``. A pose
-task's rows (:mod:`dualarm_qp.control.tasks.pose`) ask ``d/dt e = -K e`` of its error
-``e = log6(T*^-1 T)``:
+A tick computes ``v`` at ``q_k`` and the robot holds it for ``dt``; the error that counts is the one
+at ``q_{k+1} = integrate(q_k, v, dt)`` against the target at ``t_{k+1}``. A pose task's rows
+([`dualarm_qp.control.tasks.pose`][dualarm_qp.control.tasks.pose]) ask ``d/dt e = -K e`` of its
+error ``e = log6(T*^-1 T)``:
 
     Jlog6(E) (M v - Ad(E^-1) nu*) = -K e,        M = Omega(R^T) J
 
@@ -73,7 +73,7 @@ class TickMotion:
     """One controller's tick-motion scheme, shared with its pose tasks.
 
     Args:
-        scheme: one of :data:`SCHEMES` (see the module docstring).
+        scheme: one of `SCHEMES` (see [the module docstring][dualarm_qp.control.tick_motion]).
 
     ``weight`` is the largest extrapolation weight, 1/2 for ``"extrapolated"`` and 0 for
     ``"first_order"``. A task extrapolates from its last compute only if that was on the

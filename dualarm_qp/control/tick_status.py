@@ -7,11 +7,11 @@ whose start falls in the last second gives the rate that happened, stalls includ
 status that shows the last tick's outcome hides the safe stops between two status lines; this
 counts every tick's outcome, so a line says ``ok`` only when no tick in its window stopped.
 
-A tick's outcome is the controller's status (:class:`~dualarm_qp.control.controller.StepInfo`):
+A tick's outcome is the controller's status ([`StepInfo`][dualarm_qp.control.controller.StepInfo]):
 ``ok``, ``task_unmet``, ``hold`` (the operator's hold) and ``idle`` are not safe stops; every other
 status (``solver_failed``, ``solver_timeout``, ``plant_fault``, a viewer's ``error``, and any
 status added later) is counted as one, by its name. Two statuses are neither ``ok`` nor a stop,
-and are counted and shown apart (:data:`DEGRADED`): ``deadline_hold`` (a missed deadline
+and are counted and shown apart (`DEGRADED`): ``deadline_hold`` (a missed deadline
 bridged by the decaying last command) and ``collision_breach`` (a pair deeper than 1 mm inside
 ``d_s``). Used by ``dualarm-qp teleop``'s status line
 and by the viewer's control process (its panel's Tick and QP lines).
@@ -28,9 +28,9 @@ DEGRADED = frozenset({"deadline_hold", "collision_breach"})  # not ok, yet the r
 class TickWindow:
     """Ticks and safe stops over the last ``window`` s of a monotonic clock (s).
 
-    Call :meth:`add` once per tick with the tick's start time and its status. The clock is
-    the caller's (tests pass a fake one); times must not decrease. Memory: one float per tick
-    in the window (10 000 at 10 kHz) plus one entry per safe stop in it.
+    Call [`add`][dualarm_qp.control.tick_status.TickWindow.add] once per tick with the tick's start
+    time and its status. The clock is the caller's (tests pass a fake one); times must not decrease.
+    Memory: one float per tick in the window (10 000 at 10 kHz) plus one entry per safe stop in it.
     """
 
     def __init__(self, window: float = 1.0):
@@ -83,30 +83,30 @@ class TickWindow:
         return len(self._times) / span
 
     def stops(self, now: float) -> dict[str, int]:
-        """Safe stops by kind in the window ending at ``now`` (no :data:`DEGRADED` kind)."""
+        """Safe stops by kind in the window ending at ``now`` (no `DEGRADED` kind)."""
         self._prune(now)
         return dict(self._stops.counts)
 
     def degraded(self, now: float) -> dict[str, int]:
-        """:data:`DEGRADED` ticks by kind in the window ending at ``now``."""
+        """`DEGRADED` ticks by kind in the window ending at ``now``."""
         self._prune(now)
         return dict(self._degraded.counts)
 
     @property
     def total_stops(self) -> int:
-        """Safe stops of every kind since the start (the :data:`DEGRADED` ticks not counted)."""
+        """Safe stops of every kind since the start (the `DEGRADED` ticks not counted)."""
         return sum(self.totals.values())
 
     def ok(self, now: float) -> bool:
         """True when at least one tick ran in the window and every one of them was neither a
-        safe stop nor :data:`DEGRADED`."""
+        safe stop nor `DEGRADED`."""
         self._prune(now)
         return bool(self._times) and not self._stops.counts and not self._degraded.counts
 
     def verdict(self, now: float) -> str:
         """A few words: ``ok``, the last status when it is not a stop and none happened
         (``hold``, ``task_unmet``, ``idle``), ``STOP kind n[, kind n] (total N)`` for the
-        safe stops in the window, ``WARN kind n`` for :data:`DEGRADED` ticks in it when no stop
+        safe stops in the window, ``WARN kind n`` for `DEGRADED` ticks in it when no stop
         was, or ``no ticks`` when none ran in it."""
         stops, degraded = self.stops(now), self.degraded(now)
         if stops:

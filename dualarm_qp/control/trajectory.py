@@ -13,11 +13,11 @@ a line drifts). With the segments ordered by start time::
 Translations and rotation vectors are in the channel's parent frame: {2} for the relative
 channel, the world {0} for the reference channel. The feed-forward twist is
 ``[d/dt p; w]`` in that same frame, which is what
-:meth:`~dualarm_qp.control.controller.Controller.set_relative_target` and
-:meth:`~dualarm_qp.control.controller.Controller.set_reference_target` take.
+[`set_relative_target`][dualarm_qp.control.controller.Controller.set_relative_target] and
+[`set_reference_target`][dualarm_qp.control.controller.Controller.set_reference_target] take.
 
-A *velocity channel* imposes a velocity on one or more components of v during its windows:
-a base drive (the base's own velocity coordinates, see :mod:`dualarm_qp.robot`), a base hold
+A *velocity channel* imposes a velocity on one or more components of v during its windows: a base
+drive (the base's own velocity coordinates, see [`dualarm_qp.robot`][dualarm_qp.robot]), a base hold
 (zero), or a joint spin (the paper's joint six). Outside every window the components are free.
 
 Every profile is smooth: position segments use the quintic minimum-jerk time scaling
@@ -274,7 +274,7 @@ class PoseTrajectory:
     """An origin pose and superposed segments: the target ``(pose, twist)`` at any time.
 
     ``origin=None`` means "the pose at the start configuration" and is filled in by the
-    scenario (:meth:`with_origin`). ``offset`` (m, parent frame) shifts the origin: the
+    scenario (`with_origin`). ``offset`` (m, parent frame) shifts the origin: the
     paper's start-from-rest uses it.
     """
 

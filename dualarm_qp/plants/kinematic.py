@@ -1,8 +1,10 @@
 """The perfect robot: the default plant, bit for bit what the loops did before plants.
 
-``q <- system.integrate(q, v, dt)``: no inertia, gravity, torque limits or delay; the base's
-arcs are exact (:meth:`dualarm_qp.system.DualArmSystem.integrate`). ``q`` and ``v`` follow the
-system's layout (:mod:`dualarm_qp.system`); ``t`` is the sum of the ``dt`` advanced, in s.
+``q <- system.integrate(q, v, dt)``: no inertia, gravity, torque limits or delay; the base's arcs
+are exact
+([`dualarm_qp.system.DualArmSystem.integrate`][dualarm_qp.system.DualArmSystem.integrate]). ``q``
+and ``v`` follow the system's layout ([`dualarm_qp.system`][dualarm_qp.system]); ``t`` is the sum of
+the ``dt`` advanced, in s.
 """
 
 from __future__ import annotations

@@ -1,19 +1,20 @@
 """MuJoCo physics behind the controller: inertia, gravity, servo lag and torque limits.
 
-:class:`MujocoPlant` builds one MuJoCo model for a :class:`~dualarm_qp.system.DualArmSystem`
-and steps it at 1-2 kHz under the controller's velocity commands. It needs the ``sim`` extra
-(``pip install dualarm-qp[sim]``, PyPI ``mujoco``).
+[`MujocoPlant`][dualarm_qp.plants.mujoco.MujocoPlant] builds one MuJoCo model for a
+[`DualArmSystem`][dualarm_qp.system.DualArmSystem] and steps it at 1-2 kHz under the controller's
+velocity commands. It needs the ``sim`` extra (``pip install dualarm-qp[sim]``, PyPI ``mujoco``).
 
-**Where the model comes from** (built by :mod:`dualarm_qp.plants.mujoco_model`; this module
-compiles and steps it). The bodies, joints, inertias and limits are the URDF's, read
-through the same Pinocchio model the controller uses (one per arm, or one tree for one robot
-with two arms): the chain the preset controls, every other joint locked at its preset value and
-folded into its parent body's inertia (``buildReducedModel``), re-rooted at ``root_link``.
-MuJoCo's own URDF importer would read the same file, but it cannot lock joints at non-zero
-values, re-root a tree or share a trunk between two chains, and it wants every mesh loadable
-(DAE is not). Contacts are off in this plant, so no mesh is needed at all: every preset works,
-DAE meshes included (the bundled UR5 pair, panda_ur5_omni, tiago_pair, mobile_bimanual,
-tiago_dual, pr2, baxter). A body without an inertial gets MuJoCo's minimum mass.
+**Where the model comes from** (built by
+[`dualarm_qp.plants.mujoco_model`][dualarm_qp.plants.mujoco_model]; this module compiles and steps
+it). The bodies, joints, inertias and limits are the URDF's, read through the same Pinocchio model
+the controller uses (one per arm, or one tree for one robot with two arms): the chain the preset
+controls, every other joint locked at its preset value and folded into its parent body's inertia
+(``buildReducedModel``), re-rooted at ``root_link``. MuJoCo's own URDF importer would read the same
+file, but it cannot lock joints at non-zero values, re-root a tree or share a trunk between two
+chains, and it wants every mesh loadable (DAE is not). Contacts are off in this plant, so no mesh is
+needed at all: every preset works, DAE meshes included (the bundled UR5 pair, panda_ur5_omni,
+tiago_pair, mobile_bimanual, tiago_dual, pr2, baxter). A body without an inertial gets MuJoCo's
+minimum mass.
 
 **The world.** Gravity (-9.81 m/s^2 along world z), a ground plane (drawn, never touched). Each
 mobile base is a body with three joints (slide x, slide y, hinge yaw about world z, so its
@@ -50,13 +51,13 @@ without instability), and its lateral error is not corrected. It slips less than
 sideways when the arms swing (tested).
 
 **Substeps.** The physics step is ``dt / n`` with ``n = ceil(dt * physics_hz)`` (default
-``physics_hz = 2000``); one :meth:`advance` runs ``n`` steps.
+``physics_hz = 2000``); one `advance` runs ``n`` steps.
 
 **Measured back.** ``read()`` returns the system's q and v from MuJoCo's state: bases' pose
 ``(x, y, yaw)`` in the world and their body-frame velocity (a diff-drive's lateral slip is in
-:attr:`lateral_slip`, m/s), arm joint angles and rates.
+`lateral_slip`, m/s), arm joint angles and rates.
 
-**Saturation.** :attr:`~dualarm_qp.plants.plant.Plant.saturations` counts joint-ticks in which a
+**Saturation.** `saturations` counts joint-ticks in which a
 joint's actuator torque (servo plus gravity compensation) sat at its effort limit.
 
 **A held object.** ``held_object = {"mass": kg, "size": (x, y, z) m}`` adds a box with a free
@@ -64,7 +65,7 @@ joint, centred between A's end-effector and B's tool at reset, oriented like A's
 end-effector, and welded to both (the paper's cooperative setting). Each weld exerts a wrench
 ``w_A``, ``w_B`` on the box (force and torque about its centre, box axes). Their sum moves the
 box; the rest, ``w_int = (w_A - w_B) / 2``, squeezes or twists it without moving it
-(Uchiyama's decomposition for two grasps). :attr:`internal_wrench` is ``w_int`` after each
+(Uchiyama's decomposition for two grasps). `internal_wrench` is ``w_int`` after each
 tick, ``[f (N); tau (N m)]`` in the box's frame. The box's weight is carried by the arms'
 servos (no payload in the gravity compensation), as it would be on a robot that was not told
 about the box.
@@ -130,7 +131,8 @@ def _positive(name: str, value, upper: float = math.inf) -> float:
 
 
 class MujocoPlant(Plant):
-    """MuJoCo physics of ``system`` under velocity commands (see the module docstring).
+    """MuJoCo physics of ``system`` under velocity commands (see
+    [the module docstring][dualarm_qp.plants.mujoco]).
 
     ``dt`` is the control period (s); ``physics_hz`` the physics rate; ``servo_hz``,
     ``damping_ratio`` the arm joints' servo bandwidth (Hz) and damping; ``base_servo_hz`` the

@@ -1,6 +1,6 @@
-"""The MuJoCo model of a :class:`~dualarm_qp.system.DualArmSystem`: bodies, joints, the held
-box and its grasp, built into a ``mujoco.MjSpec`` (what :class:`~dualarm_qp.plants.mujoco.
-MujocoPlant` compiles and steps).
+"""The MuJoCo model of a [`DualArmSystem`][dualarm_qp.system.DualArmSystem]: bodies, joints, the
+held box and its grasp, built into a ``mujoco.MjSpec`` (what
+[`MujocoPlant`][dualarm_qp.plants.mujoco.MujocoPlant] compiles and steps).
 
 The model is the URDF's, read through the controller's Pinocchio models (the plant module's
 docstring says why, and where each number comes from): each robot's base as a body on slide

@@ -1,39 +1,41 @@
 """A real robot's driver as the plant, over ZeroMQ and msgpack.
 
-The driver process moves the robot, so it is the server: it binds a PUB socket that publishes
-the robot's state (at its own rate, e.g. 1 kHz) and a SUB socket for velocity commands.
-:class:`NetworkPlant` connects to both. PUB/SUB rather than request/reply because neither side
-may ever block on the other: a controller must keep ticking (and stop safely) when the driver
-dies, and a driver must keep holding the robot when the controller dies; both streams are
-"latest value wins", so a lost message costs one tick, never a retry. The message schema, the
-sockets and the counters are in ``docs/network_protocol.md``; the checks are in
-:mod:`dualarm_qp.transport.protocol`.
+The driver process moves the robot, so it is the server: it binds a PUB socket that publishes the
+robot's state (at its own rate, e.g. 1 kHz) and a SUB socket for velocity commands.
+[`NetworkPlant`][dualarm_qp.plants.network.NetworkPlant] connects to both. PUB/SUB rather than
+request/reply because neither side may ever block on the other: a controller must keep ticking (and
+stop safely) when the driver dies, and a driver must keep holding the robot when the controller
+dies; both streams are "latest value wins", so a lost message costs one tick, never a retry. The
+message schema, the sockets and the counters are in ``docs/network_protocol.md``; the checks are in
+[`dualarm_qp.transport.protocol`][dualarm_qp.transport.protocol].
 
 Safety rules this side enforces:
 
 - A token (HMAC-SHA256 of every payload; never sent) is required for any host that is not
   loopback. Messages that fail any check (frames, MAC, msgpack, type, version, schema, names,
   NaN/inf, driver session, duplicate or out-of-order seq) are dropped and counted in
-  :attr:`NetworkPlant.dropped`, never applied.
-- Plausibility (:class:`~dualarm_qp.plants.state_check.StateCheck`): a state of the driver's session
-  that is broken (wrong length, NaN), goes back in time, is far past a joint limit, jumps
-  further than the velocity limits allow, or moves otherwise than commanded (a frozen
-  encoder, drift) sets :attr:`fault` naming the kind, is never applied, and no later state is
-  until :meth:`reset` (counted in :attr:`NetworkPlant.implausible`).
+  [`NetworkPlant.dropped`][dualarm_qp.plants.network.NetworkPlant.dropped], never applied.
+- Plausibility ([`StateCheck`][dualarm_qp.plants.state_check.StateCheck]): a state of the driver's
+  session that is broken (wrong length, NaN), goes back in time, is far past a joint limit, jumps
+  further than the velocity limits allow, or moves otherwise than commanded (a frozen encoder,
+  drift) sets `fault` naming the kind, is never applied, and no later state is until
+  [`reset`][dualarm_qp.plants.network.NetworkPlant.reset] (counted in
+  [`NetworkPlant.implausible`][dualarm_qp.plants.network.NetworkPlant.implausible]).
 - Bounded receive: messages over 64 KiB disconnect their sender (counted in
-  :attr:`NetworkPlant.disconnects`), the socket queues at most 64 states, and one drain takes
+  `NetworkPlant.disconnects`), the socket queues at most 64 states, and one drain takes
   at most 128 messages or half a tick of CPU time.
-- Watchdog: no valid state for ``watchdog`` ms sets :attr:`~dualarm_qp.plants.plant.Plant.fault` to
+- Watchdog: no valid state for ``watchdog`` ms sets `fault` to
 a
-  message that says for how long, the limit and what was dropped meanwhile; the loop then
-  commands the controller's safe stop. The fault latches until :meth:`NetworkPlant.reset`: a
-  driver that went quiet may have been e-stopped, pushed or restarted while the controller was
-  blind, and the targets moved on meanwhile, so resuming on the next good state would jump.
-  A fresh reset re-checks that the robot is where the caller thinks.
-- The driver in turn applies a command only if it echoes one of its own states younger than
-  its command timeout, and holds the robot still (zero velocity) when commands stop coming
-  (see :mod:`dualarm_qp.plants.drivers.fake`): a command computed from an old state, or a replayed
-  one, never moves the robot.
+  message that says for how long, the limit and what was dropped meanwhile; the loop then commands
+  the controller's safe stop. The fault latches until
+  [`NetworkPlant.reset`][dualarm_qp.plants.network.NetworkPlant.reset]: a driver that went quiet may
+  have been e-stopped, pushed or restarted while the controller was blind, and the targets moved on
+  meanwhile, so resuming on the next good state would jump. A fresh reset re-checks that the robot
+  is where the caller thinks.
+- The driver in turn applies a command only if it echoes one of its own states younger than its
+  command timeout, and holds the robot still (zero velocity) when commands stop coming (see
+  [`dualarm_qp.plants.drivers.fake`][dualarm_qp.plants.drivers.fake]): a command computed from an
+  old state, or a replayed one, never moves the robot.
 
 ``reset(q)`` does not move the robot: a real driver does not teleport one, so neither does the
 fake one (it starts where ``--initial-q`` puts it). Reset connects, waits (at most
@@ -92,27 +94,29 @@ class NetworkPlant(Plant):
       publishes states and listens for commands;
     - ``token``: the shared secret (default: the ``DUALARM_QP_TOKEN`` environment variable,
       else none);
-    - ``watchdog``: ms without a valid state before :attr:`fault` is set (default 100);
-    - ``connect_timeout``: s that :meth:`reset` waits for the driver (default 5);
+    - ``watchdog``: ms without a valid state before `fault` is set (default 100);
+    - ``connect_timeout``: s that [`reset`][dualarm_qp.plants.network.NetworkPlant.reset] waits for
+      the driver (default 5);
     - ``reset_tolerance``: rad or m, how far the measured configuration may be from the one
-      :meth:`reset` asks for, per entry (default 0.05);
+      [`reset`][dualarm_qp.plants.network.NetworkPlant.reset] asks for, per entry (default 0.05);
     - ``latency_samples``: length of the round-trip ring buffer (default 10000);
-    - the plausibility of the states (:class:`~dualarm_qp.plants.state_check.StateCheck`, where
-      the rules and the defaults' reasons are): ``jump_margin`` (s, default 0.02), ``limit_margin``
-      (rad or m, 0.1), ``motion_window`` (s, 0.2), ``motion_tolerance`` (rad or m, 0.01),
-      ``motion_relative`` (0.5).
+    - the plausibility of the states ([`StateCheck`][dualarm_qp.plants.state_check.StateCheck],
+      where the rules and the defaults' reasons are): ``jump_margin`` (s, default 0.02),
+      ``limit_margin`` (rad or m, 0.1), ``motion_window`` (s, 0.2), ``motion_tolerance`` (rad or m,
+      0.01), ``motion_relative`` (0.5).
 
     Every state passes the wire protocol's checks, then the plausibility layer: a state of the
-    driver's session with q or v of the wrong length, NaN or inf, a stamp earlier than the
-    previous one, a joint far outside its limits, a jump larger than the velocity limits allow,
-    or motion inconsistent with the commands sent (a frozen encoder, drift) sets :attr:`fault`
-    (``implausible state (<kind>: ...)``) and is never applied: :meth:`read` keeps returning
-    the last plausible state until :meth:`reset`. :attr:`implausible` counts them by kind.
+    driver's session with q or v of the wrong length, NaN or inf, a stamp earlier than the previous
+    one, a joint far outside its limits, a jump larger than the velocity limits allow, or motion
+    inconsistent with the commands sent (a frozen encoder, drift) sets `fault`
+    (``implausible state (<kind>: ...)``) and is never applied: `read` keeps returning the last
+    plausible state until [`reset`][dualarm_qp.plants.network.NetworkPlant.reset].
+    [`implausible`][dualarm_qp.plants.network.NetworkPlant.implausible] counts them by kind.
 
     ``read()`` returns the newest valid state: ``q`` (base x, y in m and yaw in rad in the
     world; joints in rad or m), ``v`` measured by the driver (base twist in the base frame,
     the system's velocity layout; joints in rad/s or m/s) and ``t``, the driver's stamp of it
-    in s since the state reset accepted. :attr:`saturations` counts the commands the driver
+    in s since the state reset accepted. `saturations` counts the commands the driver
     clipped at its velocity limits since reset.
     """
 
@@ -256,8 +260,8 @@ class NetworkPlant(Plant):
     # -- counters -----------------------------------------------------------------------------
     @property
     def dropped(self) -> dict[str, int]:
-        """States dropped since construction, by reason (:data:`~dualarm_qp.transport.protocol.
-        DROP_REASONS`); none of them was applied."""
+        """States dropped since construction, by reason (`DROP_REASONS`); none of them was
+        applied."""
         return dict(self._rx.dropped)
 
     def latencies(self) -> np.ndarray:
@@ -301,8 +305,8 @@ class NetworkPlant(Plant):
 
     @property
     def implausible(self) -> dict[str, int]:
-        """States found implausible since construction, by kind (:data:`~dualarm_qp.plants.
-        state_check.IMPLAUSIBLE`); none was applied, and each faulted the plant."""
+        """States found implausible since construction, by kind (`IMPLAUSIBLE`); none was applied,
+        and each faulted the plant."""
         return dict(self.check.rejected)
 
     @property
@@ -316,8 +320,9 @@ class NetworkPlant(Plant):
 
     # -- the plant interface ------------------------------------------------------------------
     def reset(self, q: np.ndarray) -> None:
-        """Wait for the live driver (see the module docstring) and check the robot is at ``q``
-        within ``reset_tolerance``; does not move it. Clears a latched fault."""
+        """Wait for the live driver (see [the module docstring][dualarm_qp.plants.network]) and
+        check the robot is at ``q`` within ``reset_tolerance``; does not move it. Clears a latched
+        fault."""
         q = self.system.check_q(q)
         self._require_open()
         rx, tx = self._rx, self._tx

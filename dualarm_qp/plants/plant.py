@@ -7,22 +7,23 @@ Every loop of the project (scenario playback, the viewer's control process, the 
     plant.send(v)
     plant.advance(dt)
 
-A :class:`Plant` is that one place. Three ship, each in its own module, and
-:mod:`dualarm_qp.plants.registry` makes one by name (importing it only then):
+A [`Plant`][dualarm_qp.plants.plant.Plant] is that one place. Three ship, each in its own module,
+and [`dualarm_qp.plants.registry`][dualarm_qp.plants.registry] makes one by name (importing it only
+then):
 
-- :class:`~dualarm_qp.plants.kinematic.KinematicPlant` (the default):
+- [`KinematicPlant`][dualarm_qp.plants.kinematic.KinematicPlant] (the default):
   ``q <- system.integrate(q, v, dt)``, a perfect robot (no inertia, gravity, torque limits or
   delay), bit for bit what the loops did before plants;
-- :class:`~dualarm_qp.plants.mujoco.MujocoPlant`: MuJoCo physics built from the same URDFs
+- [`MujocoPlant`][dualarm_qp.plants.mujoco.MujocoPlant]: MuJoCo physics built from the same URDFs
   (the ``sim`` extra);
-- :class:`~dualarm_qp.plants.network.NetworkPlant`: a real robot's driver (or the fake one,
+- [`NetworkPlant`][dualarm_qp.plants.network.NetworkPlant]: a real robot's driver (or the fake one,
   ``python -m dualarm_qp.plants.drivers.fake``) over ZeroMQ.
 
 A plant that cannot be trusted this tick (a driver gone quiet, physics blown up) says why in
-:attr:`Plant.fault`; the loop then commands the controller's safe stop
-(:meth:`~dualarm_qp.control.controller.Controller.stop`) instead of a step, and reports the reason.
+`Plant.fault`; the loop then commands the controller's safe stop
+([`stop`][dualarm_qp.control.controller.Controller.stop]) instead of a step, and reports the reason.
 A plant whose state comes from outside (a driver's encoders) runs each state through
-:class:`~dualarm_qp.plants.state_check.StateCheck`, the one plausibility layer, and faults on
+[`StateCheck`][dualarm_qp.plants.state_check.StateCheck], the one plausibility layer, and faults on
 what it rejects.
 
 This module imports no plant: each implementation imports it (the interface), and only the
@@ -40,8 +41,8 @@ GRASP_STIFFNESS = (2.0e4, 200.0)
 
 
 class Plant:
-    """The interface (see the module docstring). ``q`` and ``v`` follow the system's layout;
-    ``t`` is the plant's own clock in seconds."""
+    """The interface (see [the module docstring][dualarm_qp.plants.plant]). ``q`` and ``v`` follow
+    the system's layout; ``t`` is the plant's own clock in seconds."""
 
     name = "plant"
 
@@ -69,7 +70,7 @@ class Plant:
 
     def send_gripper(self, command) -> None:
         """The gripper commands (A, B), 0 open .. 1 closed, NaN for none
-        (:mod:`dualarm_qp.gripper`). A plant without fingers ignores them."""
+        ([`dualarm_qp.gripper`][dualarm_qp.gripper]). A plant without fingers ignores them."""
 
     def read_gripper(self) -> np.ndarray:
         """The measured gripper values (A, B), NaN where the plant does not measure one."""

@@ -1,9 +1,10 @@
-"""The plants by name: :data:`PLANTS`, :func:`make_plant` and :func:`check_plant_available`.
+"""The plants by name: `PLANTS`, [`make_plant`][dualarm_qp.plants.registry.make_plant] and
+[`check_plant_available`][dualarm_qp.plants.registry.check_plant_available].
 
-A name comes from a flag (``--plant``), a scenario file (``plant = "mujoco"``) or a recording;
-the registry imports a plant's module only when that plant is asked for, so a command that
-runs the kinematic plant never imports MuJoCo or ZeroMQ. The implementations import the
-interface (:mod:`dualarm_qp.plants.plant`), never this module: no import cycle.
+A name comes from a flag (``--plant``), a scenario file (``plant = "mujoco"``) or a recording; the
+registry imports a plant's module only when that plant is asked for, so a command that runs the
+kinematic plant never imports MuJoCo or ZeroMQ. The implementations import the interface
+([`dualarm_qp.plants.plant`][dualarm_qp.plants.plant]), never this module: no import cycle.
 """
 
 from __future__ import annotations
@@ -27,7 +28,7 @@ def check_plant_available(name: str | None, flag: str = "--plant") -> None:
 
 
 def make_plant(name: str, system, dt: float, **options) -> Plant:
-    """The plant called ``name`` (one of :data:`PLANTS`) for ``system`` at control period
+    """The plant called ``name`` (one of `PLANTS`) for ``system`` at control period
     ``dt``; ``options`` go to its constructor."""
     if name == "kinematic":
         from dualarm_qp.plants.kinematic import KinematicPlant

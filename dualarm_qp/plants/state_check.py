@@ -1,11 +1,11 @@
 """The plausibility of measured states: one layer every plant whose state comes from outside
-(a driver's encoders, through :class:`~dualarm_qp.plants.network.NetworkPlant`) runs.
+(a driver's encoders, through [`NetworkPlant`][dualarm_qp.plants.network.NetworkPlant]) runs.
 
-:class:`StateCheck` says, per state, whether it is broken, goes back in time, is past a limit
-or jumps further than the velocity limits allow, and once a tick whether the robot moves as
-commanded (``frozen``, ``drift``); the rules, the thresholds and why they are what they are
-are in its docstring. Units are those of q and v (rad, m, s); bases' displacements are
-compared in their own frame (:mod:`dualarm_qp.robot`).
+[`StateCheck`][dualarm_qp.plants.state_check.StateCheck] says, per state, whether it is broken, goes
+back in time, is past a limit or jumps further than the velocity limits allow, and once a tick
+whether the robot moves as commanded (``frozen``, ``drift``); the rules, the thresholds and why they
+are what they are are in its docstring. Units are those of q and v (rad, m, s); bases' displacements
+are compared in their own frame ([`dualarm_qp.robot`][dualarm_qp.robot]).
 """
 
 from __future__ import annotations
@@ -36,11 +36,12 @@ def _check_option(value: object, option: str, unit: str, positive: bool = False)
 class StateCheck:
     """One plausibility layer for the states a plant measures (a driver's encoders, say).
 
-    A plant that does not compute its own state (the network plant) feeds every state it
-    receives to :meth:`state` and every command it sends to :meth:`command`, and calls
-    :meth:`motion` once a tick. Each returns ``None`` for a plausible state, or the reason
-    ``"<kind>: <detail>"`` (``kind`` one of :data:`IMPLAUSIBLE`, counted in :attr:`rejected`);
-    the plant then faults, and the state is not applied.
+    A plant that does not compute its own state (the network plant) feeds every state it receives to
+    [`state`][dualarm_qp.plants.state_check.StateCheck.state] and every command it sends to
+    [`command`][dualarm_qp.plants.state_check.StateCheck.command], and calls
+    [`motion`][dualarm_qp.plants.state_check.StateCheck.motion] once a tick. Each returns ``None``
+    for a plausible state, or the reason ``"<kind>: <detail>"`` (``kind`` one of `IMPLAUSIBLE`,
+    counted in `rejected`); the plant then faults, and the state is not applied.
 
     Per state, against the previous plausible one (``stamp`` is the plant's clock, s):
 
@@ -56,24 +57,25 @@ class StateCheck:
       With a UR5's 3.15 rad/s and a driver at 1 kHz, a jump over 0.074 rad is caught on the
       state that carries it; a smaller one by the motion check.
 
-    Per tick (:meth:`motion`, the plant's local clock ``t``), over the trailing ``window`` s:
-    the displacement measured in each velocity coordinate (a base's in its own frame at the
-    window's mean yaw) against the integral of the commands sent (clipped to the velocity
-    limits, as the driver applies them). Each end of the window is aligned with the commands
-    through the newest command its state reflects (:meth:`motion`'s ``sent``: the echo); that
-    command applied for between 0 and the state's age ``a``. They differ by more than
-    ``motion_tolerance + motion_relative * (commanded path) + sum over both ends of
-    (a / 2 + motion_lag) * |command then|`` (``motion_lag``, 20 ms: the driver's tick and the
-    command's transport) for
+    Per tick ([`motion`][dualarm_qp.plants.state_check.StateCheck.motion], the plant's local clock
+    ``t``), over the trailing ``window`` s: the displacement measured in each velocity coordinate (a
+    base's in its own frame at the window's mean yaw) against the integral of the commands sent
+    (clipped to the velocity limits, as the driver applies them). Each end of the window is aligned
+    with the commands through the newest command its state reflects
+    ([`motion`][dualarm_qp.plants.state_check.StateCheck.motion]'s ``sent``: the echo); that command
+    applied for between 0 and the state's age ``a``. They differ by more than ``motion_tolerance +
+    motion_relative * (commanded path) + sum over both ends of (a / 2 + motion_lag) * |command
+    then|`` (``motion_lag``, 20 ms: the driver's tick and the command's transport) for
 
     - ``frozen``: less motion than commanded (an encoder that stopped updating, a robot that
       does not follow);
     - ``drift``: more (motion while commanded zero: pushed, a brake slipping, an encoder
       drifting).
 
-    The window restarts (nothing compared across) when commands stop for more than
-    ``command_gap`` s (the driver may have held the robot meanwhile) and on :meth:`restart`
-    (e.g. the driver says it held). Thresholds are in the units of q and v (rad, m, s).
+    The window restarts (nothing compared across) when commands stop for more than ``command_gap`` s
+    (the driver may have held the robot meanwhile) and on
+    [`restart`][dualarm_qp.plants.state_check.StateCheck.restart] (e.g. the driver says it held).
+    Thresholds are in the units of q and v (rad, m, s).
     """
 
     def __init__(
@@ -128,7 +130,7 @@ class StateCheck:
         self._sent: deque = deque()  # (t, E, C, command) at each command sent
 
     def reject(self, kind: str, detail: str) -> str:
-        """Count a state of ``kind`` (:data:`IMPLAUSIBLE`) found implausible elsewhere (e.g. by
+        """Count a state of ``kind`` (`IMPLAUSIBLE`) found implausible elsewhere (e.g. by
         the wire protocol's checks), and the reason the check would give."""
         self.rejected[kind] += 1
         return f"{kind}: {detail}"

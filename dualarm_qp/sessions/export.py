@@ -3,19 +3,20 @@
 ``dualarm-qp export SESSION [--scenario OUT.toml] [--mcap OUT.mcap] [--rate HZ]
 [--tolerance TOL] [--skip-corrupt]``
 
-This module is the command (:func:`main`); each format has its own module:
+This module is the command ([`main`][dualarm_qp.sessions.export.main]); each format has its own
+module:
 
-- :mod:`dualarm_qp.sessions.export_scenario`
-  (:func:`~dualarm_qp.sessions.export_scenario.export_scenario`): the targets the recorded
-  controller tracked become ``waypoints`` segments of a scenario file, so ``dualarm-qp run
-  OUT.toml`` asks the controller for the recorded motion again;
-- :mod:`dualarm_qp.sessions.export_mcap` (:func:`~dualarm_qp.sessions.export_mcap.export_mcap`):
-  one file Foxglove opens, the joint states, poses, frames, commands, inputs and events on
-  their channels.
+- [`dualarm_qp.sessions.export_scenario`][dualarm_qp.sessions.export_scenario]
+  ([`export_scenario`][dualarm_qp.sessions.export_scenario.export_scenario]): the targets the
+  recorded controller tracked become ``waypoints`` segments of a scenario file, so
+  ``dualarm-qp run OUT.toml`` asks the controller for the recorded motion again;
+- [`dualarm_qp.sessions.export_mcap`][dualarm_qp.sessions.export_mcap]
+  ([`export_mcap`][dualarm_qp.sessions.export_mcap.export_mcap]): one file Foxglove opens, the joint
+  states, poses, frames, commands, inputs and events on their channels.
 
-Both read the session with :func:`~dualarm_qp.sessions.reader.load_session` and load the
+Both read the session with [`load_session`][dualarm_qp.sessions.reader.load_session] and load the
 system it was recorded on with
-:meth:`~dualarm_qp.sessions.reader.Session.recorded_system`, which names the key of
+[`recorded_system`][dualarm_qp.sessions.reader.Session.recorded_system], which names the key of
 ``session.json`` that does not fit it.
 """
 
@@ -29,7 +30,7 @@ from dualarm_qp.sessions.reader import load_session
 
 def main(args: argparse.Namespace) -> int:
     """``dualarm-qp export``: load the session, print what it holds, write the files asked for
-    (see the module docstring); 0 on success."""
+    (see [the module docstring][dualarm_qp.sessions.export]); 0 on success."""
     if not args.scenario and not args.mcap:
         raise DualArmError("export: nothing to write; give --scenario OUT.toml and/or --mcap OUT")
     session = load_session(args.session, skip_corrupt=args.skip_corrupt)

@@ -1,25 +1,25 @@
 """Session export as MCAP: a session to look at, in Foxglove.
 
 ``dualarm-qp export SESSION --mcap OUT.mcap [--rate HZ]``
-(the command: :mod:`dualarm_qp.sessions.export`)
+(the command: [`dualarm_qp.sessions.export`][dualarm_qp.sessions.export])
 
-:func:`export_mcap` writes one file Foxglove opens, JSON-encoded messages with JSON
-schemas. Channels: ``/joint_states`` (q and v with their names, the measured v), ``/status``,
-``/relative/target`` and ``/relative/measured`` (``foxglove.PoseInFrame`` in A's end-effector
-frame), ``/reference/target`` and ``/reference/measured`` (in the world), ``/tf``
-(``foxglove.FrameTransforms``: world -> A's end-effector -> B's tool, the targets, both arm
+[`export_mcap`][dualarm_qp.sessions.export_mcap.export_mcap] writes one file Foxglove opens,
+JSON-encoded messages with JSON schemas. Channels: ``/joint_states`` (q and v with their names, the
+measured v), ``/status``, ``/relative/target`` and ``/relative/measured`` (``foxglove.PoseInFrame``
+in A's end-effector frame), ``/reference/target`` and ``/reference/measured`` (in the world),
+``/tf`` (``foxglove.FrameTransforms``: world -> A's end-effector -> B's tool, the targets, both arm
 roots, so the 3D panel draws them), ``/relative/goal`` and ``/reference/goal`` (each goal the
-operator set), ``/calls`` (every command), ``/inputs``, ``/events/<kind>`` (latency
-statistics, options, notices) and ``/log`` (``foxglove.Log``: status changes and stops).
-Per-tick channels go at ``rate`` Hz (0: every tick); calls, inputs and events all go.
+operator set), ``/calls`` (every command), ``/inputs``, ``/events/<kind>`` (latency statistics,
+options, notices) and ``/log`` (``foxglove.Log``: status changes and stops). Per-tick channels go at
+``rate`` Hz (0: every tick); calls, inputs and events all go.
 
 Why MCAP and not Rerun's ``.rrd``: MCAP is a published, versioned container specification with
-independent readers and writers in several languages (the small pure-Python ``mcap`` package
-here), it is what ROS 2 records by default, Foxglove opens it directly, and a file written now
-stays readable. Rerun's own documentation does not promise that an ``.rrd`` written by one
-version opens in another, and its SDK is a large dependency with a viewer binary inside. A
-session itself stays in its own format (:mod:`dualarm_qp.sessions.format`): exact float64 bits
-at a few microseconds a tick, where JSON messages would cost tens.
+independent readers and writers in several languages (the small pure-Python ``mcap`` package here),
+it is what ROS 2 records by default, Foxglove opens it directly, and a file written now stays
+readable. Rerun's own documentation does not promise that an ``.rrd`` written by one version opens
+in another, and its SDK is a large dependency with a viewer binary inside. A session itself stays in
+its own format ([`dualarm_qp.sessions.format`][dualarm_qp.sessions.format]): exact float64 bits at a
+few microseconds a tick, where JSON messages would cost tens.
 """
 
 from __future__ import annotations
@@ -166,7 +166,7 @@ MAX_JSON_DEPTH = 64  # a recorded value nested deeper becomes a marker string in
 
 def _json_value(x: Any, depth: int = 0) -> Any:
     """A recorded value as JSON: SE3 as translation, rotation matrix and quaternion; arrays as
-    lists; NaN and infinities as null; below :data:`MAX_JSON_DEPTH` levels a marker (an input
+    lists; NaN and infinities as null; below `MAX_JSON_DEPTH` levels a marker (an input
     may carry anything, and neither this nor ``json.dumps`` may recurse without bound)."""
     if depth >= MAX_JSON_DEPTH and isinstance(x, dict | list | tuple):
         return f"<cut: nested deeper than {MAX_JSON_DEPTH} levels>"
@@ -217,8 +217,8 @@ def _transform(stamp: dict, parent: str, child: str, H: np.ndarray) -> dict:
 
 @dataclass
 class McapExport:
-    """What :func:`export_mcap` wrote: messages per topic, and the ticks the per-tick channels
-    carry (every ``stride``-th and the last)."""
+    """What [`export_mcap`][dualarm_qp.sessions.export_mcap.export_mcap] wrote: messages per topic,
+    and the ticks the per-tick channels carry (every ``stride``-th and the last)."""
 
     path: Path
     counts: dict[str, int]
@@ -229,8 +229,9 @@ class McapExport:
 def export_mcap(
     session: Session | str | os.PathLike, path: str | os.PathLike, rate: float = 100.0
 ) -> McapExport:
-    """Write ``session`` as an MCAP file at ``path`` (see the module docstring). Message log
-    times: the session's start (wall clock) plus each tick's plant time since the first."""
+    """Write ``session`` as an MCAP file at ``path`` (see
+    [the module docstring][dualarm_qp.sessions.export_mcap]). Message log times: the session's start
+    (wall clock) plus each tick's plant time since the first."""
     try:
         from mcap.writer import Writer
     except ImportError:  # pragma: no cover - the record extra

@@ -1,21 +1,20 @@
 """Session export as a scenario: a demonstration becomes a regression test.
 
 ``dualarm-qp export SESSION --scenario OUT.toml [--tolerance TOL]``
-(the command: :mod:`dualarm_qp.sessions.export`)
+(the command: [`dualarm_qp.sessions.export`][dualarm_qp.sessions.export])
 
-:func:`export_scenario`: the targets the recorded controller tracked, tick by tick (the
-operator's goals after the speed cap: what the pose tasks pulled toward), become
-``waypoints`` segments of the scenario's ``[relative]`` and ``[reference]`` channels: one
-segment per stretch of motion (the clamped spline's zero end velocities match a target
+[`export_scenario`][dualarm_qp.sessions.export_scenario.export_scenario]: the targets the recorded
+controller tracked, tick by tick (the operator's goals after the speed cap: what the pose tasks
+pulled toward), become ``waypoints`` segments of the scenario's ``[relative]`` and ``[reference]``
+channels: one segment per stretch of motion (the clamped spline's zero end velocities match a target
 coming to rest), knots added where the spline strays from the recorded path by more than
-``tolerance`` (m and rad) until it does not, so ``dualarm-qp run OUT.toml`` asks the
-controller for the recorded motion again, and its metrics track whether the controller still
-follows it. The start configuration, dt, duration, the preset and base, the hierarchy, form,
-solver, acceleration limit and gains are carried over; imposed velocities
-(``set_joint_velocity``) become ``[[spin]]`` windows, one per constant value. The scenario
-format has no words for base goals, a hold (e-stop), safe-stop ticks, a reference task that is
-off for part of the run (it then follows the recorded pose instead), the velocity scale or the
-collision switch: the file's header says which of these the session used.
+``tolerance`` (m and rad) until it does not, so ``dualarm-qp run OUT.toml`` asks the controller for
+the recorded motion again, and its metrics track whether the controller still follows it. The start
+configuration, dt, duration, the preset and base, the hierarchy, form, solver, acceleration limit
+and gains are carried over; imposed velocities (``set_joint_velocity``) become ``[[spin]]`` windows,
+one per constant value. The scenario format has no words for base goals, a hold (e-stop), safe-stop
+ticks, a reference task that is off for part of the run (it then follows the recorded pose instead),
+the velocity scale or the collision switch: the file's header says which of these the session used.
 """
 
 from __future__ import annotations
@@ -42,9 +41,10 @@ _ROT_SPLIT = 2.5  # rad: a segment ends before its rotation vector nears pi (log
 
 @dataclass
 class ScenarioExport:
-    """What :func:`export_scenario` wrote: the file, its segments and knots per channel, how far
-    the scenario's targets are from the recorded ones (m, rad; sampled at every tick from the
-    file as loaded), the spin windows and what the format could not say."""
+    """What [`export_scenario`][dualarm_qp.sessions.export_scenario.export_scenario] wrote: the
+    file, its segments and knots per channel, how far the scenario's targets are from the recorded
+    ones (m, rad; sampled at every tick from the file as loaded), the spin windows and what the
+    format could not say."""
 
     path: Path
     segments: dict[str, int]
@@ -190,7 +190,7 @@ _DIGITS = 9
 
 
 def _tidy(seg, times, d_all, r_all, tol, Waypoints):
-    """The segment rounded to :data:`_DIGITS` and without the knots that repeat both
+    """The segment rounded to `_DIGITS` and without the knots that repeat both
     neighbours (a pause), if the spline through what is left still meets ``tol`` at every
     tick; the rounded segment with every knot if only that does; None if neither does.
     Returns (segment, position deviations, rotation deviations)."""
@@ -277,8 +277,9 @@ def _spins(session: Session, n: int) -> list[tuple[str, float, float, float]]:
 def export_scenario(
     session: Session | str | os.PathLike, path: str | os.PathLike, tolerance: float = 1e-4
 ) -> ScenarioExport:
-    """Write ``session`` as a scenario TOML at ``path`` (see the module docstring); the file is
-    loaded back and its targets compared with the recorded ones at every tick."""
+    """Write ``session`` as a scenario TOML at ``path`` (see
+    [the module docstring][dualarm_qp.sessions.export_scenario]); the file is loaded back and its
+    targets compared with the recorded ones at every tick."""
     from dualarm_qp.tools.scenario import load_scenario
 
     if not (isinstance(tolerance, int | float) and 0 < tolerance < math.inf):

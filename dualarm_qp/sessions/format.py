@@ -1,7 +1,7 @@
 """The session format on disk: what a recorder writes and a reader checks, byte by byte.
 
-:class:`~dualarm_qp.sessions.recorder.SessionRecorder` writes it,
-:func:`~dualarm_qp.sessions.reader.load_session` reads it; this module holds what both must
+[`SessionRecorder`][dualarm_qp.sessions.recorder.SessionRecorder] writes it,
+[`load_session`][dualarm_qp.sessions.reader.load_session] reads it; this module holds what both must
 agree on, and nothing of either's policy beyond the bounds of a record.
 
 The format (version 2): a directory ::
@@ -12,50 +12,52 @@ The format (version 2): a directory ::
     chunk-000001.msgpack  every call, input and event recorded meanwhile
     ...
 
-Each chunk is one msgpack map followed by a 16-byte trailer: ``DQPC``, the map's length
-(uint64) and its CRC32 (uint32), little-endian (:func:`frame_chunk`, :func:`chunk_body`).
-``session.json`` carries ``checksum``: the CRC32 of its content as canonical JSON (sorted keys,
-no spaces, without ``checksum``; null accepts a hand edit; :func:`meta_checksum`). Version-1
-sessions (no checksums) still load, with a note that nothing was verified.
+Each chunk is one msgpack map followed by a 16-byte trailer: ``DQPC``, the map's length (uint64) and
+its CRC32 (uint32), little-endian ([`frame_chunk`][dualarm_qp.sessions.format.frame_chunk],
+[`chunk_body`][dualarm_qp.sessions.format.chunk_body]). ``session.json`` carries ``checksum``: the
+CRC32 of its content as canonical JSON (sorted keys, no spaces, without ``checksum``; null accepts a
+hand edit; [`meta_checksum`][dualarm_qp.sessions.format.meta_checksum]). Version-1 sessions (no
+checksums) still load, with a note that nothing was verified.
 
-A chunk's map: ``chunk`` (its index), ``first_tick``, ``n`` (its ticks), ``wall`` (the wall
-times it spans), ``status_names`` (the status table: a status's code is its position, and the
-table only grows, starting with :data:`STATUSES`), ``ticks`` (the arrays :data:`TICK_ARRAYS`,
-``n`` rows each, shapes :func:`tick_shape`), ``reasons`` ([tick, reason] of the stop ticks),
-``log`` ([seq, tick, type, name, payload] entries: ``call``, ``input``, ``event``, ``tape``)
+A chunk's map: ``chunk`` (its index), ``first_tick``, ``n`` (its ticks), ``wall`` (the wall times it
+spans), ``status_names`` (the status table: a status's code is its position, and the table only
+grows, starting with `STATUSES`), ``ticks`` (the arrays `TICK_ARRAYS`, ``n`` rows each, shapes
+[`tick_shape`][dualarm_qp.sessions.format.tick_shape]), ``reasons`` ([tick, reason] of the stop
+ticks), ``log`` ([seq, tick, type, name, payload] entries: ``call``, ``input``, ``event``, ``tape``)
 and, if the bounds cut anything, ``cut`` (counts by reason).
 
-Per-tick data are float64 (uint8 for codes) arrays, stored as their raw little-endian bytes,
-and so are the arguments of the calls (a ``pin.SE3`` as its 4x4 homogeneous matrix;
-:func:`freeze_args`): the bits go to disk as they were, nothing is printed as text and parsed
-back, which is what lets a replay reproduce v bit for bit.
+Per-tick data are float64 (uint8 for codes) arrays, stored as their raw little-endian bytes, and so
+are the arguments of the calls (a ``pin.SE3`` as its 4x4 homogeneous matrix;
+[`freeze_args`][dualarm_qp.sessions.format.freeze_args]): the bits go to disk as they were, nothing
+is printed as text and parsed back, which is what lets a replay reproduce v bit for bit.
 
-Why a directory of chunks, each written whole to a hidden temporary file, ``fsync``'d, and
-renamed into place (:func:`write_atomic`; ``os.replace`` is atomic on POSIX):
+Why a directory of chunks, each written whole to a hidden temporary file, ``fsync``'d, and renamed
+into place ([`write_atomic`][dualarm_qp.sessions.format.write_atomic]; ``os.replace`` is atomic on
+POSIX):
 
 - a crash (``kill -9``, a power cut after the fsync) leaves only whole chunks under their
   final names: the reader needs no recovery scan to find where a torn write ends, and a
   half-written file is a ``.tmp`` it ignores (the checksums are for a disk or a copy that
   changes bits later, not for finding a torn tail);
 - the writer may run in a thread of its own and write a chunk piece by piece
-  (:func:`write_chunk`), so the control thread never writes. An append-only single file would
-  do the same work per second, but a crash mid-append leaves a torn tail to detect and cut,
-  and the file can only be read safely once it is closed;
+  ([`write_chunk`][dualarm_qp.sessions.format.write_chunk]), so the control thread never writes. An
+  append-only single file would do the same work per second, but a crash mid-append leaves a torn
+  tail to detect and cut, and the file can only be read safely once it is closed;
 - msgpack is already a dependency (the network plant's protocol), is compact, and decodes in
   any language; ``session.json`` is plain JSON, for a person or ``jq``.
 
 The cost: a file per chunk (3600 an hour at the default one second).
 
-The bounds of a record (:func:`bounded_pack`): an input or event of more than
-:data:`MAX_RECORD_BYTES` (64 KiB) packed, or one msgpack cannot encode (nested deeper than its
-limit, an int beyond 64 bits), keeps its top-level fields that fit and a ``<cut: ...>`` marker
-(:class:`Unrecorded`) for each that does not.
+The bounds of a record ([`bounded_pack`][dualarm_qp.sessions.format.bounded_pack]): an input or
+event of more than `MAX_RECORD_BYTES` (64 KiB) packed, or one msgpack cannot encode (nested deeper
+than its limit, an int beyond 64 bits), keeps its top-level fields that fit and a ``<cut: ...>``
+marker ([`Unrecorded`][dualarm_qp.sessions.format.Unrecorded]) for each that does not.
 
 The meta, given by the recorder's caller: ``preset`` (a name or a preset path), ``base``
 (None: the preset's own), ``dt`` (s), ``controller``
-(:meth:`~dualarm_qp.teleop.options.TeleopOptions.to_dict`), ``plant`` (``{"name",
+([`to_dict`][dualarm_qp.teleop.options.TeleopOptions.to_dict]), ``plant`` (``{"name",
 "options"}``), ``q0`` (the configuration the session starts from), ``source`` (``"teleop"``,
-``"web"``, a script's name); :data:`REQUIRED_META` must be there. Added by the recorder:
+``"web"``, a script's name); `REQUIRED_META` must be there. Added by the recorder:
 ``format``, ``version``, ``started`` (wall time, s since the epoch), ``package_version``,
 ``chunk_seconds``, and from the taped controller ``position_names``, ``velocity_names``; at
 close ``closed``, ``ended``, ``ticks``, ``chunks``, ``bytes``, ``cut`` (and ``error`` if the
@@ -183,12 +185,12 @@ def pack(obj: Any) -> bytes:
 
 
 def unpack(data: bytes) -> Any:
-    """The inverse of :func:`pack`."""
+    """The inverse of [`pack`][dualarm_qp.sessions.format.pack]."""
     return msgpack.unpackb(data, ext_hook=_ext_hook, raw=False, strict_map_key=False)
 
 
 def tick_shape(name: str, nq: int, nv: int) -> tuple:
-    """The shape of one row of the tick array ``name`` (:data:`TICK_ARRAYS`) for a system of
+    """The shape of one row of the tick array ``name`` (`TICK_ARRAYS`) for a system of
     ``nq`` positions and ``nv`` velocities: ``()`` for the scalars."""
     return {
         "q": (nq,),
@@ -262,7 +264,8 @@ class _Crc32File:
 
 def chunk_body(path: Path, data: bytes) -> bytes:
     """The msgpack map of a version-2 chunk file's bytes ``data``, its trailer verified; a
-    :class:`ConfigError` naming ``path`` if the trailer is missing or the CRC32 differs."""
+    [`ConfigError`][dualarm_qp.errors.ConfigError] naming ``path`` if the trailer is missing or the
+    CRC32 differs."""
     if len(data) < TRAILER_SIZE or data[-TRAILER_SIZE:-12] != TRAILER_MAGIC:
         raise ConfigError(path, None, "corrupt chunk: no checksum trailer (truncated or damaged)")
     size = int.from_bytes(data[-12:-4], "little")
@@ -368,9 +371,9 @@ def _write_map(f, chunk: dict, packer: msgpack.Packer) -> None:
 
 
 def write_chunk(f: Any, chunk: dict, packer: msgpack.Packer) -> None:
-    """``chunk`` written to the file ``f`` as one msgpack map, in small pieces (the writer
-    thread lets the control thread have the GIL at every ``write``), then its CRC32 trailer:
-    a chunk file's content, as :func:`frame_chunk` makes it in one piece."""
+    """``chunk`` written to the file ``f`` as one msgpack map, in small pieces (the writer thread
+    lets the control thread have the GIL at every ``write``), then its CRC32 trailer: a chunk file's
+    content, as [`frame_chunk`][dualarm_qp.sessions.format.frame_chunk] makes it in one piece."""
     w = _Crc32File(f)
     _write_map(w, chunk, packer)
     f.write(w.trailer())
@@ -392,7 +395,7 @@ def freeze_args(args: tuple) -> tuple[list, str]:
     """A command's arguments as msgpack-ready values and a kind letter each (a log's ``call``
     payload): a pose as its 4x4's bytes, a float64 vector as its bytes, None and scalars as
     they are, anything else packed whole (or a marker, if it cannot be or is over
-    :data:`MAX_RECORD_BYTES`)."""
+    `MAX_RECORD_BYTES`)."""
     out, kinds = [], []
     for a in args:
         if a is None or type(a) in (float, bool) or _plain(a):
@@ -418,7 +421,7 @@ def freeze_args(args: tuple) -> tuple[list, str]:
 
 
 def thaw_args(frozen: list, kinds: str) -> list:
-    """The inverse of :func:`freeze_args`."""
+    """The inverse of [`freeze_args`][dualarm_qp.sessions.format.freeze_args]."""
     out = []
     for a, k in zip(frozen, kinds, strict=True):
         if k == _K_SE3:

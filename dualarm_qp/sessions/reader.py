@@ -1,23 +1,25 @@
 """Session reading: a recorded session directory as arrays and entries, every byte checked.
 
-:func:`load_session` reads a directory that
-:class:`~dualarm_qp.sessions.recorder.SessionRecorder` wrote (its format:
-:mod:`dualarm_qp.sessions.format`) into a :class:`Session`: the per-tick arrays concatenated
-across chunks, and the log's entries as :class:`Call`, :class:`Input`, :class:`Event` and
-:class:`Tape` in the order they were recorded::
+[`load_session`][dualarm_qp.sessions.reader.load_session] reads a directory that
+[`SessionRecorder`][dualarm_qp.sessions.recorder.SessionRecorder] wrote (its format:
+[`dualarm_qp.sessions.format`][dualarm_qp.sessions.format]) into a
+[`Session`][dualarm_qp.sessions.reader.Session]: the per-tick arrays concatenated across chunks, and
+the log's entries as [`Call`][dualarm_qp.sessions.reader.Call],
+[`Input`][dualarm_qp.sessions.reader.Input], [`Event`][dualarm_qp.sessions.reader.Event] and
+[`Tape`][dualarm_qp.sessions.reader.Tape] in the order they were recorded::
 
     s = load_session("runs/session-1")
     print(s.describe())              # what was recorded, and what a crash left out
     s.q[k], s.v[k], s.status[k]      # step k's state
     for e in s.entries(): ...        # calls, inputs, events, tapes, by seq
 
-Checked on the way in (each failure a :class:`~dualarm_qp.errors.ConfigError` naming the file
+Checked on the way in (each failure a [`ConfigError`][dualarm_qp.errors.ConfigError] naming the file
 and key): ``session.json`` (size, syntax, depth, the required keys, ``dt``, ``q0`` against the
 recorded names, the checksum of version 2), every chunk's CRC32 trailer
-(:func:`~dualarm_qp.sessions.format.chunk_body`), that the chunks are numbered without a gap
+([`chunk_body`][dualarm_qp.sessions.format.chunk_body]), that the chunks are numbered without a gap
 and follow each other tick by tick, every array's shape, the status codes and every log
 entry. A session the recorder did not close (a crash) loads what its whole chunks hold and
-says so in :attr:`Session.notes`; version-1 sessions (no checksums) load with a note that
+says so in `Session.notes`; version-1 sessions (no checksums) load with a note that
 nothing was verified.
 """
 
@@ -92,7 +94,7 @@ class Tape:
 
 @dataclass
 class Session:
-    """A recorded session, as :func:`load_session` read it.
+    """A recorded session, as [`load_session`][dualarm_qp.sessions.reader.load_session] read it.
 
     Per tick (row k: step k): ``t`` (plant time), ``wall`` (s since the epoch), ``q``, ``v``,
     ``v_measured`` (NaN where the plant had none), ``status`` (str), ``kind`` (``STEP`` or
@@ -155,9 +157,9 @@ class Session:
         return self.path / META_FILE
 
     def recorded_system(self):
-        """The :class:`~dualarm_qp.system.DualArmSystem` the session was recorded on (its
+        """The [`DualArmSystem`][dualarm_qp.system.DualArmSystem] the session was recorded on (its
         preset and base, as the meta says), checked against the meta: a
-        :class:`~dualarm_qp.errors.ConfigError` naming the key of ``session.json`` that does
+        [`ConfigError`][dualarm_qp.errors.ConfigError] naming the key of ``session.json`` that does
         not fit it (``preset``, the layout of q and v, ``q0``)."""
         from dualarm_qp.preset import load_system
 
@@ -215,12 +217,12 @@ def _chunk_index(path: Path) -> int | None:
 def load_session(path: str | os.PathLike, skip_corrupt: bool = False) -> Session:
     """Read a session directory (or its ``session.json``).
 
-    Every chunk is read and (version 2) its CRC32 verified. A missing or malformed
-    ``session.json`` (its checksum too), a corrupt chunk, or chunks that do not fit together
-    raise :class:`ConfigError` naming the file and key. One exception: in a session that was
-    not closed (a crash), an unreadable *last* chunk is skipped and said in ``notes``.
-    ``skip_corrupt``: instead of raising for a corrupt chunk, load the chunks before it and
-    skip it and every later one (their ticks cannot be placed without it), saying so in
+    Every chunk is read and (version 2) its CRC32 verified. A missing or malformed ``session.json``
+    (its checksum too), a corrupt chunk, or chunks that do not fit together raise
+    [`ConfigError`][dualarm_qp.errors.ConfigError] naming the file and key. One exception: in a
+    session that was not closed (a crash), an unreadable *last* chunk is skipped and said in
+    ``notes``. ``skip_corrupt``: instead of raising for a corrupt chunk, load the chunks before it
+    and skip it and every later one (their ticks cannot be placed without it), saying so in
     ``notes``.
     """
     p = Path(path)

@@ -1,7 +1,8 @@
 """Session recording: "record once, replay anywhere".
 
 A loop that drives the teleoperation controller (``dualarm-qp teleop``, the viewer's control
-process, a script) records a session with :class:`SessionRecorder`::
+process, a script) records a session with
+[`SessionRecorder`][dualarm_qp.sessions.recorder.SessionRecorder]::
 
     rec = SessionRecorder("runs/session-1", meta)
     ctrl = rec.tape(teleop.build_controller(system, dt, options))
@@ -14,33 +15,35 @@ process, a script) records a session with :class:`SessionRecorder`::
         rec.tick(t, q, v, v_meas)              # the tick's state and the controller's status
     rec.close()
 
-What it writes, and why a directory of checksummed chunks: :mod:`dualarm_qp.sessions.format`
-(the meta the caller gives is described there too).
-:func:`~dualarm_qp.sessions.reader.load_session` reads a session back,
-:mod:`dualarm_qp.sessions.replay` re-runs it against any plant, and
-:mod:`dualarm_qp.sessions.export` turns it into a scenario or an MCAP file.
+What it writes, and why a directory of checksummed chunks:
+[`dualarm_qp.sessions.format`][dualarm_qp.sessions.format] (the meta the caller gives is described
+there too). [`load_session`][dualarm_qp.sessions.reader.load_session] reads a session back,
+[`dualarm_qp.sessions.replay`][dualarm_qp.sessions.replay] re-runs it against any plant, and
+[`dualarm_qp.sessions.export`][dualarm_qp.sessions.export] turns it into a scenario or an MCAP file.
 
-The control thread never writes: :meth:`SessionRecorder.tick` copies a few vectors into
-preallocated arrays (a few microseconds), and once per chunk hands the arrays to a writer
-thread, which packs, writes and fsyncs them (:func:`~dualarm_qp.sessions.format.write_chunk`,
-:func:`~dualarm_qp.sessions.format.write_atomic`). A crash loses at most the chunk in memory:
-less than ``chunk_seconds`` of wall time, plus the tick in progress and the few milliseconds
-the writer thread takes to put the previous chunk on disk. ``chunk_seconds`` trades the file
-count (one a second at the default) against what a crash may lose.
+The control thread never writes:
+[`SessionRecorder.tick`][dualarm_qp.sessions.recorder.SessionRecorder.tick] copies a few vectors
+into preallocated arrays (a few microseconds), and once per chunk hands the arrays to a writer
+thread, which packs, writes and fsyncs them
+([`write_chunk`][dualarm_qp.sessions.format.write_chunk],
+[`write_atomic`][dualarm_qp.sessions.format.write_atomic]). A crash loses at most the chunk in
+memory: less than ``chunk_seconds`` of wall time, plus the tick in progress and the few milliseconds
+the writer thread takes to put the previous chunk on disk. ``chunk_seconds`` trades the file count
+(one a second at the default) against what a crash may lose.
 
-Bounds (what the recorder accepts, so a hostile or broken input cannot fill the disk or the
-memory, nor raise into the control loop): an input or event over ``max_record_bytes`` (64
-KiB) packed, or one msgpack cannot encode, is recorded with its top-level fields that fit and
-a ``<cut: ...>`` marker for each that does not
-(:func:`~dualarm_qp.sessions.format.bounded_pack`); once a chunk's log holds
-``max_chunk_bytes`` (4 MiB per second of ``chunk_seconds``), further inputs and events of that
-chunk are dropped (calls are always kept: a replay needs them). Each is counted
-(:attr:`SessionRecorder.cut`, per chunk under ``cut``, in total in the meta at close). More
-than :data:`MAX_PENDING_CHUNKS` chunks waiting for the writer (a disk far too slow) stop the
-recording. Any failure (a full disk, an error inside the recorder) stops the recording at
-once: :attr:`SessionRecorder.error` says why, ``report`` (stderr by default) prints it, what
-was written stays readable, the loop goes on, and :meth:`SessionRecorder.close` writes the
-meta (``error``, the ticks and chunks on disk) and then raises.
+Bounds (what the recorder accepts, so a hostile or broken input cannot fill the disk or the memory,
+nor raise into the control loop): an input or event over ``max_record_bytes`` (64 KiB) packed, or
+one msgpack cannot encode, is recorded with its top-level fields that fit and a ``<cut: ...>``
+marker for each that does not ([`bounded_pack`][dualarm_qp.sessions.format.bounded_pack]); once a
+chunk's log holds ``max_chunk_bytes`` (4 MiB per second of ``chunk_seconds``), further inputs and
+events of that chunk are dropped (calls are always kept: a replay needs them). Each is counted
+(`SessionRecorder.cut`, per chunk under ``cut``, in total in the meta at close). More than
+`MAX_PENDING_CHUNKS` chunks waiting for the writer (a disk far too slow) stop the recording. Any
+failure (a full disk, an error inside the recorder) stops the recording at once:
+`SessionRecorder.error` says why, ``report`` (stderr by default) prints it, what was written stays
+readable, the loop goes on, and
+[`SessionRecorder.close`][dualarm_qp.sessions.recorder.SessionRecorder.close] writes the meta
+(``error``, the ticks and chunks on disk) and then raises.
 """
 
 from __future__ import annotations
@@ -94,10 +97,9 @@ def _stderr(line: str) -> None:
 
 # -- the tape -------------------------------------------------------------------------------------
 def controller_options(ctrl) -> dict[str, Any]:
-    """The :class:`~dualarm_qp.teleop.options.TeleopOptions` a controller built by
-    :func:`~dualarm_qp.teleop.options.build_controller` has now, read from it (``velocity_scale``
-    from
-    its joint-velocity limit's box; None where it cannot be read)."""
+    """The [`TeleopOptions`][dualarm_qp.teleop.options.TeleopOptions] a controller built by
+    [`build_controller`][dualarm_qp.teleop.options.build_controller] has now, read from it
+    (``velocity_scale`` from its joint-velocity limit's box; None where it cannot be read)."""
     from dualarm_qp.control.limits import JointVelocityLimit
 
     rel, ref = ctrl.relative_task, ctrl.reference_task
@@ -126,10 +128,11 @@ def controller_options(ctrl) -> dict[str, Any]:
 
 
 class TapedController:
-    """A controller that records every command given to it (:meth:`SessionRecorder.tape`).
+    """A controller that records every command given to it
+    ([`SessionRecorder.tape`][dualarm_qp.sessions.recorder.SessionRecorder.tape]).
 
     Every attribute is the controller's own (read and set through this object); the methods in
-    :data:`~dualarm_qp.sessions.format.TAPED`, ``step`` and ``stop`` also record the call,
+    `TAPED`, ``step`` and ``stop`` also record the call,
     after the controller took it (a rejected command, which changes nothing, is not recorded).
     ``controller``: the one taped.
     """
@@ -236,29 +239,35 @@ class _Rows:
 
 
 class SessionRecorder:
-    """Records a session into ``directory`` as it runs (see the module docstring).
+    """Records a session into ``directory`` as it runs (see
+    [the module docstring][dualarm_qp.sessions.recorder]).
 
     Args:
         directory: created if missing; it must not already hold a session.
-        meta: the session's description (:mod:`dualarm_qp.sessions.format`); ``preset``,
-            ``dt``, ``controller`` and ``q0`` are required, and it must be JSON-serialisable.
+        meta: the session's description
+            ([`dualarm_qp.sessions.format`][dualarm_qp.sessions.format]); ``preset``, ``dt``,
+            ``controller`` and ``q0`` are required, and it must be JSON-serialisable.
         chunk_seconds: wall time between chunk writes, the most a crash may lose.
         fsync: fsync every chunk and the directory (a power cut then loses at most a chunk
             too; a killed process loses nothing written, with or without).
         clock: the clock of the chunk timer (default ``time.monotonic``).
         max_record_bytes: the most an input or event may take packed; more is cut (module
-            docstring) and counted in :attr:`cut`.
+            docstring) and counted in `cut`.
         max_chunk_bytes: the most a chunk's log may hold before its further inputs and
             events are dropped and counted (default: 4 MiB per second of ``chunk_seconds``).
         report: called with one line when the recording stops on a failure (default: print
             to stderr), from the thread that saw it.
 
-    Not thread-safe for the tape and :meth:`tick` (the control loop's own thread), but
-    :meth:`input` and :meth:`event` may come from other threads. Nothing but a misuse of the
-    contract (a tick without a step, ...) raises from a method the loop calls: a failure (a
-    full disk, a value the recorder cannot handle) stops the recording at once, says so
-    through ``report``, sets :attr:`error` and :attr:`state`, and the loop goes on;
-    :meth:`close` then writes the meta and raises it.
+    Not thread-safe for the tape and [`tick`][dualarm_qp.sessions.recorder.SessionRecorder.tick]
+    (the control loop's own thread), but
+    [`input`][dualarm_qp.sessions.recorder.SessionRecorder.input] and
+    [`event`][dualarm_qp.sessions.recorder.SessionRecorder.event] may come from other threads.
+    Nothing but a misuse of the contract (a tick without a step, ...) raises from a method the loop
+    calls: a failure (a full disk, a value the recorder cannot handle) stops the recording at once,
+    says so through ``report``, sets `error` and
+    [`state`][dualarm_qp.sessions.recorder.SessionRecorder.state], and the loop goes on;
+    [`close`][dualarm_qp.sessions.recorder.SessionRecorder.close] then writes the meta and raises
+    it.
     """
 
     def __init__(
@@ -363,12 +372,13 @@ class SessionRecorder:
 
     # -- what the loop calls ---------------------------------------------------------------------
     def tape(self, ctrl, options: dict | None = None) -> TapedController:
-        """``ctrl`` wrapped so that every command to it is recorded (:class:`TapedController`).
+        """``ctrl`` wrapped so that every command to it is recorded
+        ([`TapedController`][dualarm_qp.sessions.recorder.TapedController]).
 
-        Tape every controller the loop builds: a replay rebuilds the controller where a new one
-        was taped, with ``options`` (a :class:`~dualarm_qp.teleop.options.TeleopOptions` or its
-        dict;
-        default: read from the controller, :func:`controller_options`).
+        Tape every controller the loop builds: a replay rebuilds the controller where a new one was
+        taped, with ``options`` (a [`TeleopOptions`][dualarm_qp.teleop.options.TeleopOptions] or its
+        dict; default: read from the controller,
+        [`controller_options`][dualarm_qp.sessions.recorder.controller_options]).
         """
         if isinstance(ctrl, TapedController):
             ctrl = ctrl.controller
@@ -415,7 +425,7 @@ class SessionRecorder:
 
     def event(self, kind: str, **fields: Any) -> None:
         """Something that happened: ``"options"`` (the
-        :class:`~dualarm_qp.teleop.options.TeleopOptions` dict as fields,
+        [`TeleopOptions`][dualarm_qp.teleop.options.TeleopOptions] dict as fields,
         ``event("options", **opts.to_dict())``: a replay applies it here), ``"latency"``
         statistics, a plant reading, a ``"notice"``."""
         if not isinstance(kind, str) or not kind:
@@ -493,9 +503,9 @@ class SessionRecorder:
             self._flush()
 
     def close(self) -> None:
-        """Write what is left, wait for the writer, and mark the session closed. Idempotent;
-        raises :class:`DualArmError` if the recording stopped on a failure (after writing the
-        meta with ``error`` and what is on disk, if the disk still takes it)."""
+        """Write what is left, wait for the writer, and mark the session closed. Idempotent; raises
+        [`DualArmError`][dualarm_qp.errors.DualArmError] if the recording stopped on a failure
+        (after writing the meta with ``error`` and what is on disk, if the disk still takes it)."""
         if self._closed:
             if self.error is not None:
                 raise DualArmError(f"session recording failed: {self.error}")
@@ -527,14 +537,14 @@ class SessionRecorder:
 
     @property
     def state(self) -> str:
-        """``"recording"``, ``"stopped"`` (a failure: :attr:`error`) or ``"closed"``."""
+        """``"recording"``, ``"stopped"`` (a failure: `error`) or ``"closed"``."""
         if self.error is not None:
             return "stopped"
         return "closed" if self._closed else "recording"
 
     def summary(self) -> dict[str, Any]:
         """The recording's state as plain data: ``state``, ``error``, the ticks, chunks and
-        bytes on disk, and what the bounds cut (:attr:`cut`, ``bytes``)."""
+        bytes on disk, and what the bounds cut (`cut`, ``bytes``)."""
         return {
             "directory": str(self.directory),
             "state": self.state,

@@ -3,15 +3,15 @@
 ``dualarm-qp replay SESSION [--plant NAME] [--plant-option K=V] [--base TYPE] [--set K=V]
 [--plot OUT.png] [--json OUT.json] [--tolerance TOL]``
 
-:func:`replay` rebuilds the teleoperation controller the session recorded
-(:func:`~dualarm_qp.teleop.options.build_controller` with the session's ``controller`` options),
-puts the plant at the session's ``q0``, and for each recorded tick applies that tick's calls in
-their recorded order, then ``step(q)`` or ``stop(q, reason)`` as recorded, with q read from
-the replay's own plant. Where the loop built a new controller (a taped controller), the replay
-builds one too; an ``"options"`` event is applied where it was recorded
-(:func:`~dualarm_qp.teleop.options.apply_options`, or a new controller if it changes a structural
-option). With the kinematic plant and the same options the replay reproduces every recorded
-velocity bit for bit (tested to 1e-9, measured exactly 0).
+[`replay`][dualarm_qp.sessions.replay.replay] rebuilds the teleoperation controller the session
+recorded ([`build_controller`][dualarm_qp.teleop.options.build_controller] with the session's
+``controller`` options), puts the plant at the session's ``q0``, and for each recorded tick applies
+that tick's calls in their recorded order, then ``step(q)`` or ``stop(q, reason)`` as recorded, with
+q read from the replay's own plant. Where the loop built a new controller (a taped controller), the
+replay builds one too; an ``"options"`` event is applied where it was recorded
+([`apply_options`][dualarm_qp.teleop.options.apply_options], or a new controller if it changes a
+structural option). With the kinematic plant and the same options the replay reproduces every
+recorded velocity bit for bit (tested to 1e-9, measured exactly 0).
 
 Replays run without a tick deadline (``tick_budget = None``), as offline playback does, so
 that a slow machine does not change the answer; a tick the recording reports as
@@ -213,16 +213,17 @@ def replay(
     replay_timeouts: bool = True,
     progress: Callable[[int, int], None] | None = None,
 ) -> ReplayResult:
-    """Re-run ``session`` (a :class:`Session` or its path), see the module docstring.
+    """Re-run ``session`` (a [`Session`][dualarm_qp.sessions.reader.Session] or its path), see
+    [the module docstring][dualarm_qp.sessions.replay].
 
     Args:
-        plant: a plant name (:data:`~dualarm_qp.plants.registry.PLANTS`); default the recorded
+        plant: a plant name (`PLANTS`); default the recorded
             one (but a session recorded on the network plant replays on the kinematic one).
         plant_options: merged over the recorded plant's options if it is the same plant,
             else the new plant's options.
         base: replay with this base type for both robots (default the recorded one).
-        overrides: :class:`~dualarm_qp.teleop.options.TeleopOptions` keys to change, applied over
-            the recorded options and over every ``"options"`` event.
+        overrides: [`TeleopOptions`][dualarm_qp.teleop.options.TeleopOptions] keys to change,
+            applied over the recorded options and over every ``"options"`` event.
         replay_timeouts: replay the recorded ``solver_timeout`` ticks as timeouts.
         progress: ``progress(tick, ticks)`` every 500 ticks.
     """
@@ -526,7 +527,7 @@ def replay_plot(
 
 
 def main(args) -> int:
-    """``dualarm-qp replay`` (see the module docstring)."""
+    """``dualarm-qp replay`` (see [the module docstring][dualarm_qp.sessions.replay])."""
     from dualarm_qp.plants.registry import check_plant_available
     from dualarm_qp.tools.cli import plant_options
     from dualarm_qp.tools.playback import write_json_atomic

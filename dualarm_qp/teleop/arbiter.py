@@ -1,19 +1,23 @@
 """The input stream's arbiter: who moves what, and how a device's motion becomes a goal.
 
-:class:`InputArbiter` is pure logic, no sockets. It takes the accepted messages of the server
-(:class:`~dualarm_qp.teleop.input_server.InputServer`) and, per target, decides who has
-control, anchors a device to the target's goal on engage (no jump), holds the goal when the
-deadman is released or the stream goes stale, integrates twists, rate-limits, and calls the
-controller's setters (``set_relative_target``, ``set_reference_target``, ``set_base_goal``) on
-whatever object it is given (the controller, or a recording proxy with the same methods).
-:func:`compose_pose` and :func:`compose_base` are the geometry of following a device;
-:func:`available_targets`, :func:`speed_limits` and :func:`controller_goals` wire an arbiter to a
-system and its controller.
+[`InputArbiter`][dualarm_qp.teleop.arbiter.InputArbiter] is pure logic, no sockets. It takes the
+accepted messages of the server ([`InputServer`][dualarm_qp.teleop.input_server.InputServer]) and,
+per target, decides who has control, anchors a device to the target's goal on engage (no jump),
+holds the goal when the deadman is released or the stream goes stale, integrates twists,
+rate-limits, and calls the controller's setters (``set_relative_target``, ``set_reference_target``,
+``set_base_goal``) on whatever object it is given (the controller, or a recording proxy with the
+same methods). [`compose_pose`][dualarm_qp.teleop.arbiter.compose_pose] and
+[`compose_base`][dualarm_qp.teleop.arbiter.compose_base] are the geometry of following a device;
+[`available_targets`][dualarm_qp.teleop.arbiter.available_targets],
+[`speed_limits`][dualarm_qp.teleop.arbiter.speed_limits] and
+[`controller_goals`][dualarm_qp.teleop.arbiter.controller_goals] wire an arbiter to a system and its
+controller.
 
-Frames: the targets and their parent frames are those of :mod:`dualarm_qp.teleop.messages`
-(the relative target {2}T{3}, the reference target world T{2}, a base's ``(x, y, yaw)`` in the
-world). ``frame="parent"`` applies a device's pose increments and twists in the target's
-parent axes, ``frame="target"`` in the target's own axes.
+Frames: the targets and their parent frames are those of
+[`dualarm_qp.teleop.messages`][dualarm_qp.teleop.messages] (the relative target {2}T{3}, the
+reference target world T{2}, a base's ``(x, y, yaw)`` in the world). ``frame="parent"`` applies a
+device's pose increments and twists in the target's parent axes, ``frame="target"`` in the target's
+own axes.
 """
 
 from __future__ import annotations
@@ -85,8 +89,8 @@ def compose_pose(goal0: pin.SE3, dev0: pin.SE3, dev: pin.SE3, frame: str) -> pin
 
 def compose_base(goal0: np.ndarray, dev0: np.ndarray, dev: np.ndarray, frame: str) -> np.ndarray:
     """The planar goal ``(x, y, yaw)`` after a base device moved from ``dev0`` to ``dev``; the
-    frames as in :func:`compose_pose` (``"target"``: the displacement in the device's frame at
-    the anchor, applied in the goal's frame)."""
+    frames as in [`compose_pose`][dualarm_qp.teleop.arbiter.compose_pose] (``"target"``: the
+    displacement in the device's frame at the anchor, applied in the goal's frame)."""
     dyaw = _wrap(dev[2] - dev0[2])
     dx, dy = dev[0] - dev0[0], dev[1] - dev0[1]
     if frame == "target":
@@ -149,32 +153,38 @@ class _Target:
 
 
 class InputArbiter:
-    """Turns accepted input messages into goals for the controller (see the module docstring).
+    """Turns accepted input messages into goals for the controller (see
+    [the module docstring][dualarm_qp.teleop.arbiter]).
 
     Args:
         controller: the object whose ``set_relative_target(T, twist)``,
             ``set_reference_target(T, twist)`` and ``set_base_goal(i, goal)`` are called (the
             controller, or a recording proxy of it).
         goal_of: ``goal_of(target)`` -> the target's current goal: a ``pin.SE3`` for the pose
-            targets ({2}T{3} for ``relative``, world T{2} for ``reference``), ``(x, y, yaw)``
-            for a base. Read at every engage, so a device anchors to where the target is,
-            whoever moved it last (:func:`controller_goals` reads it off a controller).
+            targets ({2}T{3} for ``relative``, world T{2} for ``reference``), ``(x, y, yaw)`` for a
+            base. Read at every engage, so a device anchors to where the target is, whoever moved it
+            last ([`controller_goals`][dualarm_qp.teleop.arbiter.controller_goals] reads it off a
+            controller).
         dt: the control period (s): twist mode moves a goal by ``twist * dt`` per tick.
         stale: s without a message from a target's owner after which the goal holds.
-        speed_limits: per target ``(linear m/s, angular rad/s)``: twists are clipped to it, so
-            a goal never runs away from the rate-limited target (poses go through a
-            :class:`GoalInterpolator` and the controller's own ``max_speed``).
-        targets: the targets this system has (:func:`available_targets`).
+        speed_limits: per target ``(linear m/s, angular rad/s)``: twists are clipped to it, so a
+            goal never runs away from the rate-limited target (poses go through a
+            [`GoalInterpolator`][dualarm_qp.control.goal_interpolator.GoalInterpolator] and the
+            controller's own ``max_speed``).
+        targets: the targets this system has
+            ([`available_targets`][dualarm_qp.teleop.arbiter.available_targets]).
 
     Rules, per target: the last source to engage has it (a device by raising its clutch, the
-    viewer's gizmo by :meth:`take`); only the owner's messages move it. On every transition
-    into following (engage, deadman pressed, a stream back from stale, a change of mode or
-    frame) the device is anchored: its pose then is mapped to the target's goal then, and only
-    the motion since is applied, so engaging never jumps. The goal holds still (and
-    :meth:`status` says why) while the owner is disengaged, its deadman released or its stream
-    silent for ``stale`` s.
+    viewer's gizmo by [`take`][dualarm_qp.teleop.arbiter.InputArbiter.take]); only the owner's
+    messages move it. On every transition into following (engage, deadman pressed, a stream back
+    from stale, a change of mode or frame) the device is anchored: its pose then is mapped to the
+    target's goal then, and only the motion since is applied, so engaging never jumps. The goal
+    holds still (and [`status`][dualarm_qp.teleop.arbiter.InputArbiter.status] says why) while the
+    owner is disengaged, its deadman released or its stream silent for ``stale`` s.
 
-    Not thread-safe: call :meth:`offer`, :meth:`update` and :meth:`take` from the loop's thread.
+    Not thread-safe: call [`offer`][dualarm_qp.teleop.arbiter.InputArbiter.offer],
+    [`update`][dualarm_qp.teleop.arbiter.InputArbiter.update] and
+    [`take`][dualarm_qp.teleop.arbiter.InputArbiter.take] from the loop's thread.
     """
 
     def __init__(
@@ -221,7 +231,8 @@ class InputArbiter:
         t.hold_reason = f"{source} has it"
 
     def owner(self, target: str) -> str | None:
-        """Who has ``target`` (a device id, a :meth:`take` source, or None)."""
+        """Who has ``target`` (a device id, a [`take`][dualarm_qp.teleop.arbiter.InputArbiter.take]
+        source, or None)."""
         return self._target(target).owner
 
     def _target(self, target: str) -> _Target:
@@ -233,7 +244,7 @@ class InputArbiter:
     # -- messages -----------------------------------------------------------------------------
     def offer(self, msg: InputMessage) -> None:
         """An accepted message (from
-        :meth:`~dualarm_qp.teleop.input_server.InputServer.poll`), in arrival order."""
+        [`poll`][dualarm_qp.teleop.input_server.InputServer.poll]), in arrival order."""
         t = self.targets.get(msg.target)
         if t is None:
             return  # the server was told other targets; nothing to do with it here
@@ -333,7 +344,7 @@ class InputArbiter:
         """Once per tick, before the controller's step: hold the targets whose owner went
         stale, move the others, and call the controller's setters. Returns the messages whose
         derived goal reaches the controller in this tick (the newest per target), for the
-        latency stages; a setter the controller refuses is counted in :attr:`errors`, and the
+        latency stages; a setter the controller refuses is counted in `errors`, and the
         target holds."""
         now = self.clock() if now is None else now
         used: list[InputMessage] = []
@@ -404,7 +415,8 @@ class InputArbiter:
 
     # -- status -------------------------------------------------------------------------------
     def status(self, now: float | None = None) -> dict[str, TargetStatus]:
-        """Per target: owner, state and why (see :class:`TargetStatus`)."""
+        """Per target: owner, state and why (see
+        [`TargetStatus`][dualarm_qp.teleop.arbiter.TargetStatus])."""
         now = self.clock() if now is None else now
         out = {}
         for name, t in self.targets.items():
@@ -436,8 +448,8 @@ class InputArbiter:
 
 
 def controller_goals(ctrl, system, read_q: Callable[[], np.ndarray]) -> Callable[[str], Any]:
-    """``goal_of`` for :class:`InputArbiter` from a
-    :class:`~dualarm_qp.control.controller.Controller`:
+    """``goal_of`` for [`InputArbiter`][dualarm_qp.teleop.arbiter.InputArbiter] from a
+    [`Controller`][dualarm_qp.control.controller.Controller]:
     the pose tasks' goals (the measured pose while a task has none yet, before its first tick)
     and the base task's goals (the measured base pose while none is set). ``read_q`` gives the
     measured configuration."""

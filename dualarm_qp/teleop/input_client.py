@@ -1,6 +1,6 @@
 """The sending side of the input stream: what device adapters and bridges use. It speaks the
-wire format of :mod:`dualarm_qp.teleop.messages` to the server of
-:mod:`dualarm_qp.teleop.input_server`.
+wire format of [`dualarm_qp.teleop.messages`][dualarm_qp.teleop.messages] to the server of
+[`dualarm_qp.teleop.input_server`][dualarm_qp.teleop.input_server].
 
 ::
 
@@ -40,7 +40,7 @@ from dualarm_qp.transport import protocol as proto
 
 
 class InputClient:
-    """One device's sender (see the module docstring).
+    """One device's sender (see [the module docstring][dualarm_qp.teleop.input_client]).
 
     Args:
         host: the teleop process's address (default loopback; any other needs ``token``).
@@ -48,9 +48,10 @@ class InputClient:
         token: the shared secret (default: the ``DUALARM_QP_TOKEN`` environment variable, else
             none, loopback only).
         device: this device's id, 1 to 64 ASCII letters, digits and ``_ . : @ / + -`` (a letter
-            or digit first; :data:`~dualarm_qp.teleop.messages.DEVICE_ID`, what the server
+            or digit first; `DEVICE_ID`, what the server
             accepts): status lines name it, and ownership and sequence order are per device.
-        socket: a connected ZeroMQ PUB socket to share (not closed by :meth:`close`).
+        socket: a connected ZeroMQ PUB socket to share (not closed by
+            [`close`][dualarm_qp.teleop.input_client.InputClient.close]).
     """
 
     def __init__(
@@ -158,7 +159,7 @@ class InputClient:
         return self._tx.seq
 
     def send_frames(self, frames: list[bytes]) -> bool:
-        """Send already framed bytes (what :attr:`last_frames` holds); False if the socket's
+        """Send already framed bytes (what `last_frames` holds); False if the socket's
         queue was full (the message is then dropped, as a PUB does)."""
         try:
             self.socket.send_multipart(frames, self._zmq.NOBLOCK)
@@ -170,8 +171,9 @@ class InputClient:
         return True
 
     def close(self) -> None:
-        """Close the socket, giving what is queued (a device's last message is its release)
-        up to :data:`CLOSE_LINGER_MS` to leave; then it is dropped."""
+        """Close the socket, giving what is queued (a device's last message is its release) up to
+        [`CLOSE_LINGER_MS`][dualarm_qp.teleop.input_client.CLOSE_LINGER_MS] to leave; then it is
+        dropped."""
         if self._owned and self._ctx is not None:
             self._ctx.destroy(linger=CLOSE_LINGER_MS)
             self._ctx = None
@@ -184,8 +186,8 @@ class InputClient:
 
 
 CLOSE_LINGER_MS = 250
-"""How long :meth:`InputClient.close` waits for queued messages to leave (bounded: a device
-that quits must not hang on a server that is gone)."""
+"""How long [`InputClient.close`][dualarm_qp.teleop.input_client.InputClient.close] waits for queued
+messages to leave (bounded: a device that quits must not hang on a server that is gone)."""
 
 
 def connect_socket(ctx, host: str, port: int):

@@ -1,28 +1,28 @@
 """The input stream's server: the socket, the checks, the device sessions, and the latency.
 
-- :class:`InputServer`: the sockets and the checks. Devices send ``input`` messages
-  (:mod:`dualarm_qp.teleop.messages`); the server drops every message that is malformed,
-  unauthenticated, duplicated or out of order (counted by reason in
-  :attr:`InputServer.dropped`, never applied) and hands back the rest as
-  :class:`~dualarm_qp.teleop.messages.InputMessage`, for the arbiter
-  (:mod:`dualarm_qp.teleop.arbiter`) to turn into goals.
-- :class:`LatencyStats`: ring buffers of the per-stage latencies, p50/p99 on demand.
+- [`InputServer`][dualarm_qp.teleop.input_server.InputServer]: the sockets and the checks. Devices
+  send ``input`` messages ([`dualarm_qp.teleop.messages`][dualarm_qp.teleop.messages]); the server
+  drops every message that is malformed, unauthenticated, duplicated or out of order (counted by
+  reason in `InputServer.dropped`, never applied) and hands back the rest as
+  [`InputMessage`][dualarm_qp.teleop.messages.InputMessage], for the arbiter
+  ([`dualarm_qp.teleop.arbiter`][dualarm_qp.teleop.arbiter]) to turn into goals.
+- [`LatencyStats`][dualarm_qp.teleop.input_server.LatencyStats]: ring buffers of the per-stage
+  latencies, p50/p99 on demand.
 
-Sockets. The server **binds a SUB socket**, devices **connect PUB sockets**. The teleop process
-is the fixed point that devices come and go around (several at once: one per hand), so it is
-the one that binds, and a SUB socket fair-queues any number of connected publishers. PUB
-rather than PUSH or request/reply because a device must never block or queue on a teleop
-process that is not there: a PUB with no subscriber drops what it sends, so when the teleop
-loop (re)starts nothing stale is waiting to be replayed into the robot. Every message carries
-the device's whole state (pose or twist, clutch, deadman), not events, so a message lost
-before the connection is up (ZeroMQ's slow joiner) or dropped costs one sample, never a missed
-"engage" or "release". The socket and every poll are under the input stream's
-:class:`~dualarm_qp.transport.budget.MessageBudget` (a small ``RCVHWM`` and ``MAXMSGSIZE``, a
-count and a time budget per poll and a drain cap per tick, the frame count and size, the MAC
-before any decoding, the decoder's length and depth limits), so a flood of anything cannot
-stall a tick or grow memory. A SUB socket attaches (and so subscribes to) a newly connected
-publisher only when it is next used: a server that nobody polls hears nothing, which the
-teleop loop, polling every tick, never is.
+Sockets. The server **binds a SUB socket**, devices **connect PUB sockets**. The teleop process is
+the fixed point that devices come and go around (several at once: one per hand), so it is the one
+that binds, and a SUB socket fair-queues any number of connected publishers. PUB rather than PUSH or
+request/reply because a device must never block or queue on a teleop process that is not there: a
+PUB with no subscriber drops what it sends, so when the teleop loop (re)starts nothing stale is
+waiting to be replayed into the robot. Every message carries the device's whole state (pose or
+twist, clutch, deadman), not events, so a message lost before the connection is up (ZeroMQ's slow
+joiner) or dropped costs one sample, never a missed "engage" or "release". The socket and every poll
+are under the input stream's [`MessageBudget`][dualarm_qp.transport.budget.MessageBudget] (a small
+``RCVHWM`` and ``MAXMSGSIZE``, a count and a time budget per poll and a drain cap per tick, the
+frame count and size, the MAC before any decoding, the decoder's length and depth limits), so a
+flood of anything cannot stall a tick or grow memory. A SUB socket attaches (and so subscribes to) a
+newly connected publisher only when it is next used: a server that nobody polls hears nothing, which
+the teleop loop, polling every tick, never is.
 """
 
 from __future__ import annotations
@@ -93,32 +93,35 @@ class _Device:
 
 
 class InputServer:
-    """Binds the input stream's SUB socket and checks what arrives (see the module docstring).
+    """Binds the input stream's SUB socket and checks what arrives (see
+    [the module docstring][dualarm_qp.teleop.input_server]).
 
     Args:
         host: address to bind; loopback by default. Any other needs ``token``: anyone who can
             reach the port could otherwise move the robot.
-        port: TCP port (0: a free one, see :attr:`port`).
+        port: TCP port (0: a free one, see
+            [`port`][dualarm_qp.teleop.input_server.InputServer.port]).
         token: the shared secret (default: the ``DUALARM_QP_TOKEN`` environment variable, else
             none, loopback only).
-        stale: s without a message after which :meth:`devices` calls a device stale; in
-            :data:`~dualarm_qp.teleop.messages.STALE_RANGE`.
+        stale: s without a message after which
+            [`devices`][dualarm_qp.teleop.input_server.InputServer.devices] calls a device stale; in
+            `STALE_RANGE`.
         targets: the targets to accept
-            (:func:`~dualarm_qp.teleop.arbiter.available_targets` of the system); a message
-            for another is dropped (``target``).
+            ([`available_targets`][dualarm_qp.teleop.arbiter.available_targets] of the system); a
+            message for another is dropped (``target``).
         max_age: s, the age window: drop a message whose sender stamp (``time.time()``) is more
             than this before (or after) the server's wall clock on arrival (``stale``), so a
             capture replayed later, into this process or a restarted one, is refused. Default
-            :data:`DEFAULT_MAX_AGE`; in :data:`MAX_AGE_RANGE`; None turns it off. It compares
+            `DEFAULT_MAX_AGE`; in `MAX_AGE_RANGE`; None turns it off. It compares
             two machines' wall clocks: keep them synchronised (NTP) well within it.
         max_devices: devices tracked at once; a new one beyond that is dropped (``devices``)
             unless a tracked one has been silent for a minute.
-        max_per_poll: messages one :meth:`poll` takes at most, dropped ones included (default:
-            the budget's).
-        budget: the :class:`~dualarm_qp.transport.budget.MessageBudget` of the socket and of
-            every poll (default :data:`~dualarm_qp.transport.budget.INPUT_BUDGET`).
+        max_per_poll: messages one [`poll`][dualarm_qp.teleop.input_server.InputServer.poll] takes
+            at most, dropped ones included (default: the budget's).
+        budget: the [`MessageBudget`][dualarm_qp.transport.budget.MessageBudget] of the socket and
+            of every poll (default `INPUT_BUDGET`).
         takeover: s of silence after which another session may take a device id over
-            (default: the smaller of ``stale`` and :data:`TAKEOVER`).
+            (default: the smaller of ``stale`` and `TAKEOVER`).
 
     Sessions: a device id belongs to one session at a time. A message of another session is
     dropped (``session``) while the current one is live (a message accepted within
@@ -223,7 +226,7 @@ class InputServer:
         return int(self.endpoint.rsplit(":", 1)[1])
 
     def drop_counts(self) -> dict[str, int]:
-        """Messages dropped since construction, by reason (:data:`INPUT_DROP_REASONS`)."""
+        """Messages dropped since construction, by reason (`INPUT_DROP_REASONS`)."""
         return dict(self.dropped)
 
     def _drop(self, exc: Dropped) -> None:
@@ -247,12 +250,12 @@ class InputServer:
 
     def wait(self, until: float) -> list[InputMessage]:
         """Drain messages as they arrive until the monotonic time ``until`` (the next tick's
-        deadline), then return the accepted ones: each is stamped when it arrived, not when
-        the tick starts, so the transport and the wait for the tick are measured apart. Past
-        ``until``, one non-blocking :meth:`poll`. Draining costs at most the budget's
-        ``wait_seconds`` per call: under a flood the rest of the wait is a sleep, so the loop's
-        thread stays a sleeper the scheduler wakes on time, and the receive queue (``RCVHWM``)
-        pushes back on the flooders."""
+        deadline), then return the accepted ones: each is stamped when it arrived, not when the tick
+        starts, so the transport and the wait for the tick are measured apart. Past ``until``, one
+        non-blocking [`poll`][dualarm_qp.teleop.input_server.InputServer.poll]. Draining costs at
+        most the budget's ``wait_seconds`` per call: under a flood the rest of the wait is a sleep,
+        so the loop's thread stays a sleeper the scheduler wakes on time, and the receive queue
+        (``RCVHWM``) pushes back on the flooders."""
         zmq = self._zmq
         spend = self.budget.wait_seconds
         t = _clock()
@@ -277,7 +280,7 @@ class InputServer:
 
     def accept(self, frames: list[bytes], now: float, now_wall: float) -> InputMessage | None:
         """Check one message's frames (received at monotonic ``now``, wall ``now_wall``): the
-        :class:`~dualarm_qp.teleop.messages.InputMessage`, or None after counting why it was
+        [`InputMessage`][dualarm_qp.teleop.messages.InputMessage], or None after counting why it was
         dropped."""
         try:
             msg = parse_input(self._rx.parse(frames), self.targets)
@@ -368,10 +371,11 @@ STAGE_DOC = {
 
 
 class LatencyStats:
-    """Per-stage latency samples (s) in ring buffers of ``size``: :meth:`add` is O(1) (one
-    store), percentiles are computed only when asked (:meth:`summary`, once a second). The
-    percentiles of a full ring cost about 0.1 ms per 1000 samples and stage, inside the loop
-    that asks: the default keeps the last 2000 (20 s of a 100 Hz device)."""
+    """Per-stage latency samples (s) in ring buffers of ``size``:
+    [`add`][dualarm_qp.teleop.input_server.LatencyStats.add] is O(1) (one store), percentiles are
+    computed only when asked ([`summary`][dualarm_qp.teleop.input_server.LatencyStats.summary], once
+    a second). The percentiles of a full ring cost about 0.1 ms per 1000 samples and stage, inside
+    the loop that asks: the default keeps the last 2000 (20 s of a 100 Hz device)."""
 
     def __init__(self, size: int = 2000, stages: Iterable[str] = STAGES):
         if type(size) is not int or size < 1:

@@ -12,12 +12,12 @@ Every tick (``dt = 1 / rate``; 1 kHz by default)::
     recorder.tick(...)
     plant.advance(dt)
 
-The loop sleeps to absolute deadlines (``start + k dt``; more than 10 periods behind, the
-schedule starts over from now) and measures its tick periods. It never stops for a solver
-failure (the controller commands a safe stop and tries again next tick), a goal the
-controller refuses (that target holds, and the status says so) or a plant fault (safe stop,
-reported); it stops at ``duration``, on SIGINT (Ctrl-C) or SIGTERM, or on :meth:`stop`, and
-then sends the plant zero velocity and closes everything, the recorder too, also when an
+The loop sleeps to absolute deadlines (``start + k dt``; more than 10 periods behind, the schedule
+starts over from now) and measures its tick periods. It never stops for a solver failure (the
+controller commands a safe stop and tries again next tick), a goal the controller refuses (that
+target holds, and the status says so) or a plant fault (safe stop, reported); it stops at
+``duration``, on SIGINT (Ctrl-C) or SIGTERM, or on [`stop`][dualarm_qp.teleop.loop.TeleopLoop.stop],
+and then sends the plant zero velocity and closes everything, the recorder too, also when an
 exception ends it.
 
 Once a second it prints one status line (about 100 characters), e.g.::
@@ -25,31 +25,31 @@ Once a second it prints one status line (about 100 characters), e.g.::
   teleop 10.0 s 1000/s late 3 | relative: keyboard following twist | in 904 drop 0 | p99 1.3 ms | ok
   teleop 12.0 s 2/s late 9 | in 0 drop 0 | p99 - | STOP solver_timeout 2 (total 26)
 
-the ticks counted in the last second (not 1 / a period: a stalled loop shows its real rate),
-the ticks that started more than a period late, each target someone has (idle ones are left
-out), the inputs accepted and dropped, the p99 latency from a sender's stamp to the command
-sent, and the verdict of :class:`~dualarm_qp.control.tick_status.TickWindow`: ``ok`` only when no
-tick in the last second was a safe stop, else the safe stops by kind in that second and in total.
-The summary printed at the end has every counter and the latency per stage.
+the ticks counted in the last second (not 1 / a period: a stalled loop shows its real rate), the
+ticks that started more than a period late, each target someone has (idle ones are left out), the
+inputs accepted and dropped, the p99 latency from a sender's stamp to the command sent, and the
+verdict of [`TickWindow`][dualarm_qp.control.tick_status.TickWindow]: ``ok`` only when no tick in
+the last second was a safe stop, else the safe stops by kind in that second and in total. The
+summary printed at the end has every counter and the latency per stage.
 
 Latency stages, for every accepted input that reaches the controller (all s, reported in ms):
-``transport`` sender stamp (its ``time.time()``) -> drained here (loopback: the same clock;
-across machines it includes their clock offset); ``wait`` drained -> the start of the tick
-whose controller first uses the goal derived from it; ``tick`` that tick's start -> its
-command sent to the plant; ``total`` stamp -> sent. A pose stream's goal also trails the
-device by one sample interval by design (the :class:`~dualarm_qp.control.goal_interpolator.
-GoalInterpolator`'s first-order hold); that smoothing is not in these stages.
+``transport`` sender stamp (its ``time.time()``) -> drained here (loopback: the same clock; across
+machines it includes their clock offset); ``wait`` drained -> the start of the tick whose controller
+first uses the goal derived from it; ``tick`` that tick's start -> its command sent to the plant;
+``total`` stamp -> sent. A pose stream's goal also trails the device by one sample interval by
+design (the [`GoalInterpolator`][dualarm_qp.control.goal_interpolator.GoalInterpolator]'s
+first-order hold); that smoothing is not in these stages.
 
-Recorder (duck-typed; :mod:`dualarm_qp.sessions.recorder` provides one): ``ctrl =
-recorder.tape(ctrl)`` at the start, and the returned object takes every call on the controller
-(setters, step, stop, hold, reset); ``recorder.input(msg, received)`` for each accepted input
-(the decoded map); ``recorder.tick(t, q, v, v_measured)`` after each ``plant.send(v)``;
+Recorder (duck-typed; [`dualarm_qp.sessions.recorder`][dualarm_qp.sessions.recorder] provides one):
+``ctrl = recorder.tape(ctrl)`` at the start, and the returned object takes every call on the
+controller (setters, step, stop, hold, reset); ``recorder.input(msg, received)`` for each accepted
+input (the decoded map); ``recorder.tick(t, q, v, v_measured)`` after each ``plant.send(v)``;
 ``recorder.event(kind, **fields)``: ``"latency"`` once a second, ``"options"`` when the options
-change; and ``recorder.close()`` at the end. ``t`` and ``received`` are on one clock: the
-loop's monotonic clock in s since the loop started (``received`` < the ``t`` of the tick that
-used it). A recorder that fails (a full disk) stops recording and says so itself; the loop goes
-on, its status line says ``rec STOPPED``, its summary has the recorder's ``summary()`` under
-``recording``, and ``close()`` keeps the recorder's error there instead of raising it.
+change; and ``recorder.close()`` at the end. ``t`` and ``received`` are on one clock: the loop's
+monotonic clock in s since the loop started (``received`` < the ``t`` of the tick that used it). A
+recorder that fails (a full disk) stops recording and says so itself; the loop goes on, its status
+line says ``rec STOPPED``, its summary has the recorder's ``summary()`` under ``recording``, and
+``close()`` keeps the recorder's error there instead of raising it.
 """
 
 from __future__ import annotations
@@ -98,25 +98,26 @@ def remote_warning(host: str, port: int) -> str | None:
 
 
 class TeleopLoop:
-    """The loop (see the module docstring).
+    """The loop (see [the module docstring][dualarm_qp.teleop.loop]).
 
     Args:
         system: preset name or path (``dq.load_system``).
         base: override both bases (``fixed``, ``omni``, ``diff_drive``), None: the preset's.
         rate: Hz, 1 to 10000.
         plant: ``kinematic``, ``mujoco`` or ``network``
-            (:func:`~dualarm_qp.plants.registry.make_plant`), with ``plant_options``.
-        options: the controller's :class:`~dualarm_qp.teleop.options.TeleopOptions`.
-        input_host: where :class:`~dualarm_qp.teleop.input_server.InputServer` binds (loopback by
-            default; any other address needs a token).
+            ([`make_plant`][dualarm_qp.plants.registry.make_plant]), with ``plant_options``.
+        options: the controller's [`TeleopOptions`][dualarm_qp.teleop.options.TeleopOptions].
+        input_host: where [`InputServer`][dualarm_qp.teleop.input_server.InputServer] binds
+            (loopback by default; any other address needs a token).
         input_port: its port (0: any free one).
         token: its shared secret (default: the ``DUALARM_QP_TOKEN`` environment variable).
         stale: s without input from a target's owner before its goal holds.
         max_age: s, the input stream's age window on the senders' stamps (None: off; see
-            :class:`~dualarm_qp.teleop.input_server.InputServer`).
+            [`InputServer`][dualarm_qp.teleop.input_server.InputServer]).
         q0: the start configuration (default: the preset's neutral one).
-        recorder: a recorder object (see the module docstring), or
-        record_dir: a folder for :class:`dualarm_qp.sessions.recorder.SessionRecorder`.
+        recorder: a recorder object (see [the module docstring][dualarm_qp.teleop.loop]), or
+        record_dir: a folder for
+            [`dualarm_qp.sessions.recorder.SessionRecorder`][dualarm_qp.sessions.recorder.SessionRecorder].
         status: called with each status line (default: print it).
     """
 
@@ -238,12 +239,15 @@ class TeleopLoop:
 
     # -- running ------------------------------------------------------------------------------
     def stop(self) -> None:
-        """Ask :meth:`run` to end after the current tick (from a signal or another thread)."""
+        """Ask [`run`][dualarm_qp.teleop.loop.TeleopLoop.run] to end after the current tick (from a
+        signal or another thread)."""
         self.stopping = True
 
     def run(self, duration: float | None = None) -> dict[str, Any]:
-        """Tick in real time until ``duration`` s, :meth:`stop`, SIGINT or SIGTERM; then stop
-        the plant and close (see the module docstring). Returns :meth:`summary`."""
+        """Tick in real time until ``duration`` s, [`stop`][dualarm_qp.teleop.loop.TeleopLoop.stop],
+        SIGINT or SIGTERM; then stop the plant and close (see
+        [the module docstring][dualarm_qp.teleop.loop]). Returns
+        [`summary`][dualarm_qp.teleop.loop.TeleopLoop.summary]."""
         if duration is not None and not (
             isinstance(duration, (int, float)) and math.isfinite(duration) and duration > 0
         ):
@@ -352,9 +356,9 @@ class TeleopLoop:
 
     # -- reports ------------------------------------------------------------------------------
     def status_line(self, now: float | None = None) -> str:
-        """One short line (see the module docstring): time, ticks counted in the last second,
-        late ticks, the targets someone has, inputs, p99 latency, and ``ok`` only when no
-        tick of the last second was a safe stop."""
+        """One short line (see [the module docstring][dualarm_qp.teleop.loop]): time, ticks counted
+        in the last second, late ticks, the targets someone has, inputs, p99 latency, and ``ok``
+        only when no tick of the last second was a safe stop."""
         now = time.monotonic() if now is None else now
         t = now - self._t0 if self._t0 is not None else 0.0
         w = self.window

@@ -1,17 +1,18 @@
 """The input stream's wire format: one ``input`` message, its checks, and the names it uses.
 
 A device (a SpaceMouse adapter, a VR or ROS bridge,
-:class:`~dualarm_qp.teleop.input_client.InputClient`) sends ``input`` messages; the server
-(:mod:`dualarm_qp.teleop.input_server`) runs the common checks of the network protocol and then
-:func:`parse_input`, which turns the decoded map into an :class:`InputMessage` or raises
-:class:`~dualarm_qp.transport.protocol.Dropped` naming the field. Nothing here opens a socket:
+[`InputClient`][dualarm_qp.teleop.input_client.InputClient]) sends ``input`` messages; the server
+([`dualarm_qp.teleop.input_server`][dualarm_qp.teleop.input_server]) runs the common checks of the
+network protocol and then [`parse_input`][dualarm_qp.teleop.messages.parse_input], which turns the
+decoded map into an [`InputMessage`][dualarm_qp.teleop.messages.InputMessage] or raises
+[`Dropped`][dualarm_qp.transport.protocol.Dropped] naming the field. Nothing here opens a socket:
 this module is what a sender and a receiver of the stream agree on.
 
 The wire format, field by field, with units and frames, is in ``docs/devices.md``. It reuses
-:mod:`dualarm_qp.transport.protocol`: two frames ``[payload, mac]``, the payload a msgpack map
-with ``type`` ``"input"``, ``version``, ``session``, ``seq`` and ``stamp``, the MAC an
-HMAC-SHA256 under the shared token (empty without a token, which only loopback allows). Every
-message carries the device's whole state (pose or twist, clutch, deadman), not events, so a
+[`dualarm_qp.transport.protocol`][dualarm_qp.transport.protocol]: two frames ``[payload, mac]``, the
+payload a msgpack map with ``type`` ``"input"``, ``version``, ``session``, ``seq`` and ``stamp``,
+the MAC an HMAC-SHA256 under the shared token (empty without a token, which only loopback allows).
+Every message carries the device's whole state (pose or twist, clutch, deadman), not events, so a
 message lost or dropped costs one sample, never a missed "engage" or "release".
 
 Frames (see the docs for the full table): the relative target is B's tool {3} in A's
@@ -95,9 +96,10 @@ class InputMessage:
 
 
 def parse_input(msg: dict, targets: Iterable[str] = TARGETS) -> InputMessage:
-    """The :class:`InputMessage` of a decoded ``input`` map whose common fields (type, version,
-    session, seq, stamp) are already checked; raises :class:`Dropped` naming the field. Only
-    the known fields (:data:`KNOWN_FIELDS`) are kept; the others are counted and dropped."""
+    """The [`InputMessage`][dualarm_qp.teleop.messages.InputMessage] of a decoded ``input`` map
+    whose common fields (type, version, session, seq, stamp) are already checked; raises
+    [`Dropped`][dualarm_qp.transport.protocol.Dropped] naming the field. Only the known fields
+    (`KNOWN_FIELDS`) are kept; the others are counted and dropped."""
     device = msg.get("device")
     if type(device) is not str or not 0 < len(device) <= MAX_DEVICE_NAME:
         raise Dropped("schema", f"'device' must be a string of 1 to {MAX_DEVICE_NAME} characters")
@@ -175,8 +177,9 @@ def parse_input(msg: dict, targets: Iterable[str] = TARGETS) -> InputMessage:
 
 
 def check_range(value: object, what: str, bounds: tuple[float, float]) -> float:
-    """``value`` as a float if it is a number of seconds within ``bounds`` (inclusive), else
-    a :class:`DualArmError` naming ``what`` (an argument or a flag) and the range."""
+    """``value`` as a float if it is a number of seconds within ``bounds`` (inclusive), else a
+    [`DualArmError`][dualarm_qp.errors.DualArmError] naming ``what`` (an argument or a flag) and the
+    range."""
     lo, hi = bounds
     if (
         not isinstance(value, (int, float))

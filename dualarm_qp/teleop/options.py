@@ -1,11 +1,12 @@
 """The teleoperation controller: one definition shared by the viewer, ``dualarm-qp teleop``
 and session replay, so a recorded session rebuilds exactly the controller that drove it.
 
-The tasks, by level (eq. 18's hierarchy, or weighted): the relative pose ``2T3`` (eq. 13 or
-its mobile form), A's world pose ``0T2`` (the reference task), a posture, the bases'
-regularisation, damping, and, with a mobile base, :class:`~dualarm_qp.control.tasks.BasePoseTask`
-for the base targets. :class:`TeleopOptions` holds every option an operator can change while
-it runs; :func:`apply_options` applies those that need no new controller.
+The tasks, by level (eq. 18's hierarchy, or weighted): the relative pose ``2T3`` (eq. 13 or its
+mobile form), A's world pose ``0T2`` (the reference task), a posture, the bases' regularisation,
+damping, and, with a mobile base, [`BasePoseTask`][dualarm_qp.control.tasks.base_pose.BasePoseTask]
+for the base targets. [`TeleopOptions`][dualarm_qp.teleop.options.TeleopOptions] holds every option
+an operator can change while it runs; [`apply_options`][dualarm_qp.teleop.options.apply_options]
+applies those that need no new controller.
 """
 
 from __future__ import annotations
@@ -58,8 +59,8 @@ class TeleopOptions:
         return (self.hierarchy, self.form, self.solver, self.acceleration_limit, self.collision)
 
     def to_dict(self) -> dict[str, Any]:
-        """The options as a plain dict (a session's ``controller`` entry; :meth:`from_dict`
-        reads it back)."""
+        """The options as a plain dict (a session's ``controller`` entry;
+        [`from_dict`][dualarm_qp.teleop.options.TeleopOptions.from_dict] reads it back)."""
         return dataclasses.asdict(self)
 
     @classmethod
@@ -92,8 +93,10 @@ class TeleopOptions:
 
 
 def build_controller(system: DualArmSystem, dt: float, options: TeleopOptions) -> Controller:
-    """The teleoperation controller for ``system`` at period ``dt`` (s), with ``options``
-    applied (:func:`apply_options`). Its :class:`BasePoseTask`, if any: :func:`base_task`."""
+    """The teleoperation controller for ``system`` at period ``dt`` (s), with ``options`` applied
+    ([`apply_options`][dualarm_qp.teleop.options.apply_options]). Its
+    [`BasePoseTask`][dualarm_qp.control.tasks.base_pose.BasePoseTask], if any:
+    [`base_task`][dualarm_qp.teleop.options.base_task]."""
     tasks = [
         RelativePoseTask(form=options.form),
         FramePoseTask(),
@@ -153,7 +156,7 @@ def session_meta(
     source: str,
 ) -> dict[str, Any]:
     """The ``meta`` a teleoperation loop gives
-    :class:`~dualarm_qp.sessions.recorder.SessionRecorder` (the viewer's and ``dualarm-qp
+    [`SessionRecorder`][dualarm_qp.sessions.recorder.SessionRecorder] (the viewer's and ``dualarm-qp
     teleop``'s). A plant's ``token`` is left out: a secret never
     goes into a recording."""
     options = {k: v for k, v in plant_options.items() if k != "token"}

@@ -1,6 +1,6 @@
 """``dualarm-qp bench``: the controller's tick against pink on the same work, and the floor.
 
-One fixed teleoperation workload (:class:`~dualarm_qp.tools.bench_runners.Workload`): the
+One fixed teleoperation workload ([`Workload`][dualarm_qp.tools.bench_runners.Workload]): the
 default 18-DoF system, a relative target drawing a circle in A's end-effector frame {2} while
 rocking about the tool axis, and a reference target (A's end-effector in the world) drawing a
 slower circle, both with feed-forward; posture, base regularisation and damping; joint
@@ -10,17 +10,18 @@ from ``q``.
 
 Rows:
 
-- ``ours <hierarchy> <solver>``: :class:`~dualarm_qp.control.controller.Controller` for each solver
-  (proxsuite, daqp, osqp) and hierarchy (weighted, strict), with collision avoidance off
-  (``collision=False``: pink's problem has none); one more row, ``... +collision``, is the
-  default controller with it on, to show what it costs;
+- ``ours <hierarchy> <solver>``: [`Controller`][dualarm_qp.control.controller.Controller] for each
+  solver (proxsuite, daqp, osqp) and hierarchy (weighted, strict), with collision avoidance off
+  (``collision=False``: pink's problem has none); one more row, ``... +collision``, is the default
+  controller with it on, to show what it costs;
 - ``pink <solver>``: pink's ``solve_ik`` (daqp and proxqp) on ONE Pinocchio model holding both
-  robots (:func:`~dualarm_qp.tools.bench_runners.combined_model`), with the same tasks, weights
-  and limits (:class:`~dualarm_qp.tools.bench_runners.PinkRunner`; the mapping is written there);
+  robots ([`combined_model`][dualarm_qp.tools.bench_runners.combined_model]), with the same tasks,
+  weights and limits ([`PinkRunner`][dualarm_qp.tools.bench_runners.PinkRunner]; the mapping is
+  written there);
 - ``floor ...``: Pinocchio kinematics and Jacobians of both arms only, and the QP solve only
   (the weighted controller's own QPs replayed into a warm-started dense proxsuite QP, and
   into daqp); and a fixed piece of numpy work about as long as our tick, whose p99 / median
-  is the machine's own jitter (:class:`~dualarm_qp.tools.bench_runners.JitterFloor`).
+  is the machine's own jitter ([`JitterFloor`][dualarm_qp.tools.bench_runners.JitterFloor]).
 
 Timing is ``time.perf_counter_ns`` around each tick (and, for ours and pink, around the part
 after the targets are set: the "step"), after a warm-up; the rows are run in
@@ -28,12 +29,12 @@ interleaved rounds so that a load change on a shared machine hits every row alik
 garbage collector stays on (a real control loop has it too); p99 and max show its cost.
 
 The workload, the runners, the floors and the timing harness are
-:mod:`dualarm_qp.tools.bench_runners`; the printed and Markdown tables,
-:mod:`dualarm_qp.tools.bench_report`.
+[`dualarm_qp.tools.bench_runners`][dualarm_qp.tools.bench_runners]; the printed and Markdown tables,
+[`dualarm_qp.tools.bench_report`][dualarm_qp.tools.bench_report].
 
-"Same work, shown" (:func:`agreement`): our weighted controller and pink, from the same state,
-with the same targets (no feed-forward: pink's tasks have none), must give the same velocity
-and the same task errors after N ticks.
+"Same work, shown" ([`agreement`][dualarm_qp.tools.bench.agreement]): our weighted controller and
+pink, from the same state, with the same targets (no feed-forward: pink's tasks have none), must
+give the same velocity and the same task errors after N ticks.
 """
 
 from __future__ import annotations
@@ -238,16 +239,16 @@ def _make(cls, **kw):
 def agreement(ticks: int = AGREE_TICKS, solver: str = "daqp") -> dict:
     """Our weighted controller and pink from the same state with the same targets, side by side.
 
-    Both run the workload without feed-forward (pink's tasks have none) and with the target
-    rate limiter of our pose tasks off (``max_target_speed=None``, so the target each task sees
-    is the commanded one on both sides; the workload never moves faster than that limiter
-    anyway), and with our pose tasks' Levenberg-Marquardt damping off (``lm_damping=0``): ours
-    starts past its thresholds (2 cm, 0.1 rad), pink's (``lm_damping``, 0 by default) has none,
-    so the two cannot be made equal; both are zero here (:func:`circle_tracking` shows that the
-    default damping leaves this near work undamped). Our controller uses proxsuite; pink
-    ``solver`` (daqp by default: an exact active set). Reported: the largest |v_ours - v_pink|
-    over all ticks (velocities mapped between the two models), and each task error after
-    ``ticks`` ticks on both sides, measured by our kinematics from each side's own final q.
+    Both run the workload without feed-forward (pink's tasks have none) and with the target rate
+    limiter of our pose tasks off (``max_target_speed=None``, so the target each task sees is the
+    commanded one on both sides; the workload never moves faster than that limiter anyway), and with
+    our pose tasks' Levenberg-Marquardt damping off (``lm_damping=0``): ours starts past its
+    thresholds (2 cm, 0.1 rad), pink's (``lm_damping``, 0 by default) has none, so the two cannot be
+    made equal; both are zero here ([`circle_tracking`][dualarm_qp.tools.bench.circle_tracking]
+    shows that the default damping leaves this near work undamped). Our controller uses proxsuite;
+    pink ``solver`` (daqp by default: an exact active set). Reported: the largest |v_ours - v_pink|
+    over all ticks (velocities mapped between the two models), and each task error after ``ticks``
+    ticks on both sides, measured by our kinematics from each side's own final q.
     """
     system = load_system()
     wl = Workload.for_system(system, feedforward=False)

@@ -1,7 +1,7 @@
 """How ``dualarm-qp bench`` shows its result: the terminal tables and the Markdown tables.
 
-Both read the result dict of :func:`dualarm_qp.tools.bench.run` (the ``--json`` object) and
-nothing else, so a saved result prints the same.
+Both read the result dict of [`dualarm_qp.tools.bench.run`][dualarm_qp.tools.bench.run] (the
+``--json`` object) and nothing else, so a saved result prints the same.
 """
 
 from __future__ import annotations

@@ -1,13 +1,18 @@
 """What one tick of ``dualarm-qp bench`` is, and how it is timed.
 
-The workload (:class:`Workload`: the teleop targets as a function of the tick index), the
-runners that close the loop on it (:class:`OursRunner`, our controller; :class:`PinkRunner`,
-pink's ``solve_ik`` on :func:`combined_model`, one Pinocchio tree of both robots) and the floors
-that time a part of the tick alone (:class:`KinematicsFloor`, :class:`QPFloor`, and
-:class:`JitterFloor`, the machine's own jitter), with the harness that times them
-(:func:`measure`, :func:`stats`). Every runner and floor has the same shape: ``tick(targets)``
-is what gets timed, ``advance()`` closes the loop after it, ``k`` counts ticks. The tables built
-from them, and the report, are :mod:`dualarm_qp.tools.bench`.
+The workload ([`Workload`][dualarm_qp.tools.bench_runners.Workload]: the teleop targets as a
+function of the tick index), the runners that close the loop on it
+([`OursRunner`][dualarm_qp.tools.bench_runners.OursRunner], our controller;
+[`PinkRunner`][dualarm_qp.tools.bench_runners.PinkRunner], pink's ``solve_ik`` on
+[`combined_model`][dualarm_qp.tools.bench_runners.combined_model], one Pinocchio tree of both
+robots) and the floors that time a part of the tick alone
+([`KinematicsFloor`][dualarm_qp.tools.bench_runners.KinematicsFloor],
+[`QPFloor`][dualarm_qp.tools.bench_runners.QPFloor], and
+[`JitterFloor`][dualarm_qp.tools.bench_runners.JitterFloor], the machine's own jitter), with the
+harness that times them ([`measure`][dualarm_qp.tools.bench_runners.measure],
+[`stats`][dualarm_qp.tools.bench_runners.stats]). Every runner and floor has the same shape:
+``tick(targets)`` is what gets timed, ``advance()`` closes the loop after it, ``k`` counts ticks.
+The tables built from them, and the report, are [`dualarm_qp.tools.bench`][dualarm_qp.tools.bench].
 """
 
 from __future__ import annotations

@@ -28,7 +28,8 @@ def _header(path: Path) -> dict[str, Any]:
 
 
 def shipped_presets() -> list[dict[str, Any]]:
-    """One dict per shipped preset (see :func:`dualarm_qp.preset.preset_info`)."""
+    """One dict per shipped preset (see
+    [`dualarm_qp.preset.preset_info`][dualarm_qp.preset.preset_info])."""
     from dualarm_qp.preset import preset_info
 
     return preset_info()

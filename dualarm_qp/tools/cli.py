@@ -37,15 +37,16 @@ class HelpFormatter(argparse.HelpFormatter):
 
 class FlagError(Exception):
     """A numeric flag out of its range or not a number. Not a ValueError, so argparse lets it
-    through (its own message would not say the range): :func:`main` prints it on one line
+    through (its own message would not say the range): `main` prints it on one line
     and exits with code 2, as for every other bad input."""
 
 
 def number(
     flag: str, lo: float, hi: float, kind: type = float, lo_open: bool = False, unit: str = ""
 ):
-    """An argparse ``type`` for ``flag``: a ``kind`` (float or int) in [lo, hi] (``(lo, hi]``
-    with ``lo_open``), else a :class:`FlagError` naming the flag and the range."""
+    """An argparse ``type`` for ``flag``: a ``kind`` (float or int) in [lo, hi] (``(lo, hi]`` with
+    ``lo_open``), else a [`FlagError`][dualarm_qp.tools.cli.FlagError] naming the flag and the
+    range."""
     what = "a number" if kind is float else "an integer"
     fmt = (lambda x: f"{x:g}") if kind is float else (lambda x: f"{int(x)}")
     span = f"{'(' if lo_open else '['}{fmt(lo)}, {fmt(hi)}]" + (f" {unit}" if unit else "")

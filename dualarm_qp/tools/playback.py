@@ -3,7 +3,7 @@
 Into DIR (default ``runs/<name>-<timestamp>``):
 
 - ``metrics.json``: ``{"scenario", "file", "runs": {variant: metrics}}`` (written atomically);
-- ``log-<variant>.npz``: every tick (see :class:`~dualarm_qp.tools.scenario.TickLog`);
+- ``log-<variant>.npz``: every tick (see [`TickLog`][dualarm_qp.tools.scenario.TickLog]);
 - ``errors.png``, ``velocities-<variant>.png``, ``topview.png``.
 """
 

@@ -1,16 +1,18 @@
 """Playing a scenario: a checked scenario file -> a closed-loop run -> per-tick log and metrics.
 
 ``Scenario.load(path).run()`` plays a scenario (the file format and its checks:
-:mod:`dualarm_qp.tools.scenario_file`) and returns a :class:`ScenarioResult`: one
-:class:`RunResult` (per-tick :class:`TickLog` and a metrics dict, :func:`compute_metrics`) per
-variant, each on a fresh plant (:data:`dualarm_qp.plants.registry.PLANTS`) from the same start
-(:meth:`Scenario.start_configuration`; with ``[initial] settle``, first converged onto the
-t = 0 targets by :func:`settle`).
+[`dualarm_qp.tools.scenario_file`][dualarm_qp.tools.scenario_file]) and returns a `ScenarioResult`:
+one `RunResult` (per-tick [`TickLog`][dualarm_qp.tools.scenario.TickLog] and a metrics dict,
+[`compute_metrics`][dualarm_qp.tools.scenario.compute_metrics]) per variant, each on a fresh plant
+(`dualarm_qp.plants.registry.PLANTS`) from the same start
+([`Scenario.start_configuration`][dualarm_qp.tools.scenario.Scenario.start_configuration]; with
+``[initial] settle``, first converged onto the t = 0 targets by
+[`settle`][dualarm_qp.tools.scenario.settle]).
 
 Imposed velocities (spins, base drives and holds) go through
-:meth:`~dualarm_qp.control.controller.Controller.set_joint_velocity`; they are excluded from the
-limit violation counts. Trajectory targets are continuous, so by default the tasks follow them
-exactly (``max_target_speed`` unset) with their feed-forward twist.
+[`set_joint_velocity`][dualarm_qp.control.controller.Controller.set_joint_velocity]; they are
+excluded from the limit violation counts. Trajectory targets are continuous, so by default the tasks
+follow them exactly (``max_target_speed`` unset) with their feed-forward twist.
 """
 
 from __future__ import annotations
@@ -48,7 +50,8 @@ STATUSES = (
 class TickLog:
     """Every tick of one run, as arrays (row k: the state at ``t[k]`` and the command sent).
 
-    Saved with :meth:`save` as an ``.npz``; quaternions are ``(x, y, z, w)``.
+    Saved with [`save`][dualarm_qp.tools.scenario.TickLog.save] as an ``.npz``; quaternions are
+    ``(x, y, z, w)``.
     """
 
     t: np.ndarray  # (N,)
@@ -123,10 +126,10 @@ class ScenarioResult:
 # -- the closed loop ---------------------------------------------------------------------------
 @dataclass
 class Scenario(ScenarioFile):
-    """A scenario that plays: a :class:`~dualarm_qp.tools.scenario_file.ScenarioFile` (every
-    field and :meth:`load` are that class's) with the closed loop. Build with
-    ``Scenario.load(path)``; change ``dt``, ``duration``, ``metrics_window`` or ``variants`` with
-    :func:`dataclasses.replace`."""
+    """A scenario that plays: a [`ScenarioFile`][dualarm_qp.tools.scenario_file.ScenarioFile] (every
+    field and [`load`][dualarm_qp.tools.scenario_file.ScenarioFile.load] are that class's) with the
+    closed loop. Build with ``Scenario.load(path)``; change ``dt``, ``duration``, ``metrics_window``
+    or ``variants`` with `dataclasses.replace`."""
 
     # -- playback ----------------------------------------------------------------------------
     def start_configuration(self) -> tuple[np.ndarray, PoseTrajectory, PoseTrajectory | None]:
@@ -148,7 +151,7 @@ class Scenario(ScenarioFile):
     ) -> ScenarioResult:
         """Play every variant (or the named ones); ``progress(variant, tick, ticks)`` is called
         every 100 ticks. ``plant`` overrides the file's
-        (:data:`dualarm_qp.plants.registry.PLANTS`; the file's ``[plant_options]`` then no
+        (`dualarm_qp.plants.registry.PLANTS`; the file's ``[plant_options]`` then no
         longer apply), ``plant_options`` are merged over them."""
         if plant is not None or plant_options is not None:
             return self.with_plant(plant, plant_options).run(variants, progress)
@@ -281,7 +284,7 @@ class Scenario(ScenarioFile):
 
 def load_scenario(path: str | Path) -> Scenario:
     """``Scenario.load(path)``: parse and check a scenario file (a path, or a shipped
-    scenario's name); a bad file is a :class:`~dualarm_qp.errors.ConfigError` naming the file
+    scenario's name); a bad file is a [`ConfigError`][dualarm_qp.errors.ConfigError] naming the file
     and the key."""
     return Scenario.load(path)
 

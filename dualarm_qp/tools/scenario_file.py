@@ -1,11 +1,12 @@
 """Scenario files: the TOML format, read and checked into plain dataclasses.
 
-:meth:`ScenarioFile.load` reads a file (a path, or the name of a shipped scenario) into a
-:class:`ScenarioFile`: the system, the pose channels, the imposed velocities and each variant's
-:class:`ControllerOptions`. Nothing runs here: :class:`~dualarm_qp.tools.scenario.Scenario` is
-the ``ScenarioFile`` that plays (``Scenario.load(path).run()``). Every key of the file is
-checked before anything runs; a bad file raises :class:`~dualarm_qp.errors.ConfigError`
-naming the file, the key and what was expected. The format (every key optional unless noted)::
+[`ScenarioFile.load`][dualarm_qp.tools.scenario_file.ScenarioFile.load] reads a file (a path, or the
+name of a shipped scenario) into a [`ScenarioFile`][dualarm_qp.tools.scenario_file.ScenarioFile]:
+the system, the pose channels, the imposed velocities and each variant's `ControllerOptions`.
+Nothing runs here: [`Scenario`][dualarm_qp.tools.scenario.Scenario] is the ``ScenarioFile`` that
+plays (``Scenario.load(path).run()``). Every key of the file is checked before anything runs; a bad
+file raises [`ConfigError`][dualarm_qp.errors.ConfigError] naming the file, the key and what was
+expected. The format (every key optional unless noted)::
 
     name = "paper_spin3"            # default: the file's stem
     description = "..."
@@ -169,7 +170,8 @@ class ControllerOptions:
     damping: float = 1e-4
 
     def build(self, system: DualArmSystem, dt: float, with_reference: bool) -> Controller:
-        """A :class:`Controller` with these options and freshly built tasks and limits."""
+        """A [`Controller`][dualarm_qp.control.controller.Controller] with these options and freshly
+        built tasks and limits."""
         r, f = self.relative, self.reference
         tasks = [
             RelativePoseTask(
@@ -242,9 +244,10 @@ _F = TypeVar("_F", bound="ScenarioFile")
 @dataclass
 class ScenarioFile:
     """A parsed, checked scenario file: what it asks for, nothing run yet. Build with
-    :meth:`load`; change ``dt``, ``duration``, ``metrics_window`` or ``variants`` with
-    :func:`dataclasses.replace` (the system, preset and base are loaded once by :meth:`load`:
-    edit the file to change them)."""
+    [`load`][dualarm_qp.tools.scenario_file.ScenarioFile.load]; change ``dt``, ``duration``,
+    ``metrics_window`` or ``variants`` with `dataclasses.replace` (the system, preset and base are
+    loaded once by [`load`][dualarm_qp.tools.scenario_file.ScenarioFile.load]: edit the file to
+    change them)."""
 
     name: str
     file: Path
@@ -268,9 +271,9 @@ class ScenarioFile:
 
     @classmethod
     def load(cls: type[_F], path: str | Path) -> _F:
-        """Parse and check a scenario file (a path, or the name of a shipped scenario); a bad
-        file is a :class:`~dualarm_qp.errors.ConfigError` naming the file and the key. Called
-        on a subclass (:class:`~dualarm_qp.tools.scenario.Scenario`), it returns one of those."""
+        """Parse and check a scenario file (a path, or the name of a shipped scenario); a bad file
+        is a [`ConfigError`][dualarm_qp.errors.ConfigError] naming the file and the key. Called on a
+        subclass ([`Scenario`][dualarm_qp.tools.scenario.Scenario]), it returns one of those."""
         return cls(**_read(path))
 
     # -- what a run will do (dualarm_qp.tools.scenario plays it) -----------------------------
@@ -455,7 +458,8 @@ def resolve_scenario(path: str | Path) -> Path:
 
 
 def _read(path: str | Path) -> dict[str, Any]:
-    """The fields of a :class:`ScenarioFile`, from the file at ``path`` (checked key by key)."""
+    """The fields of a [`ScenarioFile`][dualarm_qp.tools.scenario_file.ScenarioFile], from the file
+    at ``path`` (checked key by key)."""
     file = resolve_scenario(path)
     data = load_toml(file, "scenario file")  # size, UTF-8, syntax, depth, 64-bit integers
     top = _Reader(file, data)

@@ -12,11 +12,11 @@ operator, one base type after another, and counts:
 - memory: ``tracemalloc`` snapshots after a warm-up and at the end (Python heap growth), and
   the process's resident set size (native memory, e.g. solver workspaces).
 
-The operator (:class:`Operator`) drags the relative target (and sometimes A's end-effector)
-like a mouse on a gizmo: drags at a random constant twist with jitter, pauses, releases
-mid-drag, jumps of up to a metre and pi in one tick, and the occasional E-stop hold. The
-targets stay within a ball around the start so the run keeps exercising the workspace rather
-than pinning the robot at one saturated pose.
+The operator ([`Operator`][dualarm_qp.tools.soak.Operator]) drags the relative target (and sometimes
+A's end-effector) like a mouse on a gizmo: drags at a random constant twist with jitter, pauses,
+releases mid-drag, jumps of up to a metre and pi in one tick, and the occasional E-stop hold. The
+targets stay within a ball around the start so the run keeps exercising the workspace rather than
+pinning the robot at one saturated pose.
 """
 
 from __future__ import annotations

@@ -13,11 +13,11 @@ hierarchy and solver:
   way (both arms stretched), and A's wrist started at q5 = 0 with a target across it;
 - ``outside limits``: every arm joint started 0.1 rad beyond a position limit, holding still.
 
-Each episode gets a fresh default :class:`~dualarm_qp.control.controller.Controller` (collision
-avoidance on, the default ``tick_budget`` of 0.8 dt): what a user runs. A row per hierarchy and
-solver gathers its episodes' ticks: median, p99, p99.9, max, the ticks over 1 ms and over 5 ms,
-the safe stops (a timeout is the deadline or a cap doing its job), and the largest fraction of
-an iteration cap any solve used.
+Each episode gets a fresh default [`Controller`][dualarm_qp.control.controller.Controller]
+(collision avoidance on, the default ``tick_budget`` of 0.8 dt): what a user runs. A row per
+hierarchy and solver gathers its episodes' ticks: median, p99, p99.9, max, the ticks over 1 ms and
+over 5 ms, the safe stops (a timeout is the deadline or a cap doing its job), and the largest
+fraction of an iteration cap any solve used.
 
 Beside the rows, the machine's own jitter: after every controller tick, a fixed piece of numpy
 work about as long (the main bench's ``floor fixed work``) is timed the same way, so a slow
@@ -78,7 +78,8 @@ def interpenetrating_seeds(system, n: int = 3, depth: float = -0.05) -> list[int
 
 
 def episodes(base: str) -> list[Episode]:
-    """The adversarial starts of one base type (see the module docstring)."""
+    """The adversarial starts of one base type (see
+    [the module docstring][dualarm_qp.tools.worst_case])."""
     from dualarm_qp.collision import CollisionModel
 
     system = load_system(base=base)
@@ -135,7 +136,7 @@ class _GcWatch:
 def _stops(r: dict) -> str:
     """A row's safe stops (of which timeouts), and its deadline holds (the last command held,
     decaying, instead of a stop:
-    :meth:`~dualarm_qp.control.controller.Controller._deadline_hold`)."""
+    `_deadline_hold`)."""
     if "safe_stops" not in r:
         return "-"
     held = f", {r['deadline_holds']} held" if r.get("deadline_holds") else ""

@@ -1,33 +1,35 @@
 """One message budget for every ZeroMQ receiver that takes frames from a peer it does not
 control (the input stream's SUB socket, the network plant's state SUB socket).
 
-A receiver that trusts its peers to be small, few and quick to decode can be stalled or made
-to allocate without bound by one that is not: a flood of 1 MB slow-to-decode payloads once
-stopped the 1 kHz teleop loop for seconds, and wrong-MAC megabyte messages queued up to a
-gigabyte. :class:`MessageBudget` closes that class at four depths, cheapest first:
+A receiver that trusts its peers to be small, few and quick to decode can be stalled or made to
+allocate without bound by one that is not: a flood of 1 MB slow-to-decode payloads once stopped the
+1 kHz teleop loop for seconds, and wrong-MAC megabyte messages queued up to a gigabyte.
+[`MessageBudget`][dualarm_qp.transport.budget.MessageBudget] closes that class at four depths,
+cheapest first:
 
-1. the socket: ``ZMQ_MAXMSGSIZE`` (:attr:`MessageBudget.transport_bytes`: ZeroMQ disconnects
+1. the socket: ``ZMQ_MAXMSGSIZE`` (`MessageBudget.transport_bytes`: ZeroMQ disconnects
    a peer that announces a bigger frame, before reading it) and a small ``ZMQ_RCVHWM``
-   (:attr:`MessageBudget.hwm` messages queued at most; beyond it the transport pushes back and
+   (`MessageBudget.hwm` messages queued at most; beyond it the transport pushes back and
    the sender's PUB drops), so what can wait in memory is bounded by ``hwm * transport_bytes``;
-2. the drain: :meth:`BudgetedSocket.drain` takes at most :attr:`MessageBudget.max_per_poll`
-   messages and stops at a deadline (:attr:`MessageBudget.poll_seconds`, or the caller's), so
-   a flood costs a poll bounded time whatever it holds;
-3. the frames: a message with another number of frames than :attr:`MessageBudget.frames`, or
-   a frame bigger than :attr:`MessageBudget.max_bytes`, is dropped (``frames``, ``size``)
+2. the drain: [`BudgetedSocket.drain`][dualarm_qp.transport.budget.BudgetedSocket.drain] takes at
+   most `MessageBudget.max_per_poll` messages and stops at a deadline (`MessageBudget.poll_seconds`,
+   or the caller's), so a flood costs a poll bounded time whatever it holds;
+3. the frames: a message with another number of frames than `MessageBudget.frames`, or
+   a frame bigger than `MessageBudget.max_bytes`, is dropped (``frames``, ``size``)
    without being looked at further; the caller's MAC check comes next, still before any
-   unpacking (see :meth:`dualarm_qp.transport.protocol.Receiver.parse`);
-4. the decoder: :meth:`MessageBudget.unpacker` bounds every string, binary, array and map
-   length and the nesting depth (``depth``), so what survives the MAC is small and flat.
+   unpacking (see `dualarm_qp.transport.protocol.Receiver.parse`);
+4. the decoder: [`MessageBudget.unpacker`][dualarm_qp.transport.budget.MessageBudget.unpacker]
+   bounds every string, binary, array and map length and the nesting depth (``depth``), so what
+   survives the MAC is small and flat.
 
-Every such receiver drains through :class:`BudgetedSocket`: the input stream's server, the fake
-driver, and the network plant, whose per-tick drain passes its own time budget (half a tick)
-on the clock of its own thread's CPU time (``clock``: a process descheduled mid-drain has spent
-nothing, and must not fall behind the stream for it). :attr:`BudgetedSocket.cut` counts the
-drains that stopped at the budget with messages still queued.
+Every such receiver drains through [`BudgetedSocket`][dualarm_qp.transport.budget.BudgetedSocket]:
+the input stream's server, the fake driver, and the network plant, whose per-tick drain passes its
+own time budget (half a tick) on the clock of its own thread's CPU time (``clock``: a process
+descheduled mid-drain has spent nothing, and must not fall behind the stream for it).
+`BudgetedSocket.cut` counts the drains that stopped at the budget with messages still queued.
 
 Each drop is counted by its reason by the receiver that owns the socket (the reasons
-``frames``, ``size`` and ``depth`` are in :data:`BUDGET_REASONS`), never applied.
+``frames``, ``size`` and ``depth`` are in `BUDGET_REASONS`), never applied.
 """
 
 from __future__ import annotations
@@ -45,7 +47,8 @@ BUDGET_REASONS = ("frames", "size", "depth")
 
 @dataclass(frozen=True)
 class MessageBudget:
-    """The limits one receiver applies (see the module docstring); all sizes in bytes.
+    """The limits one receiver applies (see [the module docstring][dualarm_qp.transport.budget]);
+    all sizes in bytes.
 
     ``max_bytes``: the largest frame inspected (a bigger one is dropped, ``size``);
     ``transport_bytes``: ``ZMQ_MAXMSGSIZE``, the largest frame ZeroMQ accepts at all (a peer
@@ -53,7 +56,7 @@ class MessageBudget:
     ``frames``: the frame count of a valid message; ``hwm``: ``ZMQ_RCVHWM``;
     ``max_per_poll`` and ``poll_seconds``: what one drain takes at most (messages, s);
     ``wait_seconds``: what draining may cost in one wait for a tick's deadline (s; the input
-    stream's :meth:`~dualarm_qp.teleop.input_server.InputServer.wait`), the rest of it a sleep;
+    stream's [`wait`][dualarm_qp.teleop.input_server.InputServer.wait]), the rest of it a sleep;
     ``max_str_len`` ... ``max_depth``: the decoder's limits (a map holding a list is depth 2).
     """
 
@@ -91,10 +94,11 @@ class MessageBudget:
         sock.setsockopt(zmq.RCVHWM, self.hwm)
 
     def unpacker(self, msgpack) -> Callable[[bytes], Any]:
-        """``unpackb`` under the decoder's limits: raises :class:`Dropped` (``depth``) for
-        nesting deeper than :attr:`max_depth`, and msgpack's own errors (the caller's
-        ``decode``) for a length over a limit or garbage. The frame is at most
-        :attr:`max_bytes` (checked on receipt), which is the decoder's buffer bound."""
+        """``unpackb`` under the decoder's limits: raises
+        [`Dropped`][dualarm_qp.transport.protocol.Dropped] (``depth``) for nesting deeper than
+        `max_depth`, and msgpack's own errors (the caller's ``decode``) for a length over a limit or
+        garbage. The frame is at most `max_bytes` (checked on receipt), which is the decoder's
+        buffer bound."""
         limits = dict(
             raw=False,
             strict_map_key=True,
@@ -116,9 +120,9 @@ class MessageBudget:
 
 
 def check_depth(obj: Any, max_depth: int) -> None:
-    """Raise :class:`Dropped` (``depth``) if ``obj`` nests lists/maps deeper than
-    ``max_depth`` (a scalar is depth 0, ``{"a": [1]}`` depth 2). Iterative: a hostile depth
-    cannot exhaust the stack, and the walk stops at the first container too deep."""
+    """Raise [`Dropped`][dualarm_qp.transport.protocol.Dropped] (``depth``) if ``obj`` nests
+    lists/maps deeper than ``max_depth`` (a scalar is depth 0, ``{"a": [1]}`` depth 2). Iterative: a
+    hostile depth cannot exhaust the stack, and the walk stops at the first container too deep."""
     if type(obj) is not dict and type(obj) is not list:
         return
     stack = [(obj, 1)]
@@ -133,13 +137,15 @@ def check_depth(obj: Any, max_depth: int) -> None:
 
 
 class BudgetedSocket:
-    """A receiving ZeroMQ socket drained under a :class:`MessageBudget`.
+    """A receiving ZeroMQ socket drained under a
+    [`MessageBudget`][dualarm_qp.transport.budget.MessageBudget].
 
-    ``on_drop(Dropped)`` is called for each message the budget itself drops (``frames``,
-    ``size``); :meth:`drain` yields the rest as lists of frames (bytes) for the caller's checks.
-    ``clock`` is the clock of the drain's deadlines (s; the monotonic clock unless the caller's
-    budget is in another, e.g. ``time.thread_time``). :attr:`cut` counts the drains that
-    stopped at their budget (messages or time) while a message was still queued.
+    ``on_drop(Dropped)`` is called for each message the budget itself drops (``frames``, ``size``);
+    [`drain`][dualarm_qp.transport.budget.BudgetedSocket.drain] yields the rest as lists of frames
+    (bytes) for the caller's checks. ``clock`` is the clock of the drain's deadlines (s; the
+    monotonic clock unless the caller's budget is in another, e.g. ``time.thread_time``). `cut`
+    counts the drains that stopped at their budget (messages or time) while a message was still
+    queued.
     """
 
     def __init__(
@@ -163,7 +169,7 @@ class BudgetedSocket:
     ) -> Iterator[list[bytes]]:
         """The messages waiting, without blocking: at most ``max_per_poll`` of them (dropped
         ones included) and none started after ``until`` or ``seconds`` (default
-        ``poll_seconds``) from now on :attr:`clock`, whichever is sooner. The time the caller
+        ``poll_seconds``) from now on `clock`, whichever is sooner. The time the caller
         spends on each message yielded counts against the deadline."""
         b = self.budget
         end = self.clock() + (b.poll_seconds if seconds is None else seconds)

@@ -1,11 +1,13 @@
-"""The wire protocol between :class:`~dualarm_qp.plants.network.NetworkPlant` and a robot driver.
+"""The wire protocol between [`NetworkPlant`][dualarm_qp.plants.network.NetworkPlant] and a robot
+driver.
 
-Shared by the plant and the drivers (:mod:`dualarm_qp.plants.drivers.fake`); the full description,
-field by field, is ``docs/network_protocol.md``. In brief: ZeroMQ PUB/SUB, the driver binds
-both sockets (it moves the robot, so it is the server), each message two frames
-``[payload, mac]``: ``payload`` a msgpack map, ``mac`` its HMAC-SHA256 under the shared token
-(an empty frame when there is no token, which only loopback allows). :class:`Receiver` checks
-every message and sorts what it drops by reason; nothing dropped is ever applied.
+Shared by the plant and the drivers
+([`dualarm_qp.plants.drivers.fake`][dualarm_qp.plants.drivers.fake]); the full description, field by
+field, is ``docs/network_protocol.md``. In brief: ZeroMQ PUB/SUB, the driver binds both sockets (it
+moves the robot, so it is the server), each message two frames ``[payload, mac]``: ``payload`` a
+msgpack map, ``mac`` its HMAC-SHA256 under the shared token (an empty frame when there is no token,
+which only loopback allows). [`Receiver`][dualarm_qp.transport.protocol.Receiver] checks every
+message and sorts what it drops by reason; nothing dropped is ever applied.
 """
 
 from __future__ import annotations
@@ -48,8 +50,9 @@ DROP_REASONS = (
 
 
 def q_names(system) -> list[str]:
-    """A name per q entry (:attr:`DualArmSystem.position_names`): bases as ``<prefix>.x``,
-    ``.y``, ``.yaw`` (m, m, rad, world), joints as in ``system.velocity_names``."""
+    """A name per q entry
+    ([`DualArmSystem.position_names`][dualarm_qp.system.DualArmSystem.position_names]): bases as
+    ``<prefix>.x``, ``.y``, ``.yaw`` (m, m, rad, world), joints as in ``system.velocity_names``."""
     return system.position_names
 
 
@@ -78,7 +81,7 @@ def endpoint(host: str, port: int | str) -> str:
 
 
 def resolve_token(token: object, what: str) -> bytes | None:
-    """The token as bytes (``None``: the environment's :data:`TOKEN_ENV`, else no token)."""
+    """The token as bytes (``None``: the environment's `TOKEN_ENV`, else no token)."""
     if token is None:
         token = os.environ.get(TOKEN_ENV) or None
         if token is None:
@@ -140,7 +143,7 @@ def sign(token: bytes | None, payload: bytes) -> bytes:
 
 
 class Dropped(Exception):
-    """Why a message was not accepted: one of :data:`DROP_REASONS`, and a detail."""
+    """Why a message was not accepted: one of `DROP_REASONS`, and a detail."""
 
     def __init__(self, reason: str, detail: str = "", kind: str | None = None):
         super().__init__(f"{reason}: {detail}" if detail else reason)
@@ -197,10 +200,12 @@ def parse_echo(msg: dict) -> tuple[int, int, float] | None:
 
 
 class Receiver:
-    """Checks the messages of one stream and counts what it drops (:attr:`dropped`).
+    """Checks the messages of one stream and counts what it drops (`dropped`).
 
     ``parse(frames)`` returns the checked map (``q``/``v`` as float lists) or raises
-    :class:`Dropped`; :meth:`order` then applies the session and seq rules of the caller.
+    [`Dropped`][dualarm_qp.transport.protocol.Dropped];
+    [`order`][dualarm_qp.transport.protocol.Receiver.order] then applies the session and seq rules
+    of the caller.
     """
 
     def __init__(self, kind: str, token: bytes | None, unpackb, names: dict[str, list[str]]):

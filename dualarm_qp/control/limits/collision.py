@@ -6,8 +6,9 @@ For a pair at distance ``d`` with ``d_s < d_i`` (security and influence distance
 
 (Faverjon and Tournassoud's velocity damper, as in OpenSoT and mink): at ``d_i`` the pair may
 approach at ``xi`` m/s, the allowed speed falls linearly to zero at ``d_s``, and below ``d_s`` the
-row pushes the pair apart. ``d`` decays at most exponentially toward ``d_s``, so it never crosses
-it in continuous time. Witness points, normals and Jacobians: :mod:`dualarm_qp.collision`.
+row pushes the pair apart. ``d`` decays at most exponentially toward ``d_s``, so it never crosses it
+in continuous time. Witness points, normals and Jacobians:
+[`dualarm_qp.collision`][dualarm_qp.collision].
 
 The QP has a fixed number of rows, ``n_in = max_pairs``; a row without a pair is
 ``-inf <= 0 v <= inf``, trivially satisfied.
@@ -18,8 +19,8 @@ however deep, separates at that bounded speed instead of being flung apart, and 
 robot keeps its tasks as far as that allows.
 
 Feasibility. A push-apart row is not met by zero velocity, and several of them, or a motion the
-velocity box imposes, can conflict: :class:`~dualarm_qp.control.qp.SoftRows` gives every such row a
-slack with an exact penalty, so the QP is feasible whatever the rows ask, and on a tick whose
+velocity box imposes, can conflict: [`SoftRows`][dualarm_qp.control.qp.SoftRows] gives every such
+row a slack with an exact penalty, so the QP is feasible whatever the rows ask, and on a tick whose
 rows can all be met the answer is the hard-row one. ``ctrl.last.row_slack`` reports the largest
 shortfall.
 """
@@ -126,7 +127,8 @@ class CollisionLimit(Limit):
 
     @property
     def active_geometry(self) -> list[tuple[int, int]]:
-        """The same pairs as indices into :meth:`CollisionModel.shapes` (for highlighting)."""
+        """The same pairs as indices into
+        [`CollisionModel.shapes`][dualarm_qp.collision.CollisionModel.shapes] (for highlighting)."""
         cm = self.model
         if cm is None:
             return []

@@ -59,7 +59,7 @@ class BaseVelocityLimit(_VelocityBox):
 
     ``omni``: ``|vx|, |vy| <= linear``, ``|w| <= angular``. ``diff_drive``: ``|v_forward| <=
     linear``, ``|w| <= angular``. Base velocity coordinates are described in
-    :mod:`dualarm_qp.robot`.
+    [`dualarm_qp.robot`][dualarm_qp.robot].
     """
 
     name = "base_velocity"

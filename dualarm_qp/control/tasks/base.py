@@ -10,9 +10,10 @@ from dualarm_qp.errors import DualArmError
 class Task:
     """A task wants ``A v = b``. Its cost in the weighted QP is ``sum_i w_i (A_i v - b_i)^2``.
 
-    Subclasses set ``nrows`` in :meth:`bind` and fill ``self.A`` and ``self.b`` in
-    :meth:`compute`. The controller hands each task views into one stacked matrix, so
-    writing into ``self.A[:]`` is the whole job: no allocation per tick.
+    Subclasses set ``nrows`` in [`bind`][dualarm_qp.control.tasks.base.Task.bind] and fill
+    ``self.A`` and ``self.b`` in [`compute`][dualarm_qp.control.tasks.base.Task.compute]. The
+    controller hands each task views into one stacked matrix, so writing into ``self.A[:]`` is the
+    whole job: no allocation per tick.
 
     ``level`` is the task's place in the strict hierarchy (1 first). The weighted mode ignores
     it and adds every task to one cost.

@@ -17,12 +17,13 @@ class BasePoseTask(Task):
     """Each commanded mobile base to its planar goal: ``d/dt [x, y, yaw] = K e``, speed-capped.
 
     Rows per mobile base (3 each), with ``c, s = cos, sin(yaw)``: the world-frame planar rate as
-    a function of the base's own velocity coordinates (:mod:`dualarm_qp.robot`):
+    a function of the base's own velocity coordinates ([`dualarm_qp.robot`][dualarm_qp.robot]):
 
     - omni ``(vx, vy, w)`` (base frame): ``[[c, -s, 0], [s, c, 0], [0, 0, 1]]``;
-    - diff-drive ``(v_forward, w)``: the rows are the velocity coordinates themselves and the
-      rates come from a unicycle go-to-pose law (:meth:`unicycle`): a least-squares fit of
-      ``d/dt [x, y]`` would align the yaw first and then never correct a sideways error, which
+    - diff-drive ``(v_forward, w)``: the rows are the velocity coordinates themselves and the rates
+      come from a unicycle go-to-pose law
+      ([`unicycle`][dualarm_qp.control.tasks.base_pose.BasePoseTask.unicycle]): a least-squares fit
+      of ``d/dt [x, y]`` would align the yaw first and then never correct a sideways error, which
       the no-slip constraint forbids it to fix directly.
 
     For omni bases ``e = [x*, y*, yaw*] - [x, y, yaw]`` (yaw wrapped to (-pi, pi]) and the rate

@@ -114,12 +114,13 @@ def limiter(rho: float) -> float:
 
 @kernel
 def _midpoint(cur: np.ndarray, prev: np.ndarray, diff: np.ndarray, hist: int, weight: float):
-    """``cur <- cur + weight * limiter(rho_i) * d_i`` entry by entry, with ``d = cur - prev``
-    and ``rho_i = |d_i - diff_i| / |d_i|``: the limited extrapolation to the tick's midpoint
-    (:mod:`dualarm_qp.control.tick_motion`). ``hist`` counts the valid histories: ``prev`` (1), and
-    ``diff``, the previous tick's difference (2); with fewer, nothing is extrapolated. Then
-    ``prev`` holds the unextrapolated ``cur`` and ``diff`` this tick's difference. Returns the
-    effective weight ``weight * max|limited d| / max|d|``. 1-d arrays of one size."""
+    """``cur <- cur + weight * limiter(rho_i) * d_i`` entry by entry, with ``d = cur - prev`` and
+    ``rho_i = |d_i - diff_i| / |d_i|``: the limited extrapolation to the tick's midpoint
+    ([`dualarm_qp.control.tick_motion`][dualarm_qp.control.tick_motion]). ``hist`` counts the valid
+    histories: ``prev`` (1), and ``diff``, the previous tick's difference (2); with fewer, nothing
+    is extrapolated. Then ``prev`` holds the unextrapolated ``cur`` and ``diff`` this tick's
+    difference. Returns the effective weight ``weight * max|limited d| / max|d|``. 1-d arrays of one
+    size."""
     on = hist >= 2 and weight > 0.0
     dmax = 0.0
     smax = 0.0
@@ -151,7 +152,8 @@ def pose_rows(
     lm_lin2: float, lm_ang2: float, lm_axes: int, free_axis: int,
     E: np.ndarray, e: np.ndarray, Jl: np.ndarray, A: np.ndarray, b: np.ndarray,
 ) -> tuple[bool, float, float, float]:  # fmt: skip
-    """One pose task's tick (see the module docstring): ``(arrived, lm, c, c_twist)``.
+    """One pose task's tick (see [the module docstring][dualarm_qp.control.tasks.pose]):
+    ``(arrived, lm, c, c_twist)``.
 
     Walks the tracked target ``cur`` toward ``goal`` when ``walk``; then ``E = cur^-1 T``,
     ``e = log6(E)``, ``Jl = Jlog6(E)``, the rows ``A = Jl M_mid`` and
@@ -160,7 +162,7 @@ def pose_rows(
     ``M = Omega(R^T) J`` is the body Jacobian (R: T's rotation; J maps v to ``[d/dt p; w]``
     in the parent frame's axes) and ``nu* = Omega(R*^T) twist`` the goal's body twist (R*: the
     goal's rotation). Both are carried to the tick's midpoint
-    (:mod:`dualarm_qp.control.tick_motion`),
+    ([`dualarm_qp.control.tick_motion`][dualarm_qp.control.tick_motion]),
     with weights ``c`` and ``c_twist`` up to ``weight``, from ``history`` (2, 6 n + 6): row 0
     the previous M (flat, ``hist`` valid) and nu*, row 1 their previous differences
     (``nu_count`` valid for nu*). ``lm`` is the Levenberg-Marquardt damping,
@@ -473,7 +475,8 @@ class _PoseTask(Task):
 
     def set_target(self, T: pin.SE3 | None, twist=None, name: str = "T") -> None:
         """New goal pose ``T`` with an optional feed-forward ``twist`` (6,); None turns the task
-        off. A non-finite or malformed input is a :class:`DualArmError` naming ``name``."""
+        off. A non-finite or malformed input is a [`DualArmError`][dualarm_qp.errors.DualArmError]
+        naming ``name``."""
         if T is None:
             self.active = False
             return
@@ -639,8 +642,9 @@ class RelativePoseTask(_PoseTask):
 class FramePoseTask(_PoseTask):
     """A's end-effector {2} in the world: the paper's secondary task ``xA``.
 
-    Same arguments as :class:`RelativePoseTask` (without ``hard`` and ``form``). The target is
-    ``0T2`` and the feed-forward ``twist = [d/dt 0p2*; 0w2*]`` in world coordinates.
+    Same arguments as [`RelativePoseTask`][dualarm_qp.control.tasks.pose.RelativePoseTask] (without
+    ``hard`` and ``form``). The target is ``0T2`` and the feed-forward ``twist = [d/dt 0p2*; 0w2*]``
+    in world coordinates.
     """
 
     name = "reference"

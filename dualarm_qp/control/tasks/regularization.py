@@ -62,8 +62,9 @@ class PostureTask(Task):
 class BaseRegularizationTask(Task):
     """Penalise base velocity: how much to prefer arm motion over base motion.
 
-    ``linear`` weighs (m/s)^2 of base translation, ``angular`` (rad/s)^2 of base rotation,
-    against the arms' (rad/s)^2 in :class:`DampingTask`. Larger means "use the arms first".
+    ``linear`` weighs (m/s)^2 of base translation, ``angular`` (rad/s)^2 of base rotation, against
+    the arms' (rad/s)^2 in [`DampingTask`][dualarm_qp.control.tasks.regularization.DampingTask].
+    Larger means "use the arms first".
     """
 
     name = "base_regularization"

@@ -19,8 +19,9 @@ keeps the token out of ``ps``), and then, every ``1 / --rate`` seconds of its ow
    on its last command. The fake robot stops at once; a real driver would decelerate within
    its limits. The state says so (``hold``);
 3. clips the command to the system's velocity limits (counted: ``clipped``, the plant's
-   ``saturations``), steps the simulation (:func:`dualarm_qp.plants.registry.make_plant` of
-   ``--sim``) and publishes the state.
+   ``saturations``), steps the simulation
+   ([`dualarm_qp.plants.registry.make_plant`][dualarm_qp.plants.registry.make_plant] of ``--sim``)
+   and publishes the state.
 
 A command is valid only if it echoes a state of this driver's session younger than the
 command timeout: commands computed from an old state, and replays, are dropped (``stale``).
@@ -28,14 +29,14 @@ One controller at a time: a command from another plant session is dropped (``ses
 the current one keeps commanding; it takes over once the current one has been silent for the
 command timeout.
 
-The robot starts at the system's neutral configuration or ``--initial-q``. There is no
-"reset" message that teleports it: a real driver cannot, so the plant's reset only checks the
-robot is where the caller expects (:class:`~dualarm_qp.plants.network.NetworkPlant`), and the
-tests go through the same code path as a real robot would.
+The robot starts at the system's neutral configuration or ``--initial-q``. There is no "reset"
+message that teleports it: a real driver cannot, so the plant's reset only checks the robot is where
+the caller expects ([`NetworkPlant`][dualarm_qp.plants.network.NetworkPlant]), and the tests go
+through the same code path as a real robot would.
 
-:class:`FakeDriver`'s loop takes any :class:`~dualarm_qp.plants.plant.Plant` as the robot, so a
-bridge to a real one can reuse it and its checks (``docs/network_protocol.md`` sketches one for
-ROS 2).
+[`FakeDriver`][dualarm_qp.plants.drivers.fake.FakeDriver]'s loop takes any
+[`Plant`][dualarm_qp.plants.plant.Plant] as the robot, so a bridge to a real one can reuse it and
+its checks (``docs/network_protocol.md`` sketches one for ROS 2).
 
 Imperfections a test or a benchmark can ask for:
 
@@ -50,7 +51,7 @@ Imperfections a test or a benchmark can ask for:
   ``oversized`` (a padding field of 100 kB: over the plant's message bound), for good or
   for ``--fault-for`` s (0: one state). It prints
   ``{"fault": KIND, "at": stamp, "seq": n}`` at the first such state (the stamp clock is
-  :func:`~dualarm_qp.transport.protocol.now`).
+  [`now`][dualarm_qp.transport.protocol.now]).
 
 When ready it prints one JSON line on stdout: ``{"ready": true, "state": endpoint,
 "command": endpoint, "session": id, ...}`` (with ``--state-port 0``/``--command-port 0`` the
@@ -84,7 +85,8 @@ FAULT_SIZES = {"jump": 0.5, "drift": 0.2, "limits": 1.0, "stamp": 0.5, "oversize
 
 
 class FakeDriver:
-    """The driver loop (see the module docstring); :meth:`run` until :attr:`stopping`."""
+    """The driver loop (see [the module docstring][dualarm_qp.plants.drivers.fake]); `run` until
+    `stopping`."""
 
     def __init__(
         self,
@@ -291,7 +293,8 @@ class FakeDriver:
         self._publish(q, v_meas)
 
     def _inject(self, fields: dict) -> None:
-        """The state as the --fault wants it told (see the module docstring)."""
+        """The state as the --fault wants it told (see
+        [the module docstring][dualarm_qp.plants.drivers.fake])."""
         t = fields["stamp"]
         if self._first_applied is None and self.counters["applied"]:
             self._first_applied = t

@@ -68,7 +68,9 @@ HELP = """keys: w/s a/d r/f: +-x +-y +-z   u/o i/k j/l: +-roll +-pitch +-yaw
 
 
 class KeyboardTeleop:
-    """The key mapping, without a terminal: :meth:`press` keys, read :meth:`messages`.
+    """The key mapping, without a terminal:
+    [`press`][dualarm_qp.teleop.devices.keyboard.KeyboardTeleop.press] keys, read
+    [`messages`][dualarm_qp.teleop.devices.keyboard.KeyboardTeleop.messages].
 
     Args:
         targets: the targets ``t`` cycles through (the first is selected at start).

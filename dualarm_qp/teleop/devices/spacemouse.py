@@ -151,14 +151,17 @@ def shape(x: float, deadband: float) -> float:
 
 
 class SpaceMouseTeleop:
-    """HID reports in (:meth:`feed`), input messages out (:meth:`messages`), no device needed.
+    """HID reports in ([`feed`][dualarm_qp.teleop.devices.spacemouse.SpaceMouseTeleop.feed]), input
+    messages out ([`messages`][dualarm_qp.teleop.devices.spacemouse.SpaceMouseTeleop.messages]), no
+    device needed.
 
     Args:
         targets: what the right button cycles through (the first at start).
         lin_speed, ang_speed: m/s and rad/s at full deflection.
         deadband: fraction of full scale cut around zero, in [0, 1).
         full_scale: counts of a full deflection.
-        axis_map: see the module docstring (:func:`parse_axis_map`).
+        axis_map: see [the module docstring][dualarm_qp.teleop.devices.spacemouse]
+            ([`parse_axis_map`][dualarm_qp.teleop.devices.spacemouse.parse_axis_map]).
         clutch: ``"toggle"`` (each left press engages or disengages) or ``"hold"``.
     """
 
