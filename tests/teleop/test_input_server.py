@@ -49,6 +49,11 @@ def test_malformed_out_of_order_and_stale_sessions_are_dropped_never_applied(loo
         send(op="pose", device="hand", target="relative", values=pose(x=0.1))
         send(op="pose", device="hand", target="relative", values=pose())
         run(loop, 5, receive(server, 2))
+        # The honest motion ends before anything else arrives: a ramp between two samples
+        # lasts the (wall-clock) interval between them, up to 0.15 s on a loaded machine, and
+        # the takeover below anchors the new session where the goal is then.
+        settle(loop)
+        np.testing.assert_allclose(rel(loop), rel0, atol=1e-5)
         bad = {
             "frames": [dict(op="raw", frames=["00"])],
             "auth": [dict(op="signed", map=input_map(), token="someone-else")],
