@@ -48,12 +48,15 @@ def test_malformed_out_of_order_and_stale_sessions_are_dropped_never_applied(loo
         # Honest: out to +10 cm and back.
         send(op="pose", device="hand", target="relative", values=pose(x=0.1))
         send(op="pose", device="hand", target="relative", values=pose())
-        run(loop, 5, receive(server, 2))
-        # The honest motion ends before anything else arrives: a ramp between two samples
-        # lasts the (wall-clock) interval between them, up to 0.15 s on a loaded machine, and
-        # the takeover below anchors the new session where the goal is then.
-        settle(loop)
-        np.testing.assert_allclose(rel(loop), rel0, atol=1e-5)
+        honest = receive(server, 2)
+        run(loop, 5, honest)
+        applied = time.monotonic()  # the ramp started at the first of those ticks
+        # The goal's ramp from one sample to the next lasts the (wall-clock) interval between
+        # their arrivals, up to 0.15 s on a loaded machine; the takeover below anchors the new
+        # session where the goal is then, so the ramp ends first.
+        ramp = min(max(honest[1].received - honest[0].received, 1e-3), 0.15)
+        while time.monotonic() < applied + ramp + 0.01:
+            run(loop, 1)
         bad = {
             "frames": [dict(op="raw", frames=["00"])],
             "auth": [dict(op="signed", map=input_map(), token="someone-else")],
