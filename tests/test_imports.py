@@ -323,3 +323,30 @@ def test_the_controller_imports_no_outer_layer():
     bad = paths_into(graph, control, lambda m: _under(m, *outer))
     report = "\n".join(" -> ".join(p) for p in bad)
     assert not bad, f"dualarm_qp.control imports an outer layer:\n{report}"
+
+
+# Below the tools, the modules that may import dualarm_qp.tools, and why: the package's own
+# entry points, the devices' ``python -m`` entry (the CLI parses their flags), and the scenario
+# export, which loads the file it wrote back through the scenario runner to check it.
+TOOLS_USERS = {
+    "dualarm_qp": "dq.Scenario, imported when asked for",
+    "dualarm_qp.__main__": "python -m dualarm_qp",
+    "dualarm_qp.teleop.devices.keyboard": "python -m ... keyboard",
+    "dualarm_qp.teleop.devices.spacemouse": "python -m ... spacemouse",
+    "dualarm_qp.sessions.export_scenario": "reads the exported file back",
+}
+
+
+def test_only_the_entry_points_below_the_tools_import_them():
+    """The library's layers (the model, control, plants, transport, teleop, sessions) import
+    dualarm_qp.tools only where TOOLS_USERS says why: a command's body lives in tools/."""
+    graph = import_graph()
+    users = {
+        m
+        for m, deps in graph.items()
+        if not _under(m, "dualarm_qp.tools", "dualarm_qp.web")
+        and any(_under(d, "dualarm_qp.tools") for d in deps)
+    }
+    assert users <= set(TOOLS_USERS), (
+        f"imports dualarm_qp.tools: {sorted(users - set(TOOLS_USERS))}"
+    )

@@ -29,8 +29,9 @@ from dualarm_qp.plants.kinematic import KinematicPlant
 from dualarm_qp.preset import load_system
 from dualarm_qp.sessions.reader import load_session
 from dualarm_qp.sessions.recorder import SessionRecorder
-from dualarm_qp.sessions.replay import replay, replay_plot
+from dualarm_qp.sessions.replay import replay
 from dualarm_qp.teleop import options as teleop
+from dualarm_qp.tools.replay import replay_plot
 
 DT = 0.002
 SECONDS = 12.0

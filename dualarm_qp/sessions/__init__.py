@@ -7,7 +7,8 @@
 - [`reader`][dualarm_qp.sessions.reader]: the session reader
   ([`Session`][dualarm_qp.sessions.reader.Session], every byte checked);
 - [`replay`][dualarm_qp.sessions.replay]: re-run a session through the controller that drove it;
-- [`export`][dualarm_qp.sessions.export]: the ``export`` command, and
-  [`export_scenario`][dualarm_qp.sessions.export_scenario] and
+- [`export_scenario`][dualarm_qp.sessions.export_scenario] and
   [`export_mcap`][dualarm_qp.sessions.export_mcap]: a session as a scenario file or an MCAP file.
+
+The ``replay`` and ``export`` commands are in [`dualarm_qp.tools`][dualarm_qp.tools].
 """

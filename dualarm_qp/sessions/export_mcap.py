@@ -1,7 +1,7 @@
 """Session export as MCAP: a session to look at, in Foxglove.
 
 ``dualarm-qp export SESSION --mcap OUT.mcap [--rate HZ]``
-(the command: [`dualarm_qp.sessions.export`][dualarm_qp.sessions.export])
+(the command: [`dualarm_qp.tools.export`][dualarm_qp.tools.export])
 
 [`export_mcap`][dualarm_qp.sessions.export_mcap.export_mcap] writes one file Foxglove opens,
 JSON-encoded messages with JSON schemas. Channels: ``/joint_states`` (q and v with their names, the

@@ -1,7 +1,7 @@
 """Session export as a scenario: a demonstration becomes a regression test.
 
 ``dualarm-qp export SESSION --scenario OUT.toml [--tolerance TOL]``
-(the command: [`dualarm_qp.sessions.export`][dualarm_qp.sessions.export])
+(the command: [`dualarm_qp.tools.export`][dualarm_qp.tools.export])
 
 [`export_scenario`][dualarm_qp.sessions.export_scenario.export_scenario]: the targets the recorded
 controller tracked, tick by tick (the operator's goals after the speed cap: what the pose tasks

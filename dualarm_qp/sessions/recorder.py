@@ -19,7 +19,7 @@ What it writes, and why a directory of checksummed chunks:
 [`dualarm_qp.sessions.format`][dualarm_qp.sessions.format] (the meta the caller gives is described
 there too). [`load_session`][dualarm_qp.sessions.reader.load_session] reads a session back,
 [`dualarm_qp.sessions.replay`][dualarm_qp.sessions.replay] re-runs it against any plant, and
-[`dualarm_qp.sessions.export`][dualarm_qp.sessions.export] turns it into a scenario or an MCAP file.
+[`dualarm_qp.tools.export`][dualarm_qp.tools.export] turns it into a scenario or an MCAP file.
 
 The control thread never writes:
 [`SessionRecorder.tick`][dualarm_qp.sessions.recorder.SessionRecorder.tick] copies a few vectors

@@ -1,5 +1,6 @@
 """The headless teleoperation loop: devices in over the input stream, the teleop controller,
-a plant, at a fixed rate. ``dualarm-qp teleop`` runs it.
+a plant, at a fixed rate. ``dualarm-qp teleop`` runs it
+([`dualarm_qp.tools.teleop`][dualarm_qp.tools.teleop]).
 
 Every tick (``dt = 1 / rate``; 1 kHz by default)::
 
@@ -55,10 +56,8 @@ line says ``rec STOPPED``, its summary has the recorder's ``summary()`` under ``
 from __future__ import annotations
 
 import gc
-import json
 import math
 import signal
-import sys
 import threading
 import time
 from collections.abc import Callable
@@ -67,34 +66,21 @@ from typing import Any
 import numpy as np
 
 from dualarm_qp.control.tick_status import TickWindow
-from dualarm_qp.errors import BindError, DualArmError, printable
+from dualarm_qp.errors import DualArmError, printable
 from dualarm_qp.teleop.arbiter import (
     InputArbiter,
     available_targets,
     controller_goals,
     speed_limits,
 )
-from dualarm_qp.teleop.input_server import DEFAULT_MAX_AGE, MAX_AGE_RANGE, InputServer, LatencyStats
+from dualarm_qp.teleop.input_server import DEFAULT_MAX_AGE, InputServer, LatencyStats
 from dualarm_qp.teleop.messages import (
     DEFAULT_INPUT_PORT,
-    STALE_FLAG_RANGE,
     InputMessage,
-    check_range,
 )
 from dualarm_qp.teleop.options import TeleopOptions, apply_options, build_controller, session_meta
-from dualarm_qp.transport import protocol as proto
 
 STATUS_PERIOD = 1.0  # s between status lines and "latency" events
-
-
-def remote_warning(host: str, port: int) -> str | None:
-    """The one-line warning for an input stream bound off loopback (None on loopback)."""
-    if proto.is_loopback(host):
-        return None
-    return (
-        f"warning: the input stream listens on {host}:{port}, not loopback: anyone who can reach "
-        f"that port and holds the token can move the robot"
-    )
 
 
 class TeleopLoop:
@@ -481,11 +467,6 @@ class TeleopLoop:
         self.close()
 
 
-def _local_address(host: str) -> str:
-    """An address this machine's own clients reach a server bound at ``host`` on."""
-    return "127.0.0.1" if host.strip("[]") in ("*", "0.0.0.0", "::", "") else host
-
-
 def _session_recorder(record_dir, meta: dict):
     try:
         from dualarm_qp.sessions.recorder import SessionRecorder
@@ -495,82 +476,3 @@ def _session_recorder(record_dir, meta: dict):
             f"which this installation lacks ({exc})"
         ) from None
     return SessionRecorder(record_dir, meta=meta)
-
-
-# -- the command line ---------------------------------------------------------------------------
-def main(args) -> int:
-    """``dualarm-qp teleop`` (the options: ``dualarm-qp teleop --help``)."""
-    from dualarm_qp.tools.cli import plant_options
-
-    if args.duration is not None and not (math.isfinite(args.duration) and args.duration > 0):
-        raise DualArmError(f"argument '--duration' must be a positive number of s: {args.duration}")
-    check_range(args.stale, "argument '--stale'", STALE_FLAG_RANGE)
-    max_age = getattr(args, "max_age", DEFAULT_MAX_AGE)
-    if max_age is not None:
-        check_range(max_age, "argument '--max-age'", MAX_AGE_RANGE)
-    token = proto.resolve_token(args.token, "argument '--token'")
-    proto.require_token_off_loopback(args.input_host, token, "argument '--input-host'", "--token")
-    keyboard = None
-    if args.keyboard and not sys.stdin.isatty():
-        raise DualArmError("argument '--keyboard': stdin is not a terminal")
-    try:
-        loop = TeleopLoop(
-            system=args.system,
-            base=args.base,
-            rate=args.rate,
-            plant=args.plant or "kinematic",
-            plant_options=plant_options(args.plant_option),
-            input_host=args.input_host,
-            input_port=args.input_port,
-            token=args.token,
-            stale=args.stale,
-            max_age=max_age,
-            record_dir=args.record,
-        )
-    except BindError as exc:
-        # Named by the flags the user typed, not by the library's argument.
-        raise DualArmError(
-            str(exc).replace("argument 'port'", "arguments '--input-host' and '--input-port'", 1)
-        ) from None
-    # Said once the stream is bound: before, a warning for an address this machine does not
-    # have only preceded the error.
-    warning = remote_warning(args.input_host, loop.server.port)
-    if warning:
-        print(warning, file=sys.stderr, flush=True)
-    print(
-        f"teleop: {loop.system.name} (bases {', '.join(loop.system.base_types)}) at "
-        f"{loop.rate:g} Hz, plant {loop.plant.describe()}; input on {loop.endpoint} "
-        f"(targets: {', '.join(loop.targets)}); Ctrl-C stops",
-        flush=True,
-    )
-    if loop.recorder is not None and hasattr(loop.recorder, "directory"):
-        print(f"teleop: recording into {loop.recorder.directory}", flush=True)
-    try:
-        if args.keyboard:
-            from dualarm_qp.teleop.devices.keyboard import start_in_thread
-
-            keyboard = start_in_thread(
-                host=_local_address(args.input_host),
-                port=loop.server.port,
-                token=args.token,
-                targets=loop.targets,
-                on_quit=loop.stop,
-            )
-        summary = loop.run(args.duration)
-    finally:
-        loop.close()
-        if keyboard is not None:
-            keyboard.stop()
-    print("summary: " + json.dumps(summary), flush=True)
-    rec = summary.get("recording") or {}
-    if rec.get("error"):
-        print(
-            f"teleop: the recording stopped early ({rec['error']}); the "
-            f"{rec['chunks_written']} chunks written ({rec['ticks_written']} ticks) load",
-            file=sys.stderr,
-            flush=True,
-        )
-        return 1
-    if loop.recorder is not None and hasattr(loop.recorder, "directory"):
-        print(f"teleop: session recorded in {loop.recorder.directory}", flush=True)
-    return 0

@@ -226,7 +226,7 @@ def _teleop_arguments(add) -> None:
         metavar="DIR",
         help="record the session into DIR (default: no recording)",
     )
-    p.set_defaults(module="dualarm_qp.teleop.loop")
+    p.set_defaults(module="dualarm_qp.tools.teleop")
 
     p = add("device", "run a device adapter that sends to a teleop input stream")
     sub = p.add_subparsers(dest="device_kind", required=True, metavar="{keyboard,spacemouse}")
@@ -351,11 +351,11 @@ def _replay_parser(add) -> None:
         help="exit 1 if max |v_replay - v_recorded| exceeds this (default: no check)",
     )
     _skip_corrupt_argument(p)
-    p.set_defaults(module="dualarm_qp.sessions.replay")
+    p.set_defaults(module="dualarm_qp.tools.replay")
 
 
 def _export_parser(add) -> None:
-    """``dualarm-qp export`` (dualarm_qp.sessions.export)."""
+    """``dualarm-qp export`` (dualarm_qp.tools.export)."""
     p = add("export", "turn a recorded session into a scenario file or an MCAP file (Foxglove)")
     p.add_argument("session", help="a session directory (recorded with --record)")
     p.add_argument(
@@ -381,7 +381,7 @@ def _export_parser(add) -> None:
         help="scenario: the most the waypoints may leave the recorded targets, in m and rad",
     )
     _skip_corrupt_argument(p)
-    p.set_defaults(module="dualarm_qp.sessions.export")
+    p.set_defaults(module="dualarm_qp.tools.export")
 
 
 def build_parser() -> argparse.ArgumentParser:

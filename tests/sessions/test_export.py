@@ -1,4 +1,4 @@
-"""The export command (dualarm_qp.sessions.export, ``dualarm-qp export``): what it writes
+"""The export command (dualarm_qp.tools.export, ``dualarm-qp export``): what it writes
 plays with ``dualarm-qp run``; its errors are one line each."""
 
 from __future__ import annotations

@@ -21,8 +21,9 @@ import pytest
 from dualarm_qp.control.controller import HOLD_TICKS
 from dualarm_qp.errors import DualArmError
 from dualarm_qp.teleop.input_client import InputClient
-from dualarm_qp.teleop.loop import TeleopLoop, remote_warning
+from dualarm_qp.teleop.loop import TeleopLoop
 from dualarm_qp.teleop.options import TeleopOptions
+from dualarm_qp.tools.teleop import remote_warning
 from dualarm_qp.transport import protocol as proto
 
 pytestmark = pytest.mark.timeout(300)

@@ -1,9 +1,10 @@
-"""Session export: a demonstration as a scenario (a regression test), or as MCAP (to look at).
+"""``dualarm-qp export``: a recorded session as a scenario (a regression test), or as MCAP (to
+look at).
 
 ``dualarm-qp export SESSION [--scenario OUT.toml] [--mcap OUT.mcap] [--rate HZ]
 [--tolerance TOL] [--skip-corrupt]``
 
-This module is the command ([`main`][dualarm_qp.sessions.export.main]); each format has its own
+This module is the command ([`main`][dualarm_qp.tools.export.main]); each format has its own
 module:
 
 - [`dualarm_qp.sessions.export_scenario`][dualarm_qp.sessions.export_scenario]
@@ -30,7 +31,7 @@ from dualarm_qp.sessions.reader import load_session
 
 def main(args: argparse.Namespace) -> int:
     """``dualarm-qp export``: load the session, print what it holds, write the files asked for
-    (see [the module docstring][dualarm_qp.sessions.export]); 0 on success."""
+    (see [the module docstring][dualarm_qp.tools.export]); 0 on success."""
     if not args.scenario and not args.mcap:
         raise DualArmError("export: nothing to write; give --scenario OUT.toml and/or --mcap OUT")
     session = load_session(args.session, skip_corrupt=args.skip_corrupt)
