@@ -35,6 +35,7 @@ from dualarm_qp.tools.scenario_file import (
     ControllerOptions,
     ScenarioFile,
     Variant,
+    gripper_command,
 )
 
 STATUSES = (
@@ -77,6 +78,11 @@ class TickLog:
     # (N,) m, the closest collision pair's distance (inf: none within reach, or no avoidance)
     min_distance: np.ndarray = field(default_factory=lambda: np.zeros(0))
     security_distance: float = math.nan  # m, the collision limit's d_s (NaN: no avoidance)
+    # (N, 2) the grippers (A, B), 0 open .. 1 closed, NaN for an arm without one: the command
+    # the controller sent the plant (ctrl.last.gripper_command) and the plant's measured value
+    # (plant.read_gripper(), NaN where the plant measures none), both at t
+    gripper_command: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
+    gripper_value: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
 
     def save(self, path: str | Path) -> None:
         """Write the log to ``path`` as a compressed ``.npz`` (with ``statuses``, the names of
@@ -225,6 +231,11 @@ class Scenario(ScenarioFile):
         nv = system.nv
         kin = ctrl.kin
         imposed_now: dict[int, float] = {}
+        channels = [
+            (arm, segs, ctrl.grippers.motions[i].gripper.start)
+            for i, (arm, segs) in enumerate(zip("ab", self.gripper_segments, strict=True))
+            if segs
+        ]
         for k in range(n):
             t = k * dt
             q, v_meas, _ = plant.read()
@@ -239,6 +250,8 @@ class Scenario(ScenarioFile):
             for i, val in new.items():
                 ctrl.set_joint_velocity(i, val)
             imposed_now = new
+            for arm, segs, initial in channels:
+                ctrl.set_gripper(arm, gripper_command(segs, t, initial))
             if plant.fault is None:
                 v = ctrl.step(q)
             else:
@@ -272,7 +285,10 @@ class Scenario(ScenarioFile):
             log.saturations[k] = plant.saturations
             if plant.internal_wrench is not None:
                 log.internal_wrench[k] = plant.internal_wrench
+            log.gripper_command[k] = info.gripper_command
+            log.gripper_value[k] = plant.read_gripper()
             plant.send(v)
+            plant.send_gripper(info.gripper_command)
             plant.advance(dt)
             if progress is not None and (k % 100 == 0 or k == n - 1):
                 progress(var.name, k + 1, n)
@@ -319,6 +335,8 @@ def _empty_log(n, nq, nv, names, vlo, vhi) -> TickLog:
         saturations=np.zeros(n, dtype=np.int64),
         internal_wrench=np.full((n, 6), np.nan),
         min_distance=np.full(n, np.inf),
+        gripper_command=np.full((n, 2), np.nan),
+        gripper_value=np.full((n, 2), np.nan),
     )
 
 

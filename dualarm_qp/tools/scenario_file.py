@@ -68,6 +68,15 @@ naming the file, the key and what was expected. The format (every key optional u
     [[spin]]                        # impose a joint speed, as the paper spins A's joint six
     joint = "A.joint6"; rev_s = 3.0; start = 0.0; end = 10.0; ramp_in = 1.0
 
+    [[gripper_a.segments]]          # A's gripper command (0 open .. 1 closed); B: gripper_b
+    type = "close"                  # open | close | to (then value = 0.5)
+    start = 2.0; end = 2.5          # s: the command moves linearly from the one held before to
+                                    # the segment's over [start, end], then is held; before the
+                                    # first segment it is the preset's gripper start. Segments
+                                    # are in time order and do not overlap; the controller still
+                                    # limits the fingers to the gripper's speed. An arm whose
+                                    # preset has no gripper table cannot have segments.
+
     [[variant]]                     # optional: run the scenario once per variant
     name = "with_psi"
     controller = { form = "exact" } # merged over [controller]
@@ -217,6 +226,34 @@ class ControllerOptions:
         )
 
 
+@dataclass(frozen=True)
+class GripperSegment:
+    """One gripper segment: over [start, end] (s) the command moves linearly from the one held
+    before to ``value`` (0 open .. 1 closed), then stays there."""
+
+    kind: str  # open | close | to
+    start: float
+    end: float
+    value: float
+
+
+GRIPPER_TYPES = ("open", "close", "to")
+
+
+def gripper_command(segments: list[GripperSegment], t: float, initial: float) -> float:
+    """The command of a gripper channel at time ``t``: ``initial`` before its first segment,
+    a linear ramp inside a segment, held between and after them."""
+    held = initial
+    for s in segments:
+        if t < s.start:
+            break
+        if t >= s.end:
+            held = s.value
+            continue
+        return held + (s.value - held) * (t - s.start) / (s.end - s.start)
+    return held
+
+
 @dataclass
 class Variant:
     name: str
@@ -265,6 +302,8 @@ class ScenarioFile:
     plant: str = "kinematic"  # kinematic | mujoco | network (dualarm_qp.plants.registry)
     plant_options: dict = field(default_factory=dict)
     held_object: dict | None = None  # {"mass", "size"}: a box both hands hold (mujoco)
+    # Per arm (A, B), the gripper segments ([[gripper_a.segments]]); empty: never commanded.
+    gripper_segments: tuple[list[GripperSegment], list[GripperSegment]] = ([], [])
 
     @classmethod
     def load(cls: type[_F], path: str | Path) -> _F:
@@ -610,6 +649,11 @@ def _read(path: str | Path) -> dict[str, Any]:
                 file, "object", f'a held object needs plant = "mujoco", not {plant!r}'
             )
 
+    gripper_segments = tuple(
+        _gripper_channel(top, f"gripper_{arm}", robot, duration)
+        for arm, robot in (("a", system.robot_a), ("b", system.robot_b))
+    )
+
     spins = []
     for sr in top.tables("spin"):
         joint = sr.string("joint", required=True)
@@ -646,7 +690,44 @@ def _read(path: str | Path) -> dict[str, Any]:
         plant=plant,
         plant_options=plant_options,
         held_object=held,
+        gripper_segments=gripper_segments,
     )
+
+
+def _gripper_channel(top: _Reader, key: str, robot, duration: float) -> list[GripperSegment]:
+    """The segments of ``[[gripper_a.segments]]`` / ``[[gripper_b.segments]]``."""
+    ch = top.sub(key)
+    if ch is None:
+        return []
+    arm = key[-1].upper()
+    if getattr(robot, "gripper", None) is None:
+        raise ch.error(
+            None,
+            f"arm {arm} has no gripper (its preset has no gripper table); expected no "
+            f"[[{key}.segments]]",
+        )
+    segments: list[GripperSegment] = []
+    for sr in ch.tables("segments"):
+        kind = sr.string("type", required=True, choices=GRIPPER_TYPES)
+        start, end = _window(sr, duration)
+        if kind == "to":
+            value = sr.number("value", required=True)
+            if not 0.0 <= value <= 1.0:
+                raise sr.error(
+                    "value", f"expected a number in [0, 1] (0 open, 1 closed), got {value}"
+                )
+        else:
+            value = 1.0 if kind == "close" else 0.0
+        sr.done()
+        if segments and start < segments[-1].end - 1e-12:
+            raise sr.error(
+                "start",
+                f"expected segments in time order, not overlapping: start >= the previous "
+                f"segment's end ({segments[-1].end}), got {start}",
+            )
+        segments.append(GripperSegment(kind, start, end, value))
+    ch.done()
+    return segments
 
 
 def _merge(a: dict, b: dict) -> dict:
