@@ -114,3 +114,107 @@ def test_segments_for_an_arm_without_a_gripper(tmp_path):
     with pytest.raises(ConfigError) as exc:
         Scenario.load(write(tmp_path, text))
     assert exc.value.key == "gripper_a" and "no gripper" in str(exc.value)
+
+
+# -- MuJoCo fingers (dualarm_qp.plants.mujoco) -----------------------------------------------------
+def _mujoco():
+    pytest.importorskip("mujoco", reason="the MuJoCo plant needs the sim extra (mujoco)")
+    from dualarm_qp.plants.mujoco import MujocoPlant
+
+    return MujocoPlant
+
+
+def test_mujoco_fingers_are_force_limited_servos_and_measured():
+    import dualarm_qp as dq
+
+    MujocoPlant = _mujoco()
+    system = dq.load_system(base="fixed")
+    bare = MujocoPlant(system, dt=1e-3)
+    plant = MujocoPlant(system, dt=1e-3, fingers=True)
+    assert not bare.fingers and plant.model.nv == bare.model.nv + 4  # two fingers per hand
+    m = plant.model
+    fingers = [i for i in range(m.nu) if m.actuator(i).name.endswith("/finger")]
+    assert len(fingers) == 4
+    for i in fingers:
+        assert m.actuator_forcelimited[i] and np.allclose(m.actuator_forcerange[i], [-70, 70])
+    plant.send(np.zeros(system.nv))
+    plant.send_gripper([1.0, np.nan])
+    values = []
+    for _ in range(700):
+        plant.advance(1e-3)
+        values.append(plant.read_gripper())
+    values = np.array(values)
+    # The value moves at the gripper's speed (2 /s), the servo a few ms behind it; B's stays open.
+    assert 0.45 < values[249, 0] < 0.5 and values[-1, 0] > 0.999
+    assert np.all(values[:, 1] < 1e-6)
+    q, _, _ = plant.read()
+    assert np.abs(q - system.neutral()).max() < 1e-6  # the arm did not feel its fingers move
+    # Without simulated fingers the plant's fingers are ideal, as the kinematic plant's.
+    bare.send_gripper([1.0, np.nan])
+    for _ in range(250):
+        bare.advance(1e-3)
+    assert bare.read_gripper()[0] == pytest.approx(0.5)
+
+
+def test_a_cube_lifted_by_friction_alone():
+    """A's fingers close on a 5 cm, 0.1 kg cube on a table and the arm lifts it 10 cm: the cube
+    rises with the hand and hardly moves in it; the fingers stop on its faces (25 mm each)."""
+    import mujoco
+    import pinocchio as pin
+
+    import dualarm_qp as dq
+    from dualarm_qp.tools.scenario_file import ControllerOptions
+
+    MujocoPlant = _mujoco()
+    system = dq.load_system(base="fixed")
+    q0, dt = system.neutral(), 1e-3
+    T = system.reference_pose(q0)
+    centre = T.translation + T.rotation @ np.array([0.0, 0.0, 0.05])  # between the pads
+    cube = {"name": "cube", "size": [0.05] * 3, "mass": 0.1, "position": list(centre)}
+    table = {"size": [0.4, 0.6, 0.04], "position": [centre[0], 0.0, centre[2] - 0.025]}
+    plant = MujocoPlant(system, dt=dt, objects=[cube], table=table)
+    assert plant.fingers  # objects: the fingers are simulated
+    ctrl = ControllerOptions().build(system, dt, with_reference=True)
+    ctrl.set_relative_target(system.relative_pose(q0))
+    ctrl.set_gripper("a", 1.0)
+    body = mujoco.mj_name2id(plant.model, mujoco.mjtObj.mjOBJ_BODY, "box/cube")
+    slip = []
+    for k in range(3500):
+        t = k * dt
+        lift = 0.1 * min(1.0, max(0.0, t - 1.0) / 2.0)
+        ctrl.set_reference_target(pin.SE3(T.rotation, T.translation + np.array([0.0, 0.0, lift])))
+        q, _, _ = plant.read()
+        plant.send(ctrl.step(q))
+        plant.send_gripper(ctrl.last.gripper_command)
+        plant.advance(dt)
+        if t >= 1.0:
+            hand = system.reference_pose(plant.read()[0])
+            slip.append(hand.actInv(plant.data.xpos[body].copy()))
+    assert plant.fault is None
+    z = plant.data.xpos[body][2]
+    assert z - centre[2] > 0.095, z - centre[2]
+    slip = np.array(slip)
+    assert np.abs(slip - slip[0]).max() < 1e-3
+    assert plant.read_gripper()[0] == pytest.approx(0.375, abs=0.01)  # (40 - 25) / 40 mm
+
+
+@pytest.mark.parametrize(
+    "option, value, match",
+    [
+        ("fingers", "yes", "fingers"),
+        ("objects", [{"name": "c", "colour": 1}], "colour"),
+        ("objects", [{"mass": -1.0}], r"objects\[0\].mass"),
+        ("objects", [{"size": [0.05, 0.05]}], r"objects\[0\].size"),
+        ("objects", [{"name": "no spaces"}], r"objects\[0\].name"),
+        ("objects", [{"position": [0, 0, float("nan")]}], r"objects\[0\].position"),
+        ("table", {"height": 1.0}, "table"),
+        ("table", {"size": [0.1, -0.1, 0.1]}, "table.size"),
+    ],
+)
+def test_bad_object_options_are_named(option, value, match):
+    import dualarm_qp as dq
+    from dualarm_qp.errors import DualArmError
+
+    MujocoPlant = _mujoco()
+    with pytest.raises(DualArmError, match=match):
+        MujocoPlant(dq.load_system(base="fixed"), dt=1e-3, **{option: value})

@@ -11,7 +11,8 @@ with two arms): the chain the preset controls, every other joint locked at its p
 folded into its parent body's inertia (``buildReducedModel``), re-rooted at ``root_link``.
 MuJoCo's own URDF importer would read the same file, but it cannot lock joints at non-zero
 values, re-root a tree or share a trunk between two chains, and it wants every mesh loadable
-(DAE is not). Contacts are off in this plant, so no mesh is needed at all: every preset works,
+(DAE is not). Contacts are off in this plant (unless it has objects: below), so no mesh is
+needed at all: every preset works,
 DAE meshes included (the bundled UR5 pair, panda_ur5_omni, tiago_pair, mobile_bimanual,
 tiago_dual, pr2, baxter). A body without an inertial gets MuJoCo's minimum mass.
 
@@ -68,6 +69,16 @@ box; the rest, ``w_int = (w_A - w_B) / 2``, squeezes or twists it without moving
 tick, ``[f (N); tau (N m)]`` in the box's frame. The box's weight is carried by the arms'
 servos (no payload in the gravity compensation), as it would be on a robot that was not told
 about the box.
+
+**Fingers and objects.** ``objects=[{name, size, mass, position, yaw, friction}]`` adds free
+boxes (bodies ``box/<name>``, placed at each reset), ``table={size, position, friction}`` a
+static box whose top face is centred at ``position``; with objects, contacts are on. The finger
+joints of each arm with a gripper are simulated when there are objects (or ``fingers=True``):
+each its own body with its URDF inertia, a position servo toward the gripper's moving value
+(rate-limited to its ``speed``; :meth:`send_gripper`) with its force clipped at the gripper's
+``force``, and pads from the finger links' URDF boxes with friction contacts (the parameters
+and why: :mod:`dualarm_qp.plants.mujoco_model`, docs/plants.md). :meth:`read_gripper` is the
+measured finger position as 0 open .. 1 closed.
 """
 
 from __future__ import annotations
@@ -79,13 +90,20 @@ import numpy as np
 import pinocchio as pin
 
 from dualarm_qp.errors import DualArmError
+from dualarm_qp.gripper import GripperPair
 from dualarm_qp.plants.mujoco_model import (
+    WORLD_BITS,
     add_base,
+    add_box,
     add_object,
+    add_pads,
+    add_table,
     add_tree,
     arm_joints,
+    link_boxes,
     quat,
     tree_model,
+    yaw_quat,
 )
 from dualarm_qp.plants.plant import GRASP_STIFFNESS, GRASPS, Plant
 
@@ -158,6 +176,9 @@ class MujocoPlant(Plant):
         unlimited_joints: list[str] | tuple[str, ...] = (),
         joint_limits: bool = True,
         effort_scale: float = 1.0,
+        fingers: bool | None = None,
+        objects: list[dict] | tuple[dict, ...] = (),
+        table: dict | None = None,
     ):
         _require_mujoco()
         super().__init__(system)
@@ -196,6 +217,16 @@ class MujocoPlant(Plant):
             raise DualArmError(
                 f"argument 'joint_limits' must be true or false, got {joint_limits!r}"
             )
+        self.objects = [_check_box(f"objects[{k}]", o) for k, o in enumerate(objects)]
+        self.table = None if table is None else _check_table(table)
+        if fingers is not None and not isinstance(fingers, bool):
+            raise DualArmError(f"argument 'fingers' must be true, false or None, got {fingers!r}")
+        # Simulated fingers cost four DOFs per pair of hands (about 15 % of a tick); they are
+        # built when there is something to grasp, or when asked for.
+        self.fingers = bool(self.objects) if fingers is None else fingers
+        # The fingers' commands, moved at each gripper's speed as the kinematic plant moves its
+        # own (dualarm_qp.gripper); the servos track the joint values of the moving value.
+        self.gripper = GripperPair(system)
         self._build(gravity, list(unlimited_joints), joint_limits)
         self.t = 0.0
         self.lateral_slip = np.zeros(len(self._bases))  # m/s, diff-drive bases (else 0)
@@ -212,15 +243,27 @@ class MujocoPlant(Plant):
         opt.gravity = [0.0, 0.0, -9.81 if gravity else 0.0]
         # No contacts (module docstring); no silent reset to qpos0 when the physics blows up:
         # that is a fault to report (advance()), not a state to hand the controller.
-        opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_CONTACT)
+        contacts = bool(self.objects)
+        if not contacts:
+            opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_CONTACT)
+        else:
+            # Elliptic friction cones with a high impedance ratio: the MuJoCo documentation's
+            # recipe against the slow creep of an object held by friction.
+            opt.cone = mujoco.mjtCone.mjCONE_ELLIPTIC
+            opt.impratio = 10.0
         opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_AUTORESET)
         opt.jacobian = mujoco.mjtJacobian.mjJAC_DENSE
         spec.compiler.degree = False  # joint ranges in radians, as the URDF
         spec.compiler.boundmass = 1e-4
         spec.compiler.boundinertia = 1e-8
-        spec.worldbody.add_geom(
+        ground = spec.worldbody.add_geom(
             type=mujoco.mjtGeom.mjGEOM_PLANE, size=[10.0, 10.0, 0.05], rgba=[0.8, 0.8, 0.8, 1]
         )
+        ground.contype, ground.conaffinity = WORLD_BITS
+        if self.table is not None:
+            add_table(spec, self.table)
+        for o in self.objects:
+            add_box(spec, o)
         ra, rb = system.robot_a, system.robot_b
         trees = [("R", [ra, rb])] if system.one_robot else [("A", [ra]), ("B", [rb])]
         if system.one_robot and not np.allclose(ra.mount_H, rb.mount_H):
@@ -230,16 +273,30 @@ class MujocoPlant(Plant):
         bases = [(ra.base, system.q_base_a, system.v_base_a)]
         if not system.one_robot:
             bases.append((rb.base, system.q_base_b, system.v_base_b))
+        # Per arm with a gripper: (arm index, gripper, MuJoCo names of its finger joints).
+        self._fingers: list[tuple[int, object, list[str]]] = []
         for (prefix, chains), (base, qs, vs) in zip(trees, bases, strict=True):
             root = add_base(spec, prefix, base, chains[0].mount, self.base_mass)
-            model = tree_model(chains)
+            hands = [c.gripper for c in chains if c.gripper is not None and self.fingers]
+            model = tree_model(chains, [j for g in hands for j in g.all_joints])
             bodies = add_tree(spec, root, prefix, model, self.effort_scale, self.armature)
-            for c, chain in zip(("A", "B"), (ra, rb), strict=True):
+            for i, (c, chain) in enumerate(zip(("A", "B"), (ra, rb), strict=True)):
                 if chain not in chains:
                     continue
-                fid = model.getFrameId(chain.ee_frame) if len(chains) > 1 else chain.ee_id
+                fid = chain.ee_id if model is chain.model else model.getFrameId(chain.ee_frame)
                 f = model.frames[fid]
                 self._ee_sites.append((c, bodies[f.parentJoint], f.placement))
+                g = chain.gripper
+                if g is None or not self.fingers:
+                    continue
+                names = [f"{prefix}/{j}" for j in g.all_joints]
+                urdf = chain.source
+                for j, name in zip(g.all_joints, names, strict=True):
+                    joint = spec.joint(name)
+                    joint.actfrclimited = mujoco.mjtLimited.mjLIMITED_TRUE
+                    joint.actfrcrange = [-g.force, g.force]
+                    add_pads(spec, name, link_boxes(urdf, urdf.joints[j].child))
+                self._fingers.append((i, g, names))
             self._bases.append((prefix, base, qs, vs))
         self._arm_joints = arm_joints(system, self.effort_scale)
         names = system.velocity_names
@@ -286,6 +343,23 @@ class MujocoPlant(Plant):
             dadr = np.array([m.jnt_dofadr[jid(f"{prefix}/base_{a}")] for a in "x y yaw".split()])
             acts = np.array([aid(f"{prefix}/base_{a}") for a in ("forward", "lateral", "yaw")])
             self._base_idx.append((qadr, dadr, acts))
+        self._box_qadr_list = [m.jnt_qposadr[jid(f"box/{o['name']}")] for o in self.objects]
+        # Per gripper: (arm index, gripper, qpos addresses of its joints (listed, then the
+        # followers), its servos, the open and closed values of every joint in that order).
+        self._finger_idx = []
+        for i, g, names in self._fingers:
+            q_open = np.array(list(g.joint_values(0.0).values()))
+            q_closed = np.array(list(g.joint_values(1.0).values()))
+            self._finger_idx.append(
+                (
+                    i,
+                    g,
+                    np.array([m.jnt_qposadr[jid(n)] for n in names], int),
+                    np.array([aid(n + "/finger") for n in names], int),
+                    q_open,
+                    q_closed,
+                )
+            )
         if self.held is not None:
             self._box_body = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "object")
             self._box_qadr = m.jnt_qposadr[jid("object")]
@@ -319,6 +393,18 @@ class MujocoPlant(Plant):
             vel = spec.add_actuator(name=name + "/vel", target=name)
             vel.trntype = mujoco.mjtTrn.mjTRN_JOINT
             vel.set_to_velocity(kv=kv)
+        # Finger servos: position loops at the arms' bandwidth on the finger's own inertia, their
+        # force clipped at the gripper's force limit: the grip force on an object the fingers
+        # close on is kp times the gap to the closed value, at most ``force``.
+        for _, g, names in self._fingers:
+            for name in names:
+                dof = m.jnt_dofadr[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, name)]
+                Mii = M[dof, dof]
+                a = spec.add_actuator(name=name + "/finger", target=name)
+                a.trntype = mujoco.mjtTrn.mjTRN_JOINT
+                a.set_to_position(kp=Mii * w * w, kv=2.0 * self.damping_ratio * Mii * w)
+                a.forcelimited = mujoco.mjtLimited.mjLIMITED_TRUE
+                a.forcerange = [-g.force, g.force]
         wb = 2.0 * math.pi * self.base_servo_hz
         self._base_gain = []
         for prefix, base, _, _ in self._bases:
@@ -353,6 +439,34 @@ class MujocoPlant(Plant):
         for (_, _, qs, _), idx in zip(self._bases, self._base_idx, strict=True):
             if idx is not None:
                 d.qpos[idx[0]] = q[qs]
+        for i, _, qadr, _, q_open, q_closed in self._finger_idx:
+            d.qpos[qadr] = q_open + self.gripper.value[i] * (q_closed - q_open)
+
+    def _command_fingers(self) -> None:
+        """Each finger servo's target: the joint values at the gripper's moving value."""
+        d = self.data
+        for i, _, _, acts, q_open, q_closed in self._finger_idx:
+            d.ctrl[acts] = q_open + self.gripper.value[i] * (q_closed - q_open)
+
+    def send_gripper(self, command) -> None:
+        """The gripper commands (A, B), 0 open .. 1 closed, NaN: leave that arm's as it is
+        (:meth:`dualarm_qp.gripper.GripperPair.set_all`); :meth:`advance` moves each command's
+        value at the gripper's speed and the finger servos follow it."""
+        self.gripper.set_all(command)
+
+    def read_gripper(self) -> np.ndarray:
+        """The measured finger positions as gripper values (A, B): each gripper's listed joints'
+        mean position mapped onto 0 open .. 1 closed, clipped into [0, 1]; NaN for an arm
+        without a gripper. On an object, the value where the fingers stopped."""
+        if not self.fingers:
+            return self.gripper.value.copy()  # ideal fingers, as the kinematic plant's
+        out = np.full(2, np.nan)
+        d = self.data
+        for i, g, qadr, _, q_open, q_closed in self._finger_idx:
+            n = len(g.joints)
+            x = (d.qpos[qadr[:n]] - q_open[:n]) / (q_closed[:n] - q_open[:n])
+            out[i] = min(1.0, max(0.0, float(np.mean(x))))
+        return out
 
     def _get_state(self):
         d = self.data
@@ -369,13 +483,19 @@ class MujocoPlant(Plant):
             self._add_actuators(q)  # gains from the inertia at the first reset
         m, d = self.model, self.data
         mujoco.mj_resetData(m, d)
+        self.gripper.reset()
         self._set_qpos(q)
+        self._command_fingers()
         d.act[self._act_adr(self._pos_act)] = q[self._arm_q]  # q_cmd starts where q is
         self._base_cmd = [
             None if idx is None else q[qs].copy()
             for (_, _, qs, _), idx in zip(self._bases, self._base_idx, strict=True)
         ]
         self.v_cmd = np.zeros(self.system.nv)
+        for k, o in enumerate(self.objects):
+            a = self._box_qadr_list[k]
+            d.qpos[a : a + 3] = o["position"]
+            d.qpos[a + 3 : a + 7] = yaw_quat(o["yaw"])
         mujoco.mj_forward(m, d)
         if self.held is not None:
             self._place_object()
@@ -464,6 +584,10 @@ class MujocoPlant(Plant):
             )
         m, d = self.model, self.data
         self._command_bases()
+        # Fingers at rest on their command cost nothing here (the servo targets stand).
+        if any(mo is not None and mo.target != mo.value for mo in self.gripper.motions):
+            self.gripper.step(dt)
+            self._command_fingers()
         saturated = np.zeros(self._limited.size, bool)
         for _ in range(self.substeps):
             mujoco.mj_step(m, d)
@@ -478,6 +602,7 @@ class MujocoPlant(Plant):
             # Back to the last good configuration at rest, so read() stays finite.
             mujoco.mj_resetData(m, d)
             self._set_qpos(self._q)
+            self._command_fingers()
             d.act[self._act_adr(self._pos_act)] = self._q[self._arm_q]
             mujoco.mj_forward(m, d)
             self._v[:] = 0.0
@@ -533,6 +658,64 @@ class MujocoPlant(Plant):
         if self.held is not None:
             text += f", box {self.held['mass']:g} kg held"
         return text
+
+
+def _vec(name: str, value, n: int) -> np.ndarray:
+    try:
+        x = np.asarray(value, dtype=float)
+    except (TypeError, ValueError):
+        x = None
+    if x is None or x.shape != (n,) or not np.isfinite(x).all() or np.abs(x).max() > 1e3:
+        raise DualArmError(f"argument '{name}' must be {n} finite numbers (m), got {value!r}")
+    return x
+
+
+def _check_box(name: str, box) -> dict:
+    """A free box of ``objects``: name, size (m), mass (kg), position (m, its centre in the
+    world), yaw (rad), friction (sliding, against the pads)."""
+    if not isinstance(box, dict):
+        raise DualArmError(
+            f"argument '{name}' must be a table (name, size, mass, ...), got {box!r}"
+        )
+    keys = {"name", "size", "mass", "position", "yaw", "friction"}
+    unknown = set(box) - keys
+    if unknown:
+        raise DualArmError(
+            f"argument '{name}': unknown keys {sorted(unknown)}; expected {sorted(keys)}"
+        )
+    label = box.get("name", name.replace("[", "").replace("]", ""))
+    if not isinstance(label, str) or not label.isidentifier():
+        raise DualArmError(f"argument '{name}.name' must be an identifier, got {label!r}")
+    size = _vec(f"{name}.size", box.get("size", (0.05, 0.05, 0.05)), 3)
+    if (size <= 0).any():
+        raise DualArmError(f"argument '{name}.size' must be 3 positive lengths, got {size}")
+    return {
+        "name": label,
+        "size": size,
+        "mass": _positive(f"{name}.mass", box.get("mass", 0.1), 1e3),
+        "position": _vec(f"{name}.position", box.get("position", (0.0, 0.0, 0.0)), 3),
+        "yaw": float(_vec(f"{name}.yaw", [box.get("yaw", 0.0)], 1)[0]),
+        "friction": _positive(f"{name}.friction", box.get("friction", 1.0), 10.0),
+    }
+
+
+def _check_table(table) -> dict:
+    """The static table: size (m) and position (m, the centre of its top face)."""
+    if not isinstance(table, dict):
+        raise DualArmError(f"argument 'table' must be a table (size, position), got {table!r}")
+    unknown = set(table) - {"size", "position", "friction"}
+    if unknown:
+        raise DualArmError(
+            f"argument 'table': unknown keys {sorted(unknown)}; expected friction, position, size"
+        )
+    size = _vec("table.size", table.get("size", (0.6, 0.8, 0.04)), 3)
+    if (size <= 0).any():
+        raise DualArmError(f"argument 'table.size' must be 3 positive lengths, got {size}")
+    return {
+        "size": size,
+        "position": _vec("table.position", table.get("position", (0.6, 0.0, 0.4)), 3),
+        "friction": _positive("table.friction", table.get("friction", 0.5), 10.0),
+    }
 
 
 def _check_object(held):

@@ -25,16 +25,18 @@ except ImportError:  # pragma: no cover - the sim extra is optional
     mujoco = None
 
 
-def tree_model(chains) -> pin.Model:
-    """One Pinocchio model for the chains on one tree: a robot's arm model itself, or for one
-    robot with two arms the URDF with every joint locked that neither chain moves, re-rooted
-    like the chains (so their trunk is one set of bodies, each inertia counted once)."""
+def tree_model(chains, fingers=()) -> pin.Model:
+    """One Pinocchio model for the chains on one tree: a robot's arm model itself, or (for one
+    robot with two arms, or an arm with finger joints ``fingers``) the URDF with every joint
+    locked that neither a chain nor a finger moves, re-rooted like the chains (so a trunk is one
+    set of bodies, each inertia counted once, and a finger's mass is its own body's, not folded
+    into the wrist)."""
     r0 = chains[0]
-    if len(chains) == 1:
+    if len(chains) == 1 and not fingers:
         return r0.model
     from dualarm_qp.robot import _reduced, _reroot
 
-    keep = set().union(*(c.joint_names for c in chains))
+    keep = set().union(*(c.joint_names for c in chains)) | set(fingers)
     full = pin.buildModelFromXML(r0.source.kinematic_text())
     values = {}
     for c in chains:
@@ -51,6 +53,101 @@ def tree_model(chains) -> pin.Model:
     if r0.root_link != r0.source.root:
         _reroot(model, r0.T_root.inverse())
     return model
+
+
+# The finger pads' contact (docs/plants.md says why these numbers): rubber on a printed or
+# wooden part (sliding friction 1.0), torsional friction so that a cube held between two pads
+# does not spin about the grasp axis (condim 4), rolling friction off; a contact time constant
+# of 2 ms (four physics steps at 2 kHz, twice MuJoCo's stability floor of 2 h) with a hard
+# impedance, so that a 0.1 kg cube squeezed with tens of N sinks into the pad by well under a
+# millimetre.
+PAD_FRICTION = (1.0, 0.005, 0.0)
+PAD_CONDIM = 4
+PAD_SOLREF = (0.002, 1.0)
+PAD_SOLIMP = (0.95, 0.99, 0.001, 0.5, 2.0)
+# contype / conaffinity bits: fingers touch objects only (not each other, not the table);
+# objects, the table and the ground touch each other and the fingers.
+FINGER_BITS = (2, 0)
+WORLD_BITS = (1, 3)
+
+
+def link_boxes(urdf, link: str) -> list[tuple[pin.SE3, np.ndarray]]:
+    """The box primitives of ``link`` in its URDF (its collision boxes, else its visual ones),
+    as (placement in the link frame, full size): a finger's pads."""
+    import xml.etree.ElementTree as ET
+
+    root = ET.fromstring(urdf.kinematic_text())
+    node = next((e for e in root.findall("link") if e.get("name") == link), None)
+    if node is None:
+        return []
+    out = []
+    for tag in ("collision", "visual"):
+        for el in node.findall(tag):
+            box = el.find("geometry/box")
+            if box is None:
+                continue
+            size = np.array([float(x) for x in box.get("size", "0 0 0").split()])
+            origin = el.find("origin")
+            xyz = (
+                np.zeros(3)
+                if origin is None
+                else np.array([float(x) for x in origin.get("xyz", "0 0 0").split()])
+            )
+            rpy = (
+                np.zeros(3)
+                if origin is None
+                else np.array([float(x) for x in origin.get("rpy", "0 0 0").split()])
+            )
+            out.append((pin.SE3(pin.rpy.rpyToMatrix(*rpy), xyz), size))
+        if out:
+            break
+    return out
+
+
+def add_pads(spec, body_name: str, boxes) -> None:
+    """The finger's pads: its boxes as contact geoms on its MuJoCo body."""
+    body = spec.body(body_name)
+    for k, (M, size) in enumerate(boxes):
+        g = body.add_geom(name=f"{body_name}/pad{k}", type=mujoco.mjtGeom.mjGEOM_BOX)
+        g.size = 0.5 * size
+        g.pos = M.translation
+        g.quat = quat(M.rotation)
+        g.friction = list(PAD_FRICTION)
+        g.condim = PAD_CONDIM
+        g.solref = list(PAD_SOLREF)
+        g.solimp = list(PAD_SOLIMP)
+        g.contype, g.conaffinity = FINGER_BITS
+
+
+def add_table(spec, table: dict) -> None:
+    """A static box whose top face is centred at ``table["position"]`` (world)."""
+    sx, sy, sz = table["size"]
+    x, y, z = table["position"]
+    g = spec.worldbody.add_geom(name="table", type=mujoco.mjtGeom.mjGEOM_BOX)
+    g.size = [sx / 2, sy / 2, sz / 2]
+    g.pos = [x, y, z - sz / 2]
+    g.friction = [table["friction"], 0.005, 0.0]
+    g.contype, g.conaffinity = WORLD_BITS
+    g.rgba = [0.55, 0.4, 0.3, 1.0]
+
+
+def add_box(spec, box: dict) -> None:
+    """A free box (``box/<name>``, its free joint of the same name), placed by the plant's reset."""
+    sx, sy, sz = box["size"]
+    m = box["mass"]
+    body = spec.worldbody.add_body(name=f"box/{box['name']}")
+    body.add_freejoint(name=f"box/{box['name']}")
+    body.mass = m
+    body.inertia = [m * (sy**2 + sz**2) / 12, m * (sx**2 + sz**2) / 12, m * (sx**2 + sy**2) / 12]
+    body.explicitinertial = True
+    g = body.add_geom(name=f"box/{box['name']}", type=mujoco.mjtGeom.mjGEOM_BOX)
+    g.size = [sx / 2, sy / 2, sz / 2]
+    g.friction = [box["friction"], 0.005, 0.0]
+    g.condim = PAD_CONDIM
+    g.solref = list(PAD_SOLREF)
+    g.solimp = list(PAD_SOLIMP)
+    g.contype, g.conaffinity = WORLD_BITS
+    g.rgba = [0.2, 0.5, 0.9, 1.0]
 
 
 def quat(R: np.ndarray) -> np.ndarray:
