@@ -218,3 +218,102 @@ def test_bad_object_options_are_named(option, value, match):
     MujocoPlant = _mujoco()
     with pytest.raises(DualArmError, match=match):
         MujocoPlant(dq.load_system(base="fixed"), dt=1e-3, **{option: value})
+
+
+# -- boxes and a table in a scenario (dualarm_qp.tools.scenario_file, scenario.object_metrics) ----
+PICK = """
+name = "pick"
+system = "dual_ur5_omni"
+base = "fixed"
+dt = 0.002
+duration = 4.0
+plant = "mujoco"
+
+[table]
+size = [0.5, 0.7, 0.04]
+position = [0.65, 0.05, 0.625]
+
+[[box]]
+name = "cube"
+size = [0.05, 0.05, 0.05]
+mass = 0.1
+position = [0.57, 0.0, 0.65]
+goal = [0.57, 0.0, 0.75]
+
+[reference]
+[[reference.segments]]
+type = "line"
+start = 0.2
+end = 1.5
+to = [0.0, 0.0, -0.10]
+[[reference.segments]]
+type = "line"
+start = 2.2
+end = 3.5
+to = [0.0, 0.0, 0.10]
+
+[[gripper_a.segments]]
+type = "close"
+start = 1.5
+end = 1.8
+"""
+
+
+def test_a_scenario_picks_a_cube_off_its_table():
+    """A comes down on the cube, closes and lifts it 10 cm to its goal: held by A (only), hardly
+    slipping, never dropped; the goal reached within 1 cm."""
+    _mujoco()
+    import tempfile
+    from pathlib import Path
+
+    with tempfile.TemporaryDirectory() as d:
+        p = Path(d) / "pick.toml"
+        p.write_text(PICK)
+        sc = Scenario.load(p)
+    assert sc.boxes[0]["name"] == "cube" and sc.table is not None
+    run = sc.run().runs["default"]
+    m, log = run.metrics, run.log
+    assert m["plant_fault"] is None
+    cube = m["objects"]["cube"]
+    assert cube["held_by_a_s"] > 1.5 and cube["held_by_b_s"] == 0.0
+    assert m["object_success"] is True and m["object_dropped"] is False
+    assert m["object_final_error_mm"] < 10.0 and m["object_max_slip_mm"] < 2.0
+    assert log.object_position.shape == (len(log.t), 1, 3)
+    assert log.object_position[-1, 0, 2] - 0.65 > 0.09  # lifted
+    # Not held by both hands: no internal force from the contacts.
+    assert m["internal_force_rms_n"] is None
+
+
+def test_a_box_dropped_is_reported(tmp_path):
+    """A lifts the cube and opens its jaws mid-air: dropped, no success."""
+    _mujoco()
+    text = PICK.replace('type = "close"\nstart = 1.5\nend = 1.8', (
+        'type = "close"\nstart = 1.5\nend = 1.8\n[[gripper_a.segments]]\ntype = "open"\n'
+        "start = 3.5\nend = 3.6"
+    ))  # fmt: skip
+    p = tmp_path / "drop.toml"
+    p.write_text(text)
+    m = Scenario.load(p).run().runs["default"].metrics
+    assert m["object_dropped"] is True and m["object_success"] is False
+
+
+BAD_BOX = {
+    "no position": ("position = [0.57, 0.0, 0.65]\n", "", "box[0].position"),
+    "bad name": ('name = "cube"', 'name = "a cube"', "box[0].name"),
+    "unknown key": ("mass = 0.1", "mass = 0.1\ncolour = 1", "box[0].colour"),
+    "bad size": ("size = [0.05, 0.05, 0.05]", "size = [0.05, 0.0, 0.05]", "box[0].size"),
+    "bad goal": ("goal = [0.57, 0.0, 0.75]", "goal = [0.57, 0.0]", "box[0].goal"),
+    "table key": ("position = [0.65, 0.05, 0.625]", "height = 3", "table.height"),
+    "kinematic plant": ('plant = "mujoco"', 'plant = "kinematic"', "box"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(BAD_BOX))
+def test_a_bad_box_or_table_names_the_file_and_key(tmp_path, case):
+    old, new, key = BAD_BOX[case]
+    assert old in PICK
+    p = tmp_path / "s.toml"
+    p.write_text(PICK.replace(old, new, 1))
+    with pytest.raises(ConfigError) as exc:
+        Scenario.load(p)
+    assert exc.value.key == key and "s.toml" in str(exc.value)

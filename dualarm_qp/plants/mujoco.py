@@ -344,6 +344,11 @@ class MujocoPlant(Plant):
             acts = np.array([aid(f"{prefix}/base_{a}") for a in ("forward", "lateral", "yaw")])
             self._base_idx.append((qadr, dadr, acts))
         self._box_qadr_list = [m.jnt_qposadr[jid(f"box/{o['name']}")] for o in self.objects]
+        body = lambda n: mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, n)  # noqa: E731
+        self._box_bodies = [body(f"box/{o['name']}") for o in self.objects]
+        self._box_of = {b: k for k, b in enumerate(self._box_bodies)}
+        # Finger body -> arm index (0 A, 1 B), for the contacts of object_states().
+        self._finger_of = {body(n): i for i, _, names in self._fingers for n in names}
         # Per gripper: (arm index, gripper, qpos addresses of its joints (listed, then the
         # followers), its servos, the open and closed values of every joint in that order).
         self._finger_idx = []
@@ -467,6 +472,38 @@ class MujocoPlant(Plant):
             x = (d.qpos[qadr[:n]] - q_open[:n]) / (q_closed[:n] - q_open[:n])
             out[i] = min(1.0, max(0.0, float(np.mean(x))))
         return out
+
+    def object_states(self) -> dict[str, np.ndarray]:
+        """The free boxes now (``objects``, in their order), for metrics: ``position`` (n, 3)
+        world; ``held`` (n,) bits 1 = A's jaws, 2 = B's jaws each touch it with at least two
+        finger bodies (both jaws); ``in_hand`` (n, 2, 3) its centre in A's end-effector and
+        B's tool frame; ``force`` (n, 2, 3) the net contact force each hand's fingers exert on
+        it (N, world axes)."""
+        m, d = self.model, self.data
+        n = len(self.objects)
+        pos = np.array([d.xpos[b] for b in self._box_bodies]).reshape(n, 3)
+        force = np.zeros((n, 2, 3))
+        touched = [[set(), set()] for _ in range(n)]
+        f6 = np.zeros(6)
+        for i in range(d.ncon):
+            c = d.contact[i]
+            b1, b2 = m.geom_bodyid[c.geom1], m.geom_bodyid[c.geom2]
+            for box_b, other, sign in ((b2, b1, 1.0), (b1, b2, -1.0)):
+                k = self._box_of.get(int(box_b))
+                arm = self._finger_of.get(int(other))
+                if k is None or arm is None:
+                    continue
+                mujoco.mj_contactForce(m, d, i, f6)
+                # The contact frame's rows are its axes (normal first); the force acts from
+                # geom1 on geom2 along the normal.
+                force[k, arm] += sign * (c.frame.reshape(3, 3).T @ f6[:3])
+                touched[k][arm].add(int(other))
+        held = np.array([(len(t[0]) >= 2) | (len(t[1]) >= 2) << 1 for t in touched], int)
+        in_hand = np.zeros((n, 2, 3))
+        for arm, c in enumerate("AB"):
+            T, _, _ = self._site_pose(c)
+            in_hand[:, arm] = (pos - T.translation) @ T.rotation
+        return {"position": pos, "held": held, "in_hand": in_hand, "force": force}
 
     def _get_state(self):
         d = self.data

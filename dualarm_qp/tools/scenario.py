@@ -83,6 +83,13 @@ class TickLog:
     # (plant.read_gripper(), NaN where the plant measures none), both at t
     gripper_command: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
     gripper_value: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
+    # Free boxes ([[box]], mujoco), (N, n_boxes, ...) at t: centre in the world (m); held, bits
+    # 1 = A's jaws, 2 = B's jaws on it; its centre in A's end-effector / B's tool frame (m);
+    # the net contact force of each hand's fingers on it (N, world axes)
+    object_position: np.ndarray = field(default_factory=lambda: np.zeros((0, 0, 3)))
+    object_held: np.ndarray = field(default_factory=lambda: np.zeros((0, 0), np.int8))
+    object_in_hand: np.ndarray = field(default_factory=lambda: np.zeros((0, 0, 2, 3)))
+    object_force: np.ndarray = field(default_factory=lambda: np.zeros((0, 0, 2, 3)))
 
     def save(self, path: str | Path) -> None:
         """Write the log to ``path`` as a compressed ``.npz`` (with ``statuses``, the names of
@@ -193,7 +200,7 @@ class Scenario(ScenarioFile):
         names = system.velocity_names
         windows = self.velocity_windows()
         ref_mask = np.asarray(var.controller.reference.axis_weights[3:]) > 0
-        log = _empty_log(n, nq, nv, names, vlo, vhi)
+        log = _empty_log(n, nq, nv, names, vlo, vhi, len(self.boxes))
         if ctrl.collision is not None:
             log.security_distance = ctrl.collision.config.d_s
         plant = self.make_plant()
@@ -207,6 +214,10 @@ class Scenario(ScenarioFile):
         metrics["plant_fault"] = fault
         return RunResult(var.name, log, metrics)
 
+    def boxes_now(self) -> list[dict]:
+        """The boxes as this run places them (the file's; a seeded run moves them)."""
+        return self.boxes
+
     def make_plant(self):
         """A fresh plant of this scenario's kind (and its held object, if any)."""
         from dualarm_qp.plants.registry import make_plant
@@ -214,6 +225,12 @@ class Scenario(ScenarioFile):
         options = dict(self.plant_options)
         if self.held_object is not None:
             options["held_object"] = self.held_object
+        if self.boxes:
+            options["objects"] = [
+                {k: v for k, v in b.items() if k != "goal"} for b in self.boxes_now()
+            ]
+        if self.table is not None:
+            options["table"] = self.table
         try:
             return make_plant(self.plant, self.system, self.dt, **options)
         except TypeError as exc:  # an option the plant does not take
@@ -287,6 +304,12 @@ class Scenario(ScenarioFile):
                 log.internal_wrench[k] = plant.internal_wrench
             log.gripper_command[k] = info.gripper_command
             log.gripper_value[k] = plant.read_gripper()
+            if self.boxes:
+                ob = plant.object_states()
+                log.object_position[k] = ob["position"]
+                log.object_held[k] = ob["held"]
+                log.object_in_hand[k] = ob["in_hand"]
+                log.object_force[k] = ob["force"]
             plant.send(v)
             plant.send_gripper(info.gripper_command)
             plant.advance(dt)
@@ -308,7 +331,7 @@ def _base_pose(system: DualArmSystem, st) -> np.ndarray:
     return np.array([st.p_w1[0], st.p_w1[1], math.atan2(R[1, 0], R[0, 0])])
 
 
-def _empty_log(n, nq, nv, names, vlo, vhi) -> TickLog:
+def _empty_log(n, nq, nv, names, vlo, vhi, n_boxes=0) -> TickLog:
     nan = np.full
     return TickLog(
         t=np.zeros(n),
@@ -337,6 +360,10 @@ def _empty_log(n, nq, nv, names, vlo, vhi) -> TickLog:
         min_distance=np.full(n, np.inf),
         gripper_command=np.full((n, 2), np.nan),
         gripper_value=np.full((n, 2), np.nan),
+        object_position=np.full((n, n_boxes, 3), np.nan),
+        object_held=np.zeros((n, n_boxes), np.int8),
+        object_in_hand=np.full((n, n_boxes, 2, 3), np.nan),
+        object_force=np.full((n, n_boxes, 2, 3), np.nan),
     )
 
 
@@ -443,7 +470,76 @@ def compute_metrics(
         "internal_torque_rms_nm": _rms(tau_int) if held else None,
         "internal_torque_max_nm": _max(tau_int) if held else None,
         "wall_time_s": wall,
+        **object_metrics(scenario, log),
     }
+
+
+DROP_HEIGHT = 0.01  # m: a box released this far below where a hand let go of it has fallen
+GOAL_RADIUS = 0.01  # m: a box within this of its goal at the end has arrived
+
+
+def object_metrics(scenario: Scenario, log: TickLog) -> dict[str, Any]:
+    """The metrics of a run with boxes (none: {}). Per box (``objects``) and over all of them:
+    ``object_success`` (it ends within 1 cm of its goal and was never dropped),
+    ``object_final_error_mm`` (to its goal), ``object_max_slip_mm`` (the largest motion of its
+    centre in the hand that holds it, from where it sat when that hand's jaws closed on it, over
+    each interval one hand holds it), ``object_dropped`` (after a hand held it, it was held by
+    none and more than 1 cm below where it was let go), and ``internal_force_rms_n`` /
+    ``internal_force_max_n``, ``|f_A - f_B| / 2`` of the two hands' contact forces on it while
+    both hold it."""
+    if not scenario.boxes:
+        return {}
+    per = {}
+    forces = []
+    for k, box in enumerate(scenario.boxes):
+        pos, held = log.object_position[:, k], log.object_held[:, k]
+        slip = 0.0
+        for arm in (0, 1):
+            mine = (held >> arm) & 1 == 1
+            start = None
+            for i in range(len(held) + 1):
+                if i < len(held) and mine[i]:
+                    start = i if start is None else start
+                    d = log.object_in_hand[i, k, arm] - log.object_in_hand[start, k, arm]
+                    slip = max(slip, float(np.linalg.norm(d)))
+                else:
+                    start = None
+        dropped, last_z, ever = False, None, False
+        for i in range(len(held)):
+            if held[i]:
+                ever, last_z = True, pos[i, 2]
+            elif ever and pos[i, 2] < last_z - DROP_HEIGHT:
+                dropped = True
+                break
+        both = held == 3
+        f = log.object_force[both, k]
+        f_int = np.linalg.norm(f[:, 0] - f[:, 1], axis=1) / 2 if f.size else np.zeros(0)
+        forces.append(f_int)
+        goal = box["goal"]
+        err = None if goal is None else float(np.linalg.norm(pos[-1] - goal))
+        per[box["name"]] = {
+            "object_success": None if err is None else bool(err <= GOAL_RADIUS and not dropped),
+            "object_final_error_mm": None if err is None else err * 1e3,
+            "object_max_slip_mm": slip * 1e3,
+            "object_dropped": dropped,
+            "held_by_a_s": float(np.sum(held & 1) * scenario.dt),
+            "held_by_b_s": float(np.sum(held >> 1 & 1) * scenario.dt),
+            "held_by_both_s": float(np.sum(both) * scenario.dt),
+        }
+    f_all = np.concatenate(forces)
+    rows = per.values()
+    errs = [r["object_final_error_mm"] for r in rows if r["object_final_error_mm"] is not None]
+    out = {
+        "object_success": all(r["object_success"] is not False for r in rows) if errs else None,
+        "object_final_error_mm": max(errs) if errs else None,
+        "object_max_slip_mm": max(r["object_max_slip_mm"] for r in rows),
+        "object_dropped": any(r["object_dropped"] for r in rows),
+        "objects": per,
+    }
+    if f_all.size:  # the boxes' contact squeeze replaces the held box's (there is none)
+        out["internal_force_rms_n"] = _rms(f_all)
+        out["internal_force_max_n"] = _max(f_all)
+    return out
 
 
 def _travel(xy_yaw: np.ndarray) -> float:

@@ -22,6 +22,19 @@ naming the file, the key and what was expected. The format (every key optional u
     grasp = "compliant"             # compliant (pads on springs) | rigid (welded to the hands)
     grasp_stiffness = [2e4, 200.0]  # N/m, N m/rad of each compliant pad
 
+    [table]                         # a static table (plant = "mujoco" only)
+    size = [0.4, 0.6, 0.04]         # m
+    position = [0.55, 0.0, 0.725]   # m, the centre of its top face in the world
+    friction = 0.5
+    [[box]]                         # a free box to grasp (plant = "mujoco" only; any number)
+    name = "cube"                   # an identifier (its MuJoCo body is box/<name>)
+    size = [0.05, 0.05, 0.05]       # m
+    mass = 0.1                      # kg
+    position = [0.55, 0.0, 0.75]    # m, its centre in the world at the start
+    yaw = 0.0                       # rad, about world z
+    friction = 1.0
+    goal = [0.55, 0.2, 0.75]        # optional, m: where it should end (object_success)
+
     [initial]
     q = [...]                       # start configuration (nq); default system.neutral()
     settle = false                  # first converge (weighted QP, limits on) onto the t = 0
@@ -304,6 +317,10 @@ class ScenarioFile:
     held_object: dict | None = None  # {"mass", "size"}: a box both hands hold (mujoco)
     # Per arm (A, B), the gripper segments ([[gripper_a.segments]]); empty: never commanded.
     gripper_segments: tuple[list[GripperSegment], list[GripperSegment]] = ([], [])
+    # [[box]]: free boxes to grasp ({name, size, mass, position, yaw, friction}, and goal:
+    # an (3,) array or None), and the static [table] (mujoco)
+    boxes: list[dict] = field(default_factory=list)
+    table: dict | None = None
 
     @classmethod
     def load(cls: type[_F], path: str | Path) -> _F:
@@ -331,6 +348,11 @@ class ScenarioFile:
         if self.held_object is not None and new != "mujoco":
             raise ConfigError(
                 self.file, "object", f'a held object needs plant = "mujoco", not {new!r}'
+            )
+        if (self.boxes or self.table is not None) and new != "mujoco":
+            key = "box" if self.boxes else "table"
+            raise ConfigError(
+                self.file, key, f'boxes and a table need plant = "mujoco", not {new!r}'
             )
         return dataclasses.replace(self, plant=new, plant_options=merged)
 
@@ -649,6 +671,45 @@ def _read(path: str | Path) -> dict[str, Any]:
                 file, "object", f'a held object needs plant = "mujoco", not {plant!r}'
             )
 
+    table = None
+    tr = top.sub("table")
+    if tr is not None:
+        table = {
+            "size": tr.vector("size", 3, default=np.array([0.6, 0.8, 0.04])),
+            "position": tr.vector("position", 3, default=np.array([0.6, 0.0, 0.4])),
+            "friction": tr.number("friction", 0.5, positive=True),
+        }
+        tr.done()
+        if np.any(table["size"] <= 0):
+            raise tr.error("size", f"expected 3 positive lengths, got {table['size'].tolist()}")
+    boxes = []
+    for br in top.tables("box"):
+        box = {
+            "name": br.string("name", f"box{len(boxes)}"),
+            "size": br.vector("size", 3, default=np.array([0.05, 0.05, 0.05])),
+            "mass": br.number("mass", 0.1, positive=True),
+            "position": br.vector("position", 3),
+            "yaw": br.number("yaw", 0.0),
+            "friction": br.number("friction", 1.0, positive=True),
+            "goal": br.vector("goal", 3),
+        }
+        br.done()
+        if not box["name"].isidentifier():
+            raise br.error("name", f"expected an identifier, got {box['name']!r}")
+        if box["name"] in [b["name"] for b in boxes]:
+            raise br.error("name", f"expected a name no other box has, got {box['name']!r}")
+        if box["position"] is None:
+            raise br.error("position", "missing; expected [x, y, z] (m, its centre)")
+        if np.any(box["size"] <= 0):
+            raise br.error("size", f"expected 3 positive lengths, got {box['size'].tolist()}")
+        if box["mass"] > 1e3 or box["friction"] > 10:
+            raise br.error("mass", "expected mass <= 1000 kg and friction <= 10")
+        boxes.append(box)
+    if (boxes or table is not None) and plant != "mujoco":
+        raise top.error(
+            "box" if boxes else "table", f'boxes and a table need plant = "mujoco", not {plant!r}'
+        )
+
     gripper_segments = tuple(
         _gripper_channel(top, f"gripper_{arm}", robot, duration)
         for arm, robot in (("a", system.robot_a), ("b", system.robot_b))
@@ -691,6 +752,8 @@ def _read(path: str | Path) -> dict[str, Any]:
         plant_options=plant_options,
         held_object=held,
         gripper_segments=gripper_segments,
+        boxes=boxes,
+        table=table,
     )
 
 
