@@ -317,3 +317,45 @@ def test_a_bad_box_or_table_names_the_file_and_key(tmp_path, case):
     with pytest.raises(ConfigError) as exc:
         Scenario.load(p)
     assert exc.value.key == key and "s.toml" in str(exc.value)
+
+
+# -- scenarios/pick_handover.toml ----------------------------------------------------------------
+def test_pick_handover_succeeds_with_the_cube_moved(tmp_path):
+    """The shipped pick and hand-over on one seed (the cube moved and turned): A picks it, both
+    hold it, B takes it and sets it down within 1 cm of its goal, never dropped; run through the
+    CLI, which writes the metrics."""
+    import json
+
+    _mujoco()
+    from dualarm_qp.tools import cli
+
+    sc = Scenario.load("pick_handover").with_seed(3)
+    ((d, yaw),) = sc.box_displacements()
+    assert np.abs(d).max() <= 0.02 and abs(yaw) <= np.radians(15) and np.abs(d).max() > 0.005
+    goal = sc.boxes_now()[0]["goal"]
+    start = sc.boxes_now()[0]["position"]
+    assert np.linalg.norm(goal - start) == pytest.approx(0.20)  # the goal moves with the cube
+    out = tmp_path / "out"
+    assert cli.main(["run", "pick_handover", "--seed", "3", "--quiet", "--out", str(out)]) == 0
+    m = json.loads((out / "metrics.json").read_text())["runs"]["default"]
+    cube = m["objects"]["cube"]
+    assert m["plant_fault"] is None and m["object_success"] is True
+    assert m["object_dropped"] is False and m["object_final_error_mm"] < 10.0
+    assert cube["held_by_a_s"] > 3.0 and cube["held_by_b_s"] > 3.0 and cube["held_by_both_s"] > 0.5
+    assert m["object_max_slip_mm"] < 5.0
+    assert m["internal_force_max_n"] is not None and m["internal_force_max_n"] > 0.0
+    log = np.load(out / "log-default.npz")
+    assert log["object_held"].shape == (6000, 1) and log["gripper_value"].shape == (6000, 2)
+
+
+def test_seed_and_follow_are_checked(tmp_path):
+    with pytest.raises(Exception, match="seed"):
+        Scenario.load("pick_handover").with_seed(-1)
+    text = PICK.replace(
+        "[reference]\n", '[reference]\nfollow = "ball"\nfollow_start = 0.1\nfollow_end = 1.0\n'
+    )
+    p = tmp_path / "s.toml"
+    p.write_text(text)
+    with pytest.raises(ConfigError) as exc:
+        Scenario.load(p)
+    assert exc.value.key == "reference.follow"

@@ -473,6 +473,13 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="NAME",
         help="play only this variant (repeat for several; default: all of them)",
     )
+    p.add_argument(
+        "--seed",
+        type=number("--seed", 0, 2**32 - 1, int),
+        default=None,
+        help="move each [[box]]'s start by up to +-2 cm and +-15 deg, from this seed "
+        "(default: where the file puts them)",
+    )
     _plant_arguments(p, "the scenario's plant key, else kinematic")
     p.set_defaults(module="dualarm_qp.tools.playback")
 

@@ -208,6 +208,8 @@ def main(args) -> int:
     options = plant_options(getattr(args, "plant_option", None) or [])
     if plant is not None or options:
         scenario = scenario.with_plant(plant, options)
+    if getattr(args, "seed", None) is not None:
+        scenario = scenario.with_seed(args.seed)
     if scenario.plant != "network":  # fail on a bad plant option before writing anything
         scenario.make_plant().close()
     out = make_out_dir(Path(args.out) if args.out else default_out(scenario.name))

@@ -133,6 +133,42 @@ class ScenarioResult:
         }
 
 
+SEED_SHIFT = 0.02  # m: a seed moves a box's start up to this in x and y
+SEED_YAW = math.radians(15.0)  # and turns it up to this about world z
+
+
+def _displace(p: np.ndarray, c: np.ndarray, d: np.ndarray, yaw: float) -> np.ndarray:
+    """``p`` turned by ``yaw`` about the vertical through ``c``, then moved by ``(d, 0)``."""
+    R = pin.utils.rotate("z", yaw)
+    return c + R @ (p - c) + np.r_[d, 0.0]
+
+
+class FollowedTrajectory:
+    """A world-frame pose channel that follows a box's seeded displacement: each sample turned
+    by ``s * yaw`` about the vertical through the box's file position ``c`` and moved by
+    ``s * (d, 0)``, with ``s`` the min-jerk blend from 0 at ``t0`` to 1 at ``t1`` (the twist
+    carries the blend's own motion)."""
+
+    def __init__(self, inner: PoseTrajectory, c, d, yaw: float, t0: float, t1: float):
+        self.inner, self.c, self.d, self.yaw = inner, np.asarray(c, float), np.r_[d, 0.0], yaw
+        self.t0, self.t1 = t0, t1
+
+    def sample(self, t: float) -> tuple[pin.SE3, np.ndarray]:
+        """``(target pose, feed-forward twist [d/dt p; w])`` at time ``t``."""
+        from dualarm_qp.control.trajectory import time_scaling
+
+        T, tw = self.inner.sample(t)
+        u = min(1.0, max(0.0, (t - self.t0) / (self.t1 - self.t0)))
+        s, ds = time_scaling(u)
+        ds = ds / (self.t1 - self.t0) if 0.0 < u < 1.0 else 0.0
+        R = pin.utils.rotate("z", s * self.yaw)
+        r = R @ (T.translation - self.c)
+        z = np.array([0.0, 0.0, 1.0])
+        v = R @ tw[:3] + ds * (self.yaw * np.cross(z, r) + self.d)
+        w = R @ tw[3:] + ds * self.yaw * z
+        return pin.SE3(R @ T.rotation, self.c + r + s * self.d), np.r_[v, w]
+
+
 # -- the closed loop ---------------------------------------------------------------------------
 @dataclass
 class Scenario(ScenarioFile):
@@ -150,6 +186,11 @@ class Scenario(ScenarioFile):
         ref = self.reference.with_origin(system.reference_pose(q0)) if self.reference else None
         if self.settle:
             q0 = settle(system, q0, rel, ref, self.variants[0].controller, self.file)
+        if ref is not None and self.follow is not None:
+            name, t0, t1 = self.follow
+            k = [b["name"] for b in self.boxes].index(name)
+            d, yaw = self.box_displacements()[k]
+            ref = FollowedTrajectory(ref, self.boxes[k]["position"], d, yaw, t0, t1)
         return q0, rel, ref
 
     def run(
@@ -214,9 +255,38 @@ class Scenario(ScenarioFile):
         metrics["plant_fault"] = fault
         return RunResult(var.name, log, metrics)
 
+    def with_seed(self, seed: int | None) -> Scenario:
+        """This scenario with its boxes' starts moved by ``seed`` (:meth:`boxes_now`)."""
+        if seed is not None and (isinstance(seed, bool) or not isinstance(seed, int) or seed < 0):
+            raise DualArmError(f"argument 'seed' must be an integer >= 0, got {seed!r}")
+        return dataclasses.replace(self, seed=seed)
+
+    def box_displacements(self) -> list[tuple[np.ndarray, float]]:
+        """Per box, the seed's move of its start: ``(dxy (m), dyaw (rad))``, up to
+        +-SEED_SHIFT in x and y and +-SEED_YAW about world z (zero without a seed)."""
+        if self.seed is None:
+            return [(np.zeros(2), 0.0) for _ in self.boxes]
+        rng = np.random.default_rng(self.seed)
+        out = []
+        for _ in self.boxes:
+            d = rng.uniform(-SEED_SHIFT, SEED_SHIFT, 2)
+            out.append((d, float(rng.uniform(-SEED_YAW, SEED_YAW))))
+        return out
+
     def boxes_now(self) -> list[dict]:
-        """The boxes as this run places them (the file's; a seeded run moves them)."""
-        return self.boxes
+        """The boxes as this run places them: the file's, each moved by the seed's displacement
+        (its centre by dxy, its yaw by dyaw); a box's goal moves with it, rigidly about the
+        box's file position, so the task keeps its shape (its goal stays as far away)."""
+        out = []
+        for box, (d, yaw) in zip(self.boxes, self.box_displacements(), strict=True):
+            b = dict(box)
+            c = np.asarray(box["position"], float)
+            b["position"] = c + np.r_[d, 0.0]
+            b["yaw"] = box["yaw"] + yaw
+            if box["goal"] is not None:
+                b["goal"] = _displace(np.asarray(box["goal"], float), c, d, yaw)
+            out.append(b)
+        return out
 
     def make_plant(self):
         """A fresh plant of this scenario's kind (and its held object, if any)."""
@@ -491,7 +561,7 @@ def object_metrics(scenario: Scenario, log: TickLog) -> dict[str, Any]:
         return {}
     per = {}
     forces = []
-    for k, box in enumerate(scenario.boxes):
+    for k, box in enumerate(scenario.boxes_now()):
         pos, held = log.object_position[:, k], log.object_held[:, k]
         slip = 0.0
         for arm in (0, 1):

@@ -70,6 +70,9 @@ naming the file, the key and what was expected. The format (every key optional u
     type = "circle"; start = 1.0; end = 10.0; radius = 0.1; plane = "xy"; turns = 1
 
     [reference]                     # A's end-effector in the world; absent: no reference task
+    follow = "cube"                 # optional: a [[box]] whose seeded displacement (run --seed)
+    follow_start = 0.5              # the channel follows, blended in over [follow_start,
+    follow_end = 2.0                # follow_end] s (min-jerk); the default is not to follow
     [[reference.segments]]          # hold | line | circle | square | waypoints
     type = "square"; start = 1.0; end = 10.0; side = 0.2; plane = "yz"
 
@@ -321,6 +324,9 @@ class ScenarioFile:
     # an (3,) array or None), and the static [table] (mujoco)
     boxes: list[dict] = field(default_factory=list)
     table: dict | None = None
+    # [reference] follow: (box name, blend start, blend end), or None
+    follow: tuple[str, float, float] | None = None
+    seed: int | None = None  # run --seed: moves each box's start (Scenario.boxes_now)
 
     @classmethod
     def load(cls: type[_F], path: str | Path) -> _F:
@@ -593,6 +599,24 @@ def _read(path: str | Path) -> dict[str, Any]:
     relative = _pose_channel(top, "relative", _RELATIVE_TYPES, duration, required=False)
     if relative is None:
         relative = PoseTrajectory([])
+    follow = None
+    ref_table = top.table.get("reference")
+    if isinstance(ref_table, dict) and "follow" in ref_table:
+        fr = _Reader(
+            file,
+            {k: ref_table.pop(k) for k in list(ref_table) if k.startswith("follow")},
+            "reference.",
+        )
+        name_ = fr.string("follow", required=True)
+        fa = fr.number("follow_start", required=True, nonneg=True)
+        fb = fr.number("follow_end", required=True, positive=True)
+        fr.done()
+        if not fa < fb <= duration:
+            raise fr.error(
+                "follow_end",
+                f"expected follow_start < follow_end <= duration ({duration}), got [{fa}, {fb}]",
+            )
+        follow = (name_, fa, fb)
     reference = _pose_channel(top, "reference", tuple(_SEGMENTS), duration, required=False)
 
     base_windows = []
@@ -705,6 +729,11 @@ def _read(path: str | Path) -> dict[str, Any]:
         if box["mass"] > 1e3 or box["friction"] > 10:
             raise br.error("mass", "expected mass <= 1000 kg and friction <= 10")
         boxes.append(box)
+    if follow is not None and follow[0] not in [b["name"] for b in boxes]:
+        raise ConfigError(
+            file, "reference.follow",
+            f"expected the name of a [[box]] ({[b['name'] for b in boxes]}), got {follow[0]!r}",
+        )  # fmt: skip
     if (boxes or table is not None) and plant != "mujoco":
         raise top.error(
             "box" if boxes else "table", f'boxes and a table need plant = "mujoco", not {plant!r}'
@@ -754,6 +783,7 @@ def _read(path: str | Path) -> dict[str, Any]:
         gripper_segments=gripper_segments,
         boxes=boxes,
         table=table,
+        follow=follow,
     )
 
 

@@ -120,11 +120,12 @@ SHORT = {
 }
 PAPER = {"paper_spin0", "paper_spin1", "paper_spin3"}  # run by tests/tools/test_paper.py
 HELD = {"held_box", "held_box_mobile"}  # MuJoCo: run by tests/plants/test_mujoco.py
+GRASP = {"pick_handover"}  # MuJoCo contacts: run by tests/test_grasping.py
 
 
 def test_every_shipped_scenario_is_tested():
     shipped = {p.stem for p in scenarios_dir().glob("*.toml")}
-    assert shipped == set(SHORT) | PAPER | HELD
+    assert shipped == set(SHORT) | PAPER | HELD | GRASP
 
 
 @pytest.fixture(scope="module")
