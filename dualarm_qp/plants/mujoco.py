@@ -349,6 +349,14 @@ class MujocoPlant(Plant):
         self._box_of = {b: k for k, b in enumerate(self._box_bodies)}
         # Finger body -> arm index (0 A, 1 B), for the contacts of object_states().
         self._finger_of = {body(n): i for i, _, names in self._fingers for n in names}
+        self._is_box = np.zeros(m.nbody, bool)
+        self._is_box[list(self._box_of)] = True
+        self._is_finger = np.zeros(m.nbody, bool)
+        self._is_finger[list(self._finger_of)] = True
+        self._box_index = np.zeros(m.nbody, int)
+        self._box_index[list(self._box_of)] = list(self._box_of.values())
+        self._finger_arm = np.zeros(m.nbody, int)
+        self._finger_arm[list(self._finger_of)] = list(self._finger_of.values())
         # Per gripper: (arm index, gripper, qpos addresses of its joints (listed, then the
         # followers), its servos, the open and closed values of every joint in that order).
         self._finger_idx = []
@@ -484,21 +492,34 @@ class MujocoPlant(Plant):
         pos = np.array([d.xpos[b] for b in self._box_bodies]).reshape(n, 3)
         force = np.zeros((n, 2, 3))
         touched = [[set(), set()] for _ in range(n)]
-        f6 = np.zeros(6)
-        for i in range(d.ncon):
-            c = d.contact[i]
-            b1, b2 = m.geom_bodyid[c.geom1], m.geom_bodyid[c.geom2]
-            for box_b, other, sign in ((b2, b1, 1.0), (b1, b2, -1.0)):
-                k = self._box_of.get(int(box_b))
-                arm = self._finger_of.get(int(other))
-                if k is None or arm is None:
-                    continue
-                mujoco.mj_contactForce(m, d, i, f6)
+        held = np.zeros(n, int)
+        nc = d.ncon
+        if nc:
+            # Only the contacts between a finger and a box, picked and rotated as arrays.
+            b1 = m.geom_bodyid[d.contact.geom1[:nc]]
+            b2 = m.geom_bodyid[d.contact.geom2[:nc]]
+            box_first = self._is_box[b1] & self._is_finger[b2]
+            pick = np.flatnonzero(box_first | (self._is_box[b2] & self._is_finger[b1]))
+            if pick.size:
+                flip = box_first[pick]
+                box_b = np.where(flip, b1[pick], b2[pick])
+                finger_b = np.where(flip, b2[pick], b1[pick])
+                f = np.zeros((pick.size, 6))
+                for j, i in enumerate(pick):
+                    mujoco.mj_contactForce(m, d, int(i), f[j])
                 # The contact frame's rows are its axes (normal first); the force acts from
-                # geom1 on geom2 along the normal.
-                force[k, arm] += sign * (c.frame.reshape(3, 3).T @ f6[:3])
-                touched[k][arm].add(int(other))
-        held = np.array([(len(t[0]) >= 2) | (len(t[1]) >= 2) << 1 for t in touched], int)
+                # geom1 on geom2 along the normal: on the box, minus it if the box is geom1.
+                frames = d.contact.frame[pick].reshape(-1, 3, 3)
+                fw = np.einsum("cij,ci->cj", frames, f[:, :3])
+                fw[flip] *= -1.0
+                k = self._box_index[box_b]
+                arm = self._finger_arm[finger_b]
+                np.add.at(force, (k, arm), fw)
+                for kk, aa, bb in set(
+                    zip(k.tolist(), arm.tolist(), finger_b.tolist(), strict=True)
+                ):
+                    touched[kk][aa].add(bb)
+        held[:] = [(len(t[0]) >= 2) | (len(t[1]) >= 2) << 1 for t in touched]
         in_hand = np.zeros((n, 2, 3))
         for arm, c in enumerate("AB"):
             T, _, _ = self._site_pose(c)
