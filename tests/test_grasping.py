@@ -359,3 +359,42 @@ def test_seed_and_follow_are_checked(tmp_path):
     with pytest.raises(ConfigError) as exc:
         Scenario.load(p)
     assert exc.value.key == "reference.follow"
+
+
+def _box_log(held, in_hand_x, z, dt=0.01):
+    from types import SimpleNamespace
+
+    n = len(held)
+    box = {"name": "cube", "goal": np.array([0.0, 0.0, z[-1]])}
+    sc = SimpleNamespace(boxes=[box], boxes_now=lambda: [box], dt=dt)
+    in_hand = np.zeros((n, 1, 2, 3))
+    in_hand[:, 0, 0, 0] = in_hand_x
+    pos = np.zeros((n, 1, 3))
+    pos[:, 0, 2] = z
+    log = SimpleNamespace(
+        object_position=pos,
+        object_held=np.array(held, np.int8)[:, None],
+        object_in_hand=in_hand,
+        object_force=np.zeros((n, 1, 2, 3)),
+    )
+    return sc, log
+
+
+def test_slip_is_measured_across_a_short_break_in_the_contacts():
+    from dualarm_qp.tools.scenario import object_metrics
+
+    # Held by A; the contacts break for 20 ms (under HOLD_GAP) while the box shifts 3 mm in the
+    # hand: one hold, 3 mm of slip.
+    held = [1] * 10 + [0] * 2 + [1] * 10
+    x = [0.0] * 10 + [0.003] * 12
+    z = [0.7] * 22
+    m = object_metrics(*_box_log(held, x, z))
+    assert m["object_max_slip_mm"] == pytest.approx(3.0)
+    assert m["object_dropped"] is False and m["object_success"] is True
+    # A break of 0.2 s ends the hold: the second hold starts where the box then sits.
+    held = [1] * 10 + [0] * 20 + [1] * 10
+    m = object_metrics(*_box_log(held, [0.0] * 10 + [0.003] * 30, [0.7] * 40))
+    assert m["object_max_slip_mm"] == pytest.approx(0.0)
+    # Let go and 5 cm lower with no hand on it: dropped, no success.
+    m = object_metrics(*_box_log([1] * 10 + [0] * 10, [0.0] * 20, [0.7] * 10 + [0.65] * 10))
+    assert m["object_dropped"] is True and m["object_success"] is False

@@ -546,6 +546,7 @@ def compute_metrics(
 
 DROP_HEIGHT = 0.01  # m: a box released this far below where a hand let go of it has fallen
 GOAL_RADIUS = 0.01  # m: a box within this of its goal at the end has arrived
+HOLD_GAP = 0.05  # s: a hand's contacts broken for less than this are still one hold
 
 
 def object_metrics(scenario: Scenario, log: TickLog) -> dict[str, Any]:
@@ -553,8 +554,9 @@ def object_metrics(scenario: Scenario, log: TickLog) -> dict[str, Any]:
     ``object_success`` (it ends within 1 cm of its goal and was never dropped),
     ``object_final_error_mm`` (to its goal), ``object_max_slip_mm`` (the largest motion of its
     centre in the hand that holds it, from where it sat when that hand's jaws closed on it, over
-    each interval one hand holds it), ``object_dropped`` (after a hand held it, it was held by
-    none and more than 1 cm below where it was let go), and ``internal_force_rms_n`` /
+    each hold; a break in the contacts shorter than HOLD_GAP does not end a hold),
+    ``object_dropped`` (after a hand held it, it was held by none and more than 1 cm below where
+    it was let go), and ``internal_force_rms_n`` /
     ``internal_force_max_n``, ``|f_A - f_B| / 2`` of the two hands' contact forces on it while
     both hold it."""
     if not scenario.boxes:
@@ -564,16 +566,18 @@ def object_metrics(scenario: Scenario, log: TickLog) -> dict[str, Any]:
     for k, box in enumerate(scenario.boxes_now()):
         pos, held = log.object_position[:, k], log.object_held[:, k]
         slip = 0.0
+        gap = max(1, round(HOLD_GAP / scenario.dt))
         for arm in (0, 1):
             mine = (held >> arm) & 1 == 1
-            start = None
-            for i in range(len(held) + 1):
-                if i < len(held) and mine[i]:
-                    start = i if start is None else start
-                    d = log.object_in_hand[i, k, arm] - log.object_in_hand[start, k, arm]
-                    slip = max(slip, float(np.linalg.norm(d)))
-                else:
-                    start = None
+            start, last = None, -gap - 1
+            for i in np.flatnonzero(mine):
+                # A hold goes on across a break in the contacts shorter than HOLD_GAP (a pad
+                # chattering): the slip is measured from where the box sat when it began.
+                if i - last > gap:
+                    start = i
+                last = i
+                d = log.object_in_hand[i, k, arm] - log.object_in_hand[start, k, arm]
+                slip = max(slip, float(np.linalg.norm(d)))
         dropped, last_z, ever = False, None, False
         for i in range(len(held)):
             if held[i]:
