@@ -110,6 +110,11 @@ FIGURES = [
         (PY, "docs/figures/replayed_session.py", "--png", "{out}"),
         needs="the sim extra (MuJoCo)",
     ),
+    Figure(
+        "pick_handover.png",
+        (PY, "benchmarks/pick_handover_render.py", "--out", "{out}"),
+        needs="the sim extra (MuJoCo) and an EGL OpenGL context (MUJOCO_GL=egl, the default)",
+    ),
 ]
 
 
