@@ -37,6 +37,7 @@ from dualarm_qp.tools.scenario_file import (
     ControllerOptions,
     ScenarioFile,
     Variant,
+    gripper_command,
 )
 
 STATUSES = (
@@ -80,6 +81,18 @@ class TickLog:
     # (N,) m, the closest collision pair's distance (inf: none within reach, or no avoidance)
     min_distance: np.ndarray = field(default_factory=lambda: np.zeros(0))
     security_distance: float = math.nan  # m, the collision limit's d_s (NaN: no avoidance)
+    # (N, 2) the grippers (A, B), 0 open .. 1 closed, NaN for an arm without one: the command
+    # the controller sent the plant (ctrl.last.gripper_command) and the plant's measured value
+    # (plant.read_gripper(), NaN where the plant measures none), both at t
+    gripper_command: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
+    gripper_value: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
+    # Free boxes ([[box]], mujoco), (N, n_boxes, ...) at t: centre in the world (m); held, bits
+    # 1 = A's jaws, 2 = B's jaws on it; its centre in A's end-effector / B's tool frame (m);
+    # the net contact force of each hand's fingers on it (N, world axes)
+    object_position: np.ndarray = field(default_factory=lambda: np.zeros((0, 0, 3)))
+    object_held: np.ndarray = field(default_factory=lambda: np.zeros((0, 0), np.int8))
+    object_in_hand: np.ndarray = field(default_factory=lambda: np.zeros((0, 0, 2, 3)))
+    object_force: np.ndarray = field(default_factory=lambda: np.zeros((0, 0, 2, 3)))
 
     def save(self, path: str | Path) -> None:
         """Write the log to ``path`` as a compressed ``.npz`` (with ``statuses``, the names of
@@ -123,6 +136,42 @@ class ScenarioResult:
         }
 
 
+SEED_SHIFT = 0.02  # m: a seed moves a box's start up to this in x and y
+SEED_YAW = math.radians(15.0)  # and turns it up to this about world z
+
+
+def _displace(p: np.ndarray, c: np.ndarray, d: np.ndarray, yaw: float) -> np.ndarray:
+    """``p`` turned by ``yaw`` about the vertical through ``c``, then moved by ``(d, 0)``."""
+    R = pin.utils.rotate("z", yaw)
+    return c + R @ (p - c) + np.r_[d, 0.0]
+
+
+class FollowedTrajectory:
+    """A world-frame pose channel that follows a box's seeded displacement: each sample turned
+    by ``s * yaw`` about the vertical through the box's file position ``c`` and moved by
+    ``s * (d, 0)``, with ``s`` the min-jerk blend from 0 at ``t0`` to 1 at ``t1`` (the twist
+    carries the blend's own motion)."""
+
+    def __init__(self, inner: PoseTrajectory, c, d, yaw: float, t0: float, t1: float):
+        self.inner, self.c, self.d, self.yaw = inner, np.asarray(c, float), np.r_[d, 0.0], yaw
+        self.t0, self.t1 = t0, t1
+
+    def sample(self, t: float) -> tuple[pin.SE3, np.ndarray]:
+        """``(target pose, feed-forward twist [d/dt p; w])`` at time ``t``."""
+        from dualarm_qp.control.trajectory import time_scaling
+
+        T, tw = self.inner.sample(t)
+        u = min(1.0, max(0.0, (t - self.t0) / (self.t1 - self.t0)))
+        s, ds = time_scaling(u)
+        ds = ds / (self.t1 - self.t0) if 0.0 < u < 1.0 else 0.0
+        R = pin.utils.rotate("z", s * self.yaw)
+        r = R @ (T.translation - self.c)
+        z = np.array([0.0, 0.0, 1.0])
+        v = R @ tw[:3] + ds * (self.yaw * np.cross(z, r) + self.d)
+        w = R @ tw[3:] + ds * self.yaw * z
+        return pin.SE3(R @ T.rotation, self.c + r + s * self.d), np.r_[v, w]
+
+
 # -- the closed loop ---------------------------------------------------------------------------
 @dataclass
 class Scenario(ScenarioFile):
@@ -140,6 +189,11 @@ class Scenario(ScenarioFile):
         ref = self.reference.with_origin(system.reference_pose(q0)) if self.reference else None
         if self.settle:
             q0 = settle(system, q0, rel, ref, self.variants[0].controller, self.file)
+        if ref is not None and self.follow is not None:
+            name, t0, t1 = self.follow
+            k = [b["name"] for b in self.boxes].index(name)
+            d, yaw = self.box_displacements()[k]
+            ref = FollowedTrajectory(ref, self.boxes[k]["position"], d, yaw, t0, t1)
         return q0, rel, ref
 
     def run(
@@ -190,7 +244,7 @@ class Scenario(ScenarioFile):
         names = system.velocity_names
         windows = self.velocity_windows()
         ref_mask = np.asarray(var.controller.reference.axis_weights[3:]) > 0
-        log = _empty_log(n, nq, nv, names, vlo, vhi)
+        log = _empty_log(n, nq, nv, names, vlo, vhi, len(self.boxes))
         if ctrl.collision is not None:
             log.security_distance = ctrl.collision.config.d_s
         plant = self.make_plant()
@@ -204,6 +258,40 @@ class Scenario(ScenarioFile):
         metrics["plant_fault"] = fault
         return RunResult(var.name, log, metrics)
 
+    def with_seed(self, seed: int | None) -> Scenario:
+        """This scenario with its boxes' starts moved by ``seed``
+        ([`boxes_now`][dualarm_qp.tools.scenario.Scenario.boxes_now])."""
+        if seed is not None and (isinstance(seed, bool) or not isinstance(seed, int) or seed < 0):
+            raise DualArmError(f"argument 'seed' must be an integer >= 0, got {seed!r}")
+        return dataclasses.replace(self, seed=seed)
+
+    def box_displacements(self) -> list[tuple[np.ndarray, float]]:
+        """Per box, the seed's move of its start: ``(dxy (m), dyaw (rad))``, up to
+        +-SEED_SHIFT in x and y and +-SEED_YAW about world z (zero without a seed)."""
+        if self.seed is None:
+            return [(np.zeros(2), 0.0) for _ in self.boxes]
+        rng = np.random.default_rng(self.seed)
+        out = []
+        for _ in self.boxes:
+            d = rng.uniform(-SEED_SHIFT, SEED_SHIFT, 2)
+            out.append((d, float(rng.uniform(-SEED_YAW, SEED_YAW))))
+        return out
+
+    def boxes_now(self) -> list[dict]:
+        """The boxes as this run places them: the file's, each moved by the seed's displacement
+        (its centre by dxy, its yaw by dyaw); a box's goal moves with it, rigidly about the
+        box's file position, so the task keeps its shape (its goal stays as far away)."""
+        out = []
+        for box, (d, yaw) in zip(self.boxes, self.box_displacements(), strict=True):
+            b = dict(box)
+            c = np.asarray(box["position"], float)
+            b["position"] = c + np.r_[d, 0.0]
+            b["yaw"] = box["yaw"] + yaw
+            if box["goal"] is not None:
+                b["goal"] = _displace(np.asarray(box["goal"], float), c, d, yaw)
+            out.append(b)
+        return out
+
     def make_plant(self):
         """A fresh plant of this scenario's kind (and its held object, if any)."""
         from dualarm_qp.plants.registry import make_plant
@@ -211,6 +299,12 @@ class Scenario(ScenarioFile):
         options = dict(self.plant_options)
         if self.held_object is not None:
             options["held_object"] = self.held_object
+        if self.boxes:
+            options["objects"] = [
+                {k: v for k, v in b.items() if k != "goal"} for b in self.boxes_now()
+            ]
+        if self.table is not None:
+            options["table"] = self.table
         try:
             return make_plant(self.plant, self.system, self.dt, **options)
         except TypeError as exc:  # an option the plant does not take
@@ -228,6 +322,11 @@ class Scenario(ScenarioFile):
         nv = system.nv
         kin = ctrl.kin
         imposed_now: dict[int, float] = {}
+        channels = [
+            (arm, segs, ctrl.grippers.motions[i].gripper.start)
+            for i, (arm, segs) in enumerate(zip("ab", self.gripper_segments, strict=True))
+            if segs
+        ]
         for k in range(n):
             t = k * dt
             q, v_meas, _ = plant.read()
@@ -242,6 +341,8 @@ class Scenario(ScenarioFile):
             for i, val in new.items():
                 ctrl.set_joint_velocity(i, val)
             imposed_now = new
+            for arm, segs, initial in channels:
+                ctrl.set_gripper(arm, gripper_command(segs, t, initial))
             if plant.fault is None:
                 v = ctrl.step(q)
             else:
@@ -275,7 +376,16 @@ class Scenario(ScenarioFile):
             log.saturations[k] = plant.saturations
             if plant.internal_wrench is not None:
                 log.internal_wrench[k] = plant.internal_wrench
+            log.gripper_command[k] = info.gripper_command
+            log.gripper_value[k] = plant.read_gripper()
+            if self.boxes:
+                ob = plant.object_states()
+                log.object_position[k] = ob["position"]
+                log.object_held[k] = ob["held"]
+                log.object_in_hand[k] = ob["in_hand"]
+                log.object_force[k] = ob["force"]
             plant.send(v)
+            plant.send_gripper(info.gripper_command)
             plant.advance(dt)
             if progress is not None and (k % 100 == 0 or k == n - 1):
                 progress(var.name, k + 1, n)
@@ -295,7 +405,7 @@ def _base_pose(system: DualArmSystem, st) -> np.ndarray:
     return np.array([st.p_w1[0], st.p_w1[1], math.atan2(R[1, 0], R[0, 0])])
 
 
-def _empty_log(n, nq, nv, names, vlo, vhi) -> TickLog:
+def _empty_log(n, nq, nv, names, vlo, vhi, n_boxes=0) -> TickLog:
     nan = np.full
     return TickLog(
         t=np.zeros(n),
@@ -322,6 +432,12 @@ def _empty_log(n, nq, nv, names, vlo, vhi) -> TickLog:
         saturations=np.zeros(n, dtype=np.int64),
         internal_wrench=np.full((n, 6), np.nan),
         min_distance=np.full(n, np.inf),
+        gripper_command=np.full((n, 2), np.nan),
+        gripper_value=np.full((n, 2), np.nan),
+        object_position=np.full((n, n_boxes, 3), np.nan),
+        object_held=np.zeros((n, n_boxes), np.int8),
+        object_in_hand=np.full((n, n_boxes, 2, 3), np.nan),
+        object_force=np.full((n, n_boxes, 2, 3), np.nan),
     )
 
 
@@ -428,7 +544,80 @@ def compute_metrics(
         "internal_torque_rms_nm": _rms(tau_int) if held else None,
         "internal_torque_max_nm": _max(tau_int) if held else None,
         "wall_time_s": wall,
+        **object_metrics(scenario, log),
     }
+
+
+DROP_HEIGHT = 0.01  # m: a box released this far below where a hand let go of it has fallen
+GOAL_RADIUS = 0.01  # m: a box within this of its goal at the end has arrived
+HOLD_GAP = 0.05  # s: a hand's contacts broken for less than this are still one hold
+
+
+def object_metrics(scenario: Scenario, log: TickLog) -> dict[str, Any]:
+    """The metrics of a run with boxes (none: {}). Per box (``objects``) and over all of them:
+    ``object_success`` (it ends within 1 cm of its goal and was never dropped),
+    ``object_final_error_mm`` (to its goal), ``object_max_slip_mm`` (the largest motion of its
+    centre in the hand that holds it, from where it sat when that hand's jaws closed on it, over
+    each hold; a break in the contacts shorter than HOLD_GAP does not end a hold),
+    ``object_dropped`` (after a hand held it, it was held by none and more than 1 cm below where
+    it was let go), and ``internal_force_rms_n`` /
+    ``internal_force_max_n``, ``|f_A - f_B| / 2`` of the two hands' contact forces on it while
+    both hold it."""
+    if not scenario.boxes:
+        return {}
+    per = {}
+    forces = []
+    for k, box in enumerate(scenario.boxes_now()):
+        pos, held = log.object_position[:, k], log.object_held[:, k]
+        slip = 0.0
+        gap = max(1, round(HOLD_GAP / scenario.dt))
+        for arm in (0, 1):
+            mine = (held >> arm) & 1 == 1
+            start, last = None, -gap - 1
+            for i in np.flatnonzero(mine):
+                # A hold goes on across a break in the contacts shorter than HOLD_GAP (a pad
+                # chattering): the slip is measured from where the box sat when it began.
+                if i - last > gap:
+                    start = i
+                last = i
+                d = log.object_in_hand[i, k, arm] - log.object_in_hand[start, k, arm]
+                slip = max(slip, float(np.linalg.norm(d)))
+        dropped, last_z, ever = False, None, False
+        for i in range(len(held)):
+            if held[i]:
+                ever, last_z = True, pos[i, 2]
+            elif ever and pos[i, 2] < last_z - DROP_HEIGHT:
+                dropped = True
+                break
+        both = held == 3
+        f = log.object_force[both, k]
+        f_int = np.linalg.norm(f[:, 0] - f[:, 1], axis=1) / 2 if f.size else np.zeros(0)
+        forces.append(f_int)
+        goal = box["goal"]
+        err = None if goal is None else float(np.linalg.norm(pos[-1] - goal))
+        per[box["name"]] = {
+            "object_success": None if err is None else bool(err <= GOAL_RADIUS and not dropped),
+            "object_final_error_mm": None if err is None else err * 1e3,
+            "object_max_slip_mm": slip * 1e3,
+            "object_dropped": dropped,
+            "held_by_a_s": float(np.sum(held & 1) * scenario.dt),
+            "held_by_b_s": float(np.sum(held >> 1 & 1) * scenario.dt),
+            "held_by_both_s": float(np.sum(both) * scenario.dt),
+        }
+    f_all = np.concatenate(forces)
+    rows = per.values()
+    errs = [r["object_final_error_mm"] for r in rows if r["object_final_error_mm"] is not None]
+    out = {
+        "object_success": all(r["object_success"] is not False for r in rows) if errs else None,
+        "object_final_error_mm": max(errs) if errs else None,
+        "object_max_slip_mm": max(r["object_max_slip_mm"] for r in rows),
+        "object_dropped": any(r["object_dropped"] for r in rows),
+        "objects": per,
+    }
+    if f_all.size:  # the boxes' contact squeeze replaces the held box's (there is none)
+        out["internal_force_rms_n"] = _rms(f_all)
+        out["internal_force_max_n"] = _max(f_all)
+    return out
 
 
 def _travel(xy_yaw: np.ndarray) -> float:

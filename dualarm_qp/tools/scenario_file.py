@@ -23,6 +23,19 @@ expected. The format (every key optional unless noted)::
     grasp = "compliant"             # compliant (pads on springs) | rigid (welded to the hands)
     grasp_stiffness = [2e4, 200.0]  # N/m, N m/rad of each compliant pad
 
+    [table]                         # a static table (plant = "mujoco" only)
+    size = [0.4, 0.6, 0.04]         # m
+    position = [0.55, 0.0, 0.725]   # m, the centre of its top face in the world
+    friction = 0.5
+    [[box]]                         # a free box to grasp (plant = "mujoco" only; any number)
+    name = "cube"                   # an identifier (its MuJoCo body is box/<name>)
+    size = [0.05, 0.05, 0.05]       # m
+    mass = 0.1                      # kg
+    position = [0.55, 0.0, 0.75]    # m, its centre in the world at the start
+    yaw = 0.0                       # rad, about world z
+    friction = 1.0
+    goal = [0.55, 0.2, 0.75]        # optional, m: where it should end (object_success)
+
     [initial]
     q = [...]                       # start configuration (nq); default system.neutral()
     settle = false                  # first converge (weighted QP, limits on) onto the t = 0
@@ -58,6 +71,9 @@ expected. The format (every key optional unless noted)::
     type = "circle"; start = 1.0; end = 10.0; radius = 0.1; plane = "xy"; turns = 1
 
     [reference]                     # A's end-effector in the world; absent: no reference task
+    follow = "cube"                 # optional: a [[box]] whose seeded displacement (run --seed)
+    follow_start = 0.5              # the channel follows, blended in over [follow_start,
+    follow_end = 2.0                # follow_end] s (min-jerk); the default is not to follow
     [[reference.segments]]          # hold | line | circle | square | waypoints
     type = "square"; start = 1.0; end = 10.0; side = 0.2; plane = "yz"
 
@@ -68,6 +84,15 @@ expected. The format (every key optional unless noted)::
 
     [[spin]]                        # impose a joint speed, as the paper spins A's joint six
     joint = "A.joint6"; rev_s = 3.0; start = 0.0; end = 10.0; ramp_in = 1.0
+
+    [[gripper_a.segments]]          # A's gripper command (0 open .. 1 closed); B: gripper_b
+    type = "close"                  # open | close | to (then value = 0.5)
+    start = 2.0; end = 2.5          # s: the command moves linearly from the one held before to
+                                    # the segment's over [start, end], then is held; before the
+                                    # first segment it is the preset's gripper start. Segments
+                                    # are in time order and do not overlap; the controller still
+                                    # limits the fingers to the gripper's speed. An arm whose
+                                    # preset has no gripper table cannot have segments.
 
     [[variant]]                     # optional: run the scenario once per variant
     name = "with_psi"
@@ -219,6 +244,34 @@ class ControllerOptions:
         )
 
 
+@dataclass(frozen=True)
+class GripperSegment:
+    """One gripper segment: over [start, end] (s) the command moves linearly from the one held
+    before to ``value`` (0 open .. 1 closed), then stays there."""
+
+    kind: str  # open | close | to
+    start: float
+    end: float
+    value: float
+
+
+GRIPPER_TYPES = ("open", "close", "to")
+
+
+def gripper_command(segments: list[GripperSegment], t: float, initial: float) -> float:
+    """The command of a gripper channel at time ``t``: ``initial`` before its first segment,
+    a linear ramp inside a segment, held between and after them."""
+    held = initial
+    for s in segments:
+        if t < s.start:
+            break
+        if t >= s.end:
+            held = s.value
+            continue
+        return held + (s.value - held) * (t - s.start) / (s.end - s.start)
+    return held
+
+
 @dataclass
 class Variant:
     name: str
@@ -268,6 +321,15 @@ class ScenarioFile:
     plant: str = "kinematic"  # kinematic | mujoco | network (dualarm_qp.plants.registry)
     plant_options: dict = field(default_factory=dict)
     held_object: dict | None = None  # {"mass", "size"}: a box both hands hold (mujoco)
+    # Per arm (A, B), the gripper segments ([[gripper_a.segments]]); empty: never commanded.
+    gripper_segments: tuple[list[GripperSegment], list[GripperSegment]] = ([], [])
+    # [[box]]: free boxes to grasp ({name, size, mass, position, yaw, friction}, and goal:
+    # an (3,) array or None), and the static [table] (mujoco)
+    boxes: list[dict] = field(default_factory=list)
+    table: dict | None = None
+    # [reference] follow: (box name, blend start, blend end), or None
+    follow: tuple[str, float, float] | None = None
+    seed: int | None = None  # run --seed: moves each box's start (Scenario.boxes_now)
 
     @classmethod
     def load(cls: type[_F], path: str | Path) -> _F:
@@ -295,6 +357,11 @@ class ScenarioFile:
         if self.held_object is not None and new != "mujoco":
             raise ConfigError(
                 self.file, "object", f'a held object needs plant = "mujoco", not {new!r}'
+            )
+        if (self.boxes or self.table is not None) and new != "mujoco":
+            key = "box" if self.boxes else "table"
+            raise ConfigError(
+                self.file, key, f'boxes and a table need plant = "mujoco", not {new!r}'
             )
         return dataclasses.replace(self, plant=new, plant_options=merged)
 
@@ -536,6 +603,24 @@ def _read(path: str | Path) -> dict[str, Any]:
     relative = _pose_channel(top, "relative", _RELATIVE_TYPES, duration, required=False)
     if relative is None:
         relative = PoseTrajectory([])
+    follow = None
+    ref_table = top.table.get("reference")
+    if isinstance(ref_table, dict) and "follow" in ref_table:
+        fr = _Reader(
+            file,
+            {k: ref_table.pop(k) for k in list(ref_table) if k.startswith("follow")},
+            "reference.",
+        )
+        name_ = fr.string("follow", required=True)
+        fa = fr.number("follow_start", required=True, nonneg=True)
+        fb = fr.number("follow_end", required=True, positive=True)
+        fr.done()
+        if not fa < fb <= duration:
+            raise fr.error(
+                "follow_end",
+                f"expected follow_start < follow_end <= duration ({duration}), got [{fa}, {fb}]",
+            )
+        follow = (name_, fa, fb)
     reference = _pose_channel(top, "reference", tuple(_SEGMENTS), duration, required=False)
 
     base_windows = []
@@ -614,6 +699,55 @@ def _read(path: str | Path) -> dict[str, Any]:
                 file, "object", f'a held object needs plant = "mujoco", not {plant!r}'
             )
 
+    table = None
+    tr = top.sub("table")
+    if tr is not None:
+        table = {
+            "size": tr.vector("size", 3, default=np.array([0.6, 0.8, 0.04])),
+            "position": tr.vector("position", 3, default=np.array([0.6, 0.0, 0.4])),
+            "friction": tr.number("friction", 0.5, positive=True),
+        }
+        tr.done()
+        if np.any(table["size"] <= 0):
+            raise tr.error("size", f"expected 3 positive lengths, got {table['size'].tolist()}")
+    boxes = []
+    for br in top.tables("box"):
+        box = {
+            "name": br.string("name", f"box{len(boxes)}"),
+            "size": br.vector("size", 3, default=np.array([0.05, 0.05, 0.05])),
+            "mass": br.number("mass", 0.1, positive=True),
+            "position": br.vector("position", 3),
+            "yaw": br.number("yaw", 0.0),
+            "friction": br.number("friction", 1.0, positive=True),
+            "goal": br.vector("goal", 3),
+        }
+        br.done()
+        if not box["name"].isidentifier():
+            raise br.error("name", f"expected an identifier, got {box['name']!r}")
+        if box["name"] in [b["name"] for b in boxes]:
+            raise br.error("name", f"expected a name no other box has, got {box['name']!r}")
+        if box["position"] is None:
+            raise br.error("position", "missing; expected [x, y, z] (m, its centre)")
+        if np.any(box["size"] <= 0):
+            raise br.error("size", f"expected 3 positive lengths, got {box['size'].tolist()}")
+        if box["mass"] > 1e3 or box["friction"] > 10:
+            raise br.error("mass", "expected mass <= 1000 kg and friction <= 10")
+        boxes.append(box)
+    if follow is not None and follow[0] not in [b["name"] for b in boxes]:
+        raise ConfigError(
+            file, "reference.follow",
+            f"expected the name of a [[box]] ({[b['name'] for b in boxes]}), got {follow[0]!r}",
+        )  # fmt: skip
+    if (boxes or table is not None) and plant != "mujoco":
+        raise top.error(
+            "box" if boxes else "table", f'boxes and a table need plant = "mujoco", not {plant!r}'
+        )
+
+    gripper_segments = tuple(
+        _gripper_channel(top, f"gripper_{arm}", robot, duration)
+        for arm, robot in (("a", system.robot_a), ("b", system.robot_b))
+    )
+
     spins = []
     for sr in top.tables("spin"):
         joint = sr.string("joint", required=True)
@@ -650,7 +784,47 @@ def _read(path: str | Path) -> dict[str, Any]:
         plant=plant,
         plant_options=plant_options,
         held_object=held,
+        gripper_segments=gripper_segments,
+        boxes=boxes,
+        table=table,
+        follow=follow,
     )
+
+
+def _gripper_channel(top: _Reader, key: str, robot, duration: float) -> list[GripperSegment]:
+    """The segments of ``[[gripper_a.segments]]`` / ``[[gripper_b.segments]]``."""
+    ch = top.sub(key)
+    if ch is None:
+        return []
+    arm = key[-1].upper()
+    if getattr(robot, "gripper", None) is None:
+        raise ch.error(
+            None,
+            f"arm {arm} has no gripper (its preset has no gripper table); expected no "
+            f"[[{key}.segments]]",
+        )
+    segments: list[GripperSegment] = []
+    for sr in ch.tables("segments"):
+        kind = sr.string("type", required=True, choices=GRIPPER_TYPES)
+        start, end = _window(sr, duration)
+        if kind == "to":
+            value = sr.number("value", required=True)
+            if not 0.0 <= value <= 1.0:
+                raise sr.error(
+                    "value", f"expected a number in [0, 1] (0 open, 1 closed), got {value}"
+                )
+        else:
+            value = 1.0 if kind == "close" else 0.0
+        sr.done()
+        if segments and start < segments[-1].end - 1e-12:
+            raise sr.error(
+                "start",
+                f"expected segments in time order, not overlapping: start >= the previous "
+                f"segment's end ({segments[-1].end}), got {start}",
+            )
+        segments.append(GripperSegment(kind, start, end, value))
+    ch.done()
+    return segments
 
 
 def _merge(a: dict, b: dict) -> dict:
