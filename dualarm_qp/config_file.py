@@ -17,7 +17,8 @@ never a traceback:
   converts (4300);
 
 then the callers read each key typed and range-checked
-([`dualarm_qp.tools.scenario_file`][dualarm_qp.tools.scenario_file],
+([`TableReader`][dualarm_qp.config_file.TableReader] for a scenario's tables:
+[`dualarm_qp.tools.scenario_file`][dualarm_qp.tools.scenario_file],
 [`dualarm_qp.preset`][dualarm_qp.preset], [`dualarm_qp.collision`][dualarm_qp.collision]), so that
 no count or duration in a file allocates beyond the caps written down there and in
 docs/scenarios.md.
@@ -26,11 +27,14 @@ docs/scenarios.md.
 from __future__ import annotations
 
 import json
+import math
 import re
 import sys
 import xml.etree.ElementTree as ET
 from pathlib import Path
 from typing import Any
+
+import numpy as np
 
 from dualarm_qp.errors import ConfigError, DualArmError
 
@@ -186,3 +190,144 @@ def parse_xml(path: str | Path, what: str = "XML file") -> ET.ElementTree:
 
 def _one_line(exc: BaseException) -> str:
     return " ".join(str(exc).split())[:300]
+
+
+MAX_MAGNITUDE = 1e9  # |x| of any number in a scenario (gains, times, lengths, speeds)
+
+
+class TableReader:
+    """Typed access to one table of a file (a scenario's TOML), every value checked, every
+    error a [`ConfigError`][dualarm_qp.errors.ConfigError] naming the file and the dotted key
+    (``prefix`` + the key; ``sub`` and ``tables`` extend it).
+    [`done`][dualarm_qp.config_file.TableReader.done] names any key of the table that no getter
+    asked for."""
+
+    def __init__(self, file: Path, table: dict, prefix: str = ""):
+        self.file, self.table, self.prefix = file, table, prefix
+        self.used: set[str] = set()
+
+    def key(self, k: str) -> str:
+        """The dotted key ``k`` names in the file (``prefix`` + ``k``)."""
+        return f"{self.prefix}{k}"
+
+    def error(self, k: str | None, message: str) -> ConfigError:
+        """A [`ConfigError`][dualarm_qp.errors.ConfigError] naming the file and key ``k``."""
+        return ConfigError(
+            self.file, self.key(k) if k else (self.prefix.rstrip(".") or None), message
+        )
+
+    def has(self, k: str) -> bool:
+        """Whether the table has ``k`` (not counted as asked for: a getter still reads it)."""
+        return k in self.table
+
+    def raw(self, k: str, default=None):
+        """The value of ``k`` unchecked, or ``default``."""
+        self.used.add(k)
+        return self.table.get(k, default)
+
+    def number(self, k, default=None, *, positive=False, nonneg=False, required=False) -> float:
+        """A finite number within +-`MAX_MAGNITUDE` (bools refused), optionally > 0 or >= 0."""
+        if k not in self.table:
+            if required:
+                raise self.error(k, "missing; expected a number")
+            self.used.add(k)
+            return default
+        x = self.raw(k)
+        if isinstance(x, bool) or not isinstance(x, (int, float)) or not math.isfinite(x):
+            raise self.error(k, f"expected a finite number, got {x!r}")
+        if not abs(x) <= MAX_MAGNITUDE:
+            raise self.error(k, f"expected a number within +-{MAX_MAGNITUDE:g}, got {x!r}")
+        if positive and not x > 0:
+            raise self.error(k, f"expected a number > 0, got {x!r}")
+        if nonneg and not x >= 0:
+            raise self.error(k, f"expected a number >= 0, got {x!r}")
+        return float(x)
+
+    def integer(self, k, default) -> int:
+        """An integer within +-`MAX_MAGNITUDE` (bools refused)."""
+        x = self.raw(k, default)
+        if isinstance(x, bool) or not isinstance(x, int):
+            raise self.error(k, f"expected an integer, got {x!r}")
+        if not abs(x) <= MAX_MAGNITUDE:
+            raise self.error(k, f"expected an integer within +-{MAX_MAGNITUDE:g}, got {x!r}")
+        return x
+
+    def string(self, k, default=None, choices=None, required=False) -> str:
+        """A string, optionally one of ``choices``."""
+        if k not in self.table and required:
+            raise self.error(k, "missing; expected a string")
+        x = self.raw(k, default)
+        if x is None:
+            return None
+        if not isinstance(x, str):
+            raise self.error(k, f"expected a string, got {x!r}")
+        if choices is not None and x not in choices:
+            raise self.error(k, f"expected one of {list(choices)}, got {x!r}")
+        return x
+
+    def boolean(self, k, default) -> bool:
+        """``true`` or ``false``."""
+        x = self.raw(k, default)
+        if not isinstance(x, bool):
+            raise self.error(k, f"expected true or false, got {x!r}")
+        return x
+
+    def vector(self, k, n=None, default=None, nonneg=False) -> np.ndarray | None:
+        """A list of finite numbers (of length ``n`` when given) as a float array."""
+        if k not in self.table:
+            self.used.add(k)
+            return default
+        x = self.raw(k)
+        ok = isinstance(x, (list, tuple)) and all(
+            isinstance(e, (int, float)) and not isinstance(e, bool) and abs(e) <= MAX_MAGNITUDE
+            for e in x
+        )
+        if not ok or (n is not None and len(x) != n):
+            size = f"{n} " if n is not None else ""
+            raise self.error(
+                k, f"expected a list of {size}finite numbers within +-{MAX_MAGNITUDE:g}, got {x!r}"
+            )
+        arr = np.asarray(x, dtype=float)
+        if nonneg and np.any(arr < 0):
+            raise self.error(k, f"expected numbers >= 0, got {x!r}")
+        return arr
+
+    def matrix(self, k, cols, default=None) -> np.ndarray | None:
+        """A list of rows of ``cols`` finite numbers as an (n, cols) float array."""
+        if k not in self.table:
+            self.used.add(k)
+            return default
+        x = self.raw(k)
+        try:
+            arr = np.asarray(x, dtype=float)
+        except (TypeError, ValueError):
+            arr = None
+        bad = arr is None or arr.ndim != 2 or arr.shape[1] != cols
+        if bad or not np.all(np.abs(arr) <= MAX_MAGNITUDE):  # NaN and inf fail this too
+            raise self.error(k, f"expected a list of [{', '.join('xyz'[:cols])}] rows, got {x!r}")
+        return arr
+
+    def sub(self, k, required=False) -> TableReader | None:
+        """A reader of the sub-table ``k`` (None when absent and not ``required``)."""
+        if k not in self.table:
+            if required:
+                raise self.error(k, "missing; expected a table")
+            self.used.add(k)
+            return None
+        x = self.raw(k)
+        if not isinstance(x, dict):
+            raise self.error(k, f"expected a table, got {x!r}")
+        return TableReader(self.file, x, f"{self.prefix}{k}.")
+
+    def tables(self, k) -> list[TableReader]:
+        """Readers of the array of tables ``[[k]]`` (empty when absent)."""
+        x = self.raw(k, [])
+        if not isinstance(x, list) or not all(isinstance(e, dict) for e in x):
+            raise self.error(k, f"expected an array of tables ([[{self.key(k)}]]), got {x!r}")
+        return [TableReader(self.file, e, f"{self.prefix}{k}[{i}].") for i, e in enumerate(x)]
+
+    def done(self) -> None:
+        """Raise for the first key of the table that no getter asked for."""
+        extra = sorted(set(self.table) - self.used)
+        if extra:
+            raise self.error(extra[0], f"unknown key; expected one of {sorted(self.used)}")

@@ -110,7 +110,7 @@ from typing import Any, TypeVar
 
 import numpy as np
 
-from dualarm_qp.config_file import load_toml
+from dualarm_qp.config_file import TableReader, load_toml
 from dualarm_qp.control.controller import HIERARCHIES, Controller
 from dualarm_qp.control.limits import (
     AccelerationLimit,
@@ -150,7 +150,6 @@ DT_RANGE = (1e-4, 1.0)  # s: 10 kHz to 1 Hz, the control rates the loops accept
 MAX_DURATION = 3600.0  # s
 MAX_TICKS = 600_000  # duration / dt: 10 min at 1 kHz (a long exported session); 771 B a tick
 # of log for dual_ur5_omni (nq = nv = 18): ~460 MB at the cap
-MAX_MAGNITUDE = 1e9  # |x| of any number in a scenario (gains, times, lengths, speeds)
 _SEGMENTS: dict[str, type[Segment]] = {
     "hold": Hold,
     "line": Line,
@@ -384,127 +383,6 @@ class ScenarioFile:
 
 
 # -- the loader ---------------------------------------------------------------------------------
-class _Reader:
-    """Typed access to one TOML table, with errors naming the file and the dotted key."""
-
-    def __init__(self, file: Path, table: dict, prefix: str = ""):
-        self.file, self.table, self.prefix = file, table, prefix
-        self.used: set[str] = set()
-
-    def key(self, k: str) -> str:
-        return f"{self.prefix}{k}"
-
-    def error(self, k: str | None, message: str) -> ConfigError:
-        return ConfigError(
-            self.file, self.key(k) if k else (self.prefix.rstrip(".") or None), message
-        )
-
-    def has(self, k: str) -> bool:
-        return k in self.table
-
-    def raw(self, k: str, default=None):
-        self.used.add(k)
-        return self.table.get(k, default)
-
-    def number(self, k, default=None, *, positive=False, nonneg=False, required=False) -> float:
-        if k not in self.table:
-            if required:
-                raise self.error(k, "missing; expected a number")
-            self.used.add(k)
-            return default
-        x = self.raw(k)
-        if isinstance(x, bool) or not isinstance(x, (int, float)) or not math.isfinite(x):
-            raise self.error(k, f"expected a finite number, got {x!r}")
-        if not abs(x) <= MAX_MAGNITUDE:
-            raise self.error(k, f"expected a number within +-{MAX_MAGNITUDE:g}, got {x!r}")
-        if positive and not x > 0:
-            raise self.error(k, f"expected a number > 0, got {x!r}")
-        if nonneg and not x >= 0:
-            raise self.error(k, f"expected a number >= 0, got {x!r}")
-        return float(x)
-
-    def integer(self, k, default) -> int:
-        x = self.raw(k, default)
-        if isinstance(x, bool) or not isinstance(x, int):
-            raise self.error(k, f"expected an integer, got {x!r}")
-        if not abs(x) <= MAX_MAGNITUDE:
-            raise self.error(k, f"expected an integer within +-{MAX_MAGNITUDE:g}, got {x!r}")
-        return x
-
-    def string(self, k, default=None, choices=None, required=False) -> str:
-        if k not in self.table and required:
-            raise self.error(k, "missing; expected a string")
-        x = self.raw(k, default)
-        if x is None:
-            return None
-        if not isinstance(x, str):
-            raise self.error(k, f"expected a string, got {x!r}")
-        if choices is not None and x not in choices:
-            raise self.error(k, f"expected one of {list(choices)}, got {x!r}")
-        return x
-
-    def boolean(self, k, default) -> bool:
-        x = self.raw(k, default)
-        if not isinstance(x, bool):
-            raise self.error(k, f"expected true or false, got {x!r}")
-        return x
-
-    def vector(self, k, n=None, default=None, nonneg=False) -> np.ndarray | None:
-        if k not in self.table:
-            self.used.add(k)
-            return default
-        x = self.raw(k)
-        ok = isinstance(x, (list, tuple)) and all(
-            isinstance(e, (int, float)) and not isinstance(e, bool) and abs(e) <= MAX_MAGNITUDE
-            for e in x
-        )
-        if not ok or (n is not None and len(x) != n):
-            size = f"{n} " if n is not None else ""
-            raise self.error(
-                k, f"expected a list of {size}finite numbers within +-{MAX_MAGNITUDE:g}, got {x!r}"
-            )
-        arr = np.asarray(x, dtype=float)
-        if nonneg and np.any(arr < 0):
-            raise self.error(k, f"expected numbers >= 0, got {x!r}")
-        return arr
-
-    def matrix(self, k, cols, default=None) -> np.ndarray | None:
-        if k not in self.table:
-            self.used.add(k)
-            return default
-        x = self.raw(k)
-        try:
-            arr = np.asarray(x, dtype=float)
-        except (TypeError, ValueError):
-            arr = None
-        bad = arr is None or arr.ndim != 2 or arr.shape[1] != cols
-        if bad or not np.all(np.abs(arr) <= MAX_MAGNITUDE):  # NaN and inf fail this too
-            raise self.error(k, f"expected a list of [{', '.join('xyz'[:cols])}] rows, got {x!r}")
-        return arr
-
-    def sub(self, k, required=False) -> _Reader | None:
-        if k not in self.table:
-            if required:
-                raise self.error(k, "missing; expected a table")
-            self.used.add(k)
-            return None
-        x = self.raw(k)
-        if not isinstance(x, dict):
-            raise self.error(k, f"expected a table, got {x!r}")
-        return _Reader(self.file, x, f"{self.prefix}{k}.")
-
-    def tables(self, k) -> list[_Reader]:
-        x = self.raw(k, [])
-        if not isinstance(x, list) or not all(isinstance(e, dict) for e in x):
-            raise self.error(k, f"expected an array of tables ([[{self.key(k)}]]), got {x!r}")
-        return [_Reader(self.file, e, f"{self.prefix}{k}[{i}].") for i, e in enumerate(x)]
-
-    def done(self) -> None:
-        extra = sorted(set(self.table) - self.used)
-        if extra:
-            raise self.error(extra[0], f"unknown key; expected one of {sorted(self.used)}")
-
-
 def resolve_scenario(path: str | Path) -> Path:
     """A scenario file path, or the name of a shipped one (``"paper_spin3"``)."""
     p = Path(path)
@@ -529,7 +407,7 @@ def _read(path: str | Path) -> dict[str, Any]:
     at ``path`` (checked key by key)."""
     file = resolve_scenario(path)
     data = load_toml(file, "scenario file")  # size, UTF-8, syntax, depth, 64-bit integers
-    top = _Reader(file, data)
+    top = TableReader(file, data)
     name = top.string("name", file.stem)
     description = top.string("description", "")
     preset = top.string("system", "dual_ur5_omni")
@@ -606,7 +484,7 @@ def _read(path: str | Path) -> dict[str, Any]:
     follow = None
     ref_table = top.table.get("reference")
     if isinstance(ref_table, dict) and "follow" in ref_table:
-        fr = _Reader(
+        fr = TableReader(
             file,
             {k: ref_table.pop(k) for k in list(ref_table) if k.startswith("follow")},
             "reference.",
@@ -791,7 +669,7 @@ def _read(path: str | Path) -> dict[str, Any]:
     )
 
 
-def _gripper_channel(top: _Reader, key: str, robot, duration: float) -> list[GripperSegment]:
+def _gripper_channel(top: TableReader, key: str, robot, duration: float) -> list[GripperSegment]:
     """The segments of ``[[gripper_a.segments]]`` / ``[[gripper_b.segments]]``."""
     ch = top.sub(key)
     if ch is None:
@@ -837,7 +715,7 @@ def _merge(a: dict, b: dict) -> dict:
     return out
 
 
-def _window(r: _Reader, duration: float) -> tuple[float, float]:
+def _window(r: TableReader, duration: float) -> tuple[float, float]:
     start = r.number("start", 0.0, nonneg=True)
     end = r.number("end", duration, positive=True)
     if end <= start:
@@ -847,7 +725,7 @@ def _window(r: _Reader, duration: float) -> tuple[float, float]:
     return start, end
 
 
-def _pose_channel(top: _Reader, key: str, types, duration, required) -> PoseTrajectory | None:
+def _pose_channel(top: TableReader, key: str, types, duration, required) -> PoseTrajectory | None:
     ch = top.sub(key, required=required)
     if ch is None:
         return None
@@ -888,7 +766,7 @@ def _pose_channel(top: _Reader, key: str, types, duration, required) -> PoseTraj
     return PoseTrajectory(segments, None, offset)
 
 
-def _task(r: _Reader | None, gain: float, relative: bool, dt: float) -> TaskOptions:
+def _task(r: TableReader | None, gain: float, relative: bool, dt: float) -> TaskOptions:
     if r is None:
         return TaskOptions(gain=gain)
     g = r.number("gain", gain, positive=True)
@@ -911,7 +789,7 @@ def _task(r: _Reader | None, gain: float, relative: bool, dt: float) -> TaskOpti
 
 
 def _controller(file: Path, table: dict, prefix: str, system, dt) -> ControllerOptions:
-    r = _Reader(file, table, prefix)
+    r = TableReader(file, table, prefix)
     hierarchy = r.string("hierarchy", "weighted", choices=HIERARCHIES)
     solver = r.string("solver", "daqp")
     if solver not in available_solvers():
