@@ -5,8 +5,8 @@ accepted messages of the server ([`InputServer`][dualarm_qp.teleop.input_server.
 per target, decides who has control, anchors a device to the target's goal on engage (no jump),
 holds the goal when the deadman is released or the stream goes stale, integrates twists,
 rate-limits, and calls the controller's setters (``set_relative_target``, ``set_reference_target``,
-``set_base_goal``) on whatever object it is given (the controller, or a recording proxy with the
-same methods). [`compose_pose`][dualarm_qp.teleop.arbiter.compose_pose] and
+``set_base_goal``, ``set_gripper``) on whatever object it is given (the controller, or a recording
+proxy with the same methods). [`compose_pose`][dualarm_qp.teleop.arbiter.compose_pose] and
 [`compose_base`][dualarm_qp.teleop.arbiter.compose_base] are the geometry of following a device;
 [`available_targets`][dualarm_qp.teleop.arbiter.available_targets],
 [`speed_limits`][dualarm_qp.teleop.arbiter.speed_limits] and
@@ -34,6 +34,7 @@ import pinocchio as pin
 from dualarm_qp.control.goal_interpolator import GoalInterpolator
 from dualarm_qp.errors import DualArmError
 from dualarm_qp.teleop.messages import (
+    GRIPPER_ARM,
     POSE_TARGETS,
     STALE_RANGE,
     TARGETS,
@@ -52,6 +53,15 @@ def available_targets(system) -> tuple[str, ...]:
     if system.robot_b.base.nq and not system.one_robot:
         out.append("base_b")
     return tuple(out)
+
+
+def gripper_targets(system) -> tuple[str, ...]:
+    """The pose targets whose arm ([`GRIPPER_ARM`][dualarm_qp.teleop.messages.GRIPPER_ARM]) has
+    a gripper in ``system``'s preset."""
+    from dualarm_qp.gripper import arm_index, grippers
+
+    have = grippers(system)
+    return tuple(t for t, arm in GRIPPER_ARM.items() if have[arm_index(arm)] is not None)
 
 
 def speed_limits(system, targets, linear: float, angular: float) -> dict[str, tuple[float, float]]:
@@ -150,6 +160,10 @@ class _Target:
         self.dirty = False  # base pose mode: a new goal to hand over
         self.release = False  # a hold to hand over (the twist dropped)
         self.ignored = 0  # messages from devices that do not have it
+        # The owner's newest gripper command not yet handed over, and the last one handed
+        # over (None after an engage, so a device's first command applies even if unchanged).
+        self.gripper: float | None = None
+        self.gripper_sent: float | None = None
 
 
 class InputArbiter:
@@ -158,8 +172,8 @@ class InputArbiter:
 
     Args:
         controller: the object whose ``set_relative_target(T, twist)``,
-            ``set_reference_target(T, twist)`` and ``set_base_goal(i, goal)`` are called (the
-            controller, or a recording proxy of it).
+            ``set_reference_target(T, twist)``, ``set_base_goal(i, goal)`` and
+            ``set_gripper(arm, value)`` are called (the controller, or a recording proxy of it).
         goal_of: ``goal_of(target)`` -> the target's current goal: a ``pin.SE3`` for the pose
             targets ({2}T{3} for ``relative``, world T{2} for ``reference``), ``(x, y, yaw)`` for a
             base. Read at every engage, so a device anchors to where the target is, whoever moved it
@@ -217,6 +231,7 @@ class InputArbiter:
         self.superseded = 0  # owner messages a newer one replaced before any tick used them
         self.unused = 0  # owner messages that moved nothing (holding, disengaged)
         self.errors = 0  # setter calls the controller refused
+        self.gripper_calls = 0  # gripper commands handed to the controller
         self.last_error = ""
         self.clock: Callable[[], float] = time.monotonic
 
@@ -281,6 +296,10 @@ class InputArbiter:
                 t.hold_reason = "disengaged" if not msg.clutch else "deadman released"
             self.unused += 1
             return
+        if msg.gripper is not None:
+            # Owned with the target: only its owner's engaged messages move the gripper; the
+            # newest one wins at the next tick.
+            t.gripper = msg.gripper
         if len(t.pending) >= 64:  # bounded: a tick that never comes must not grow it
             del t.pending[0]
             self.superseded += 1
@@ -307,6 +326,7 @@ class InputArbiter:
             t.dev0 = se3_from7(msg.pose) if t.is_pose else np.array(msg.pose)
         if t.is_pose:
             t.interp.reset(t.goal0)
+        t.gripper_sent = None
 
     def _clip_twist(self, t: _Target, tw: np.ndarray) -> np.ndarray:
         """The message's twist (in its own frame's axes) clipped to the target's speed limits
@@ -336,6 +356,7 @@ class InputArbiter:
         t.twist = None
         t.pending.clear()
         t.dirty = False
+        t.gripper = None
         if t.interp is not None:
             t.interp.reset(None)
 
@@ -366,7 +387,23 @@ class InputArbiter:
                 self.last_error = f"{t.name}: {exc}"
                 self._stop(t)
                 t.hold_reason = f"the controller refused a goal: {exc}"
+            if t.gripper is not None:
+                self._set_gripper(t)
         return used
+
+    def _set_gripper(self, t: _Target) -> None:
+        """Hand the owner's newest gripper command to the controller, if it changed."""
+        value, t.gripper = t.gripper, None
+        if value == t.gripper_sent:
+            return
+        try:
+            self.controller.set_gripper(GRIPPER_ARM[t.name], value)
+        except DualArmError as exc:  # e.g. an arm without a gripper: the arm goes on
+            self.errors += 1
+            self.last_error = f"{t.name} gripper: {exc}"
+            return
+        t.gripper_sent = value
+        self.gripper_calls += 1
 
     def _follow(self, t: _Target, now: float) -> bool:
         """One tick of following; True if a goal went to the controller."""
@@ -444,6 +481,7 @@ class InputArbiter:
             "unused": self.unused,
             "ignored": {n: t.ignored for n, t in self.targets.items()},
             "errors": self.errors,
+            "gripper_calls": self.gripper_calls,
         }
 
 

@@ -26,12 +26,15 @@ import time
 from collections.abc import Sequence
 
 from dualarm_qp.errors import DualArmError
+from dualarm_qp.gripper import check_value
 from dualarm_qp.teleop.messages import (
     BASE_TARGETS,
     DEFAULT_INPUT_PORT,
     DEVICE_ID,
     FRAMES,
+    GRIPPER_ARM,
     INPUT,
+    INPUT_VERSION,
     MAX_DEVICE_NAME,
     TARGETS,
     se3_to7,
@@ -71,7 +74,7 @@ class InputClient:
         self.token = proto.resolve_token(token, "argument 'token'")
         zmq, msgpack = proto.import_transport()
         self._zmq = zmq
-        self._tx = proto.Sender(INPUT, self.token, proto.packer(msgpack))
+        self._tx = proto.Sender(INPUT, self.token, proto.packer(msgpack), INPUT_VERSION)
         self.last_frames: list[bytes] | None = None  # the last message sent, as framed
         self.sent = 0
         self.send_failures = 0
@@ -109,15 +112,18 @@ class InputClient:
         clutch: bool = True,
         deadman: bool = True,
         frame: str = "parent",
+        gripper: float | None = None,
     ) -> int:
         """Send the device's pose for ``target``: ``[x, y, z, qx, qy, qz, qw]`` (m, unit
         quaternion) or a ``pin.SE3`` for ``relative``/``reference``, ``[x, y, yaw]`` (m, m,
         rad) for a base. The device's own fixed frame; only its motion since the engage
-        counts. Returns the message's seq."""
+        counts. ``gripper``: 0 open .. 1 closed for the gripper of the target's arm (B's for
+        ``relative``, A's for ``reference``; None: not sent). Returns the message's seq."""
         if target in TARGETS and target not in BASE_TARGETS and hasattr(pose, "rotation"):
             pose = se3_to7(pose)
         size = 3 if target in BASE_TARGETS else 7
-        return self._send(target, "pose", _vector("pose", pose, size), clutch, deadman, frame)
+        values = _vector("pose", pose, size)
+        return self._send(target, "pose", values, clutch, deadman, frame, gripper)
 
     def twist(
         self,
@@ -126,21 +132,31 @@ class InputClient:
         clutch: bool = True,
         deadman: bool = True,
         frame: str = "parent",
+        gripper: float | None = None,
     ) -> int:
         """Send a velocity for ``target``: ``[vx, vy, vz, wx, wy, wz]`` (m/s, rad/s) for
         ``relative``/``reference``, ``[vx, vy, wyaw]`` for a base, in the target's parent axes
-        (``frame="parent"``) or its own (``"target"``). Returns the message's seq."""
+        (``frame="parent"``) or its own (``"target"``). ``gripper`` as in
+        [`pose`][dualarm_qp.teleop.input_client.InputClient.pose]. Returns the message's seq."""
         size = 3 if target in BASE_TARGETS else 6
-        return self._send(target, "twist", _vector("twist", twist, size), clutch, deadman, frame)
+        values = _vector("twist", twist, size)
+        return self._send(target, "twist", values, clutch, deadman, frame, gripper)
 
     def release(self, target: str, frame: str = "parent") -> int:
         """Clutch off for ``target`` (a zero twist, disengaged): its goal holds."""
         zero = [0.0] * (3 if target in BASE_TARGETS else 6)
         return self._send(target, "twist", zero, False, False, frame)
 
-    def _send(self, target, key, values, clutch, deadman, frame) -> int:
+    def _send(self, target, key, values, clutch, deadman, frame, gripper=None) -> int:
         if target not in TARGETS:
             raise DualArmError(f"argument 'target' must be one of {TARGETS}, got {target!r}")
+        if gripper is not None:
+            if target not in GRIPPER_ARM:
+                raise DualArmError(
+                    f"argument 'gripper': only for the pose targets {tuple(GRIPPER_ARM)}, "
+                    f"not {target!r}"
+                )
+            gripper = check_value(gripper, "gripper")
         if frame not in FRAMES:
             raise DualArmError(f"argument 'frame' must be one of {FRAMES}, got {frame!r}")
         for name, flag in (("clutch", clutch), ("deadman", deadman)):
@@ -155,6 +171,8 @@ class InputClient:
             "clutch": clutch,
             "deadman": deadman,
         }
+        if gripper is not None:
+            fields["gripper"] = gripper
         self.send_frames(self._tx.frames(fields))
         return self._tx.seq
 

@@ -40,6 +40,7 @@ from dualarm_qp.errors import BindError, DualArmError
 from dualarm_qp.teleop.messages import (
     DEFAULT_INPUT_PORT,
     INPUT,
+    INPUT_VERSIONS,
     STALE_RANGE,
     TARGETS,
     InputMessage,
@@ -122,6 +123,11 @@ class InputServer:
             of every poll (default `INPUT_BUDGET`).
         takeover: s of silence after which another session may take a device id over
             (default: the smaller of ``stale`` and `TAKEOVER`).
+        grippers: the pose targets whose arm has a gripper
+            ([`GRIPPER_ARM`][dualarm_qp.teleop.messages.GRIPPER_ARM]; None: both); a message's
+            valid ``gripper`` for another is left out and counted in ``ignored_grippers``.
+
+    Versions: 1 and 2 (`INPUT_VERSIONS`; 2 adds ``gripper``), per message.
 
     Sessions: a device id belongs to one session at a time. A message of another session is
     dropped (``session``) while the current one is live (a message accepted within
@@ -144,6 +150,7 @@ class InputServer:
         max_per_poll: int | None = None,
         budget: MessageBudget = INPUT_BUDGET,
         takeover: float | None = None,
+        grippers: Iterable[str] | None = None,
     ):
         if not isinstance(host, str) or not host.strip("[] "):
             raise DualArmError(f"argument 'host' must be an address, got {host!r}")
@@ -183,11 +190,16 @@ class InputServer:
         # The common checks (frames, MAC, msgpack, type, version, session/seq, stamp) are the
         # network protocol's, the MAC before any decoding, the decoding under the budget's
         # limits; the input fields and the per-device order are checked here.
-        self._rx = proto.Receiver(INPUT, self.token, budget.unpacker(msgpack), {})
+        self._rx = proto.Receiver(
+            INPUT, self.token, budget.unpacker(msgpack), {}, versions=INPUT_VERSIONS
+        )
         self.dropped = dict.fromkeys(INPUT_DROP_REASONS, 0)
         self.last_drop: Dropped | None = None
         self.accepted = 0
         self.unknown_fields = 0  # accepted messages that came with unknown fields (dropped)
+        self.grippers = None if grippers is None else tuple(grippers)
+        # accepted messages whose gripper was left out: their target's arm has no gripper
+        self.ignored_grippers = 0
         self._devices: dict[str, _Device] = {}
         self._ctx = zmq.Context()
         try:
@@ -283,7 +295,7 @@ class InputServer:
         [`InputMessage`][dualarm_qp.teleop.messages.InputMessage], or None after counting why it was
         dropped."""
         try:
-            msg = parse_input(self._rx.parse(frames), self.targets)
+            msg = parse_input(self._rx.parse(frames), self.targets, self.grippers)
             if self.max_age is not None and abs(now_wall - msg.stamp) > self.max_age:
                 age = now_wall - msg.stamp
                 when = f"sent {age:.3f} s ago" if age > 0 else f"stamped {-age:.3f} s ahead"
@@ -296,6 +308,8 @@ class InputServer:
         self.accepted += 1
         if msg.unknown:
             self.unknown_fields += 1
+        if msg.gripper_ignored:
+            self.ignored_grippers += 1
         return msg
 
     def _order(self, msg: InputMessage, now: float) -> None:

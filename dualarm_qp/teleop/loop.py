@@ -9,7 +9,7 @@ Every tick (``dt = 1 / rate``; 1 kHz by default)::
     q, v_measured, t = plant.read()
     arbiter.update()                   # goals -> ctrl.set_*_target / set_base_goal
     v = ctrl.step(q)                   # (ctrl.stop(q, fault) while the plant has a fault)
-    plant.send(v)
+    plant.send(v); plant.send_gripper(ctrl.last.gripper_command)
     recorder.tick(...)
     plant.advance(dt)
 
@@ -71,6 +71,7 @@ from dualarm_qp.teleop.arbiter import (
     InputArbiter,
     available_targets,
     controller_goals,
+    gripper_targets,
     speed_limits,
 )
 from dualarm_qp.teleop.input_server import DEFAULT_MAX_AGE, InputServer, LatencyStats
@@ -160,6 +161,7 @@ class TeleopLoop:
                 stale=stale,
                 targets=self.targets,
                 max_age=max_age,
+                grippers=gripper_targets(self.system),
             )
             if record_dir is not None:
                 recorder = _session_recorder(record_dir, self._meta())
@@ -322,6 +324,8 @@ class TeleopLoop:
                     v = np.zeros(self.system.nv)
         self.window.add(now, outcome)
         self.plant.send(v)
+        # The command, not the rate-limited value: a plant moves its fingers at their own speed.
+        self.plant.send_gripper(self.controller.last.gripper_command)
         sent = time.monotonic()
         self.v = v
         for m in used:
@@ -404,6 +408,7 @@ class TeleopLoop:
             "inputs": {
                 "accepted": self.server.accepted,
                 "dropped": self.server.drop_counts(),
+                "ignored_grippers": self.server.ignored_grippers,
                 **self.arbiter.counters(),
             },
             "latency": self.latency.summary(),

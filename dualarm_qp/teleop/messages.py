@@ -37,6 +37,13 @@ from dualarm_qp.transport import protocol as proto
 from dualarm_qp.transport.protocol import Dropped
 
 INPUT = "input"  # the message type
+# The input stream's protocol versions: 2 adds the optional `gripper` field; 1 (no gripper) is
+# still accepted, and a `gripper` in a version-1 message is an unknown field (dropped, counted).
+INPUT_VERSION = 2
+INPUT_VERSIONS = (1, 2)
+# Which arm's gripper a pose target's message drives: the relative target moves B's tool {3},
+# so its device holds B's gripper; the reference target moves A's end-effector {2}, so A's.
+GRIPPER_ARM = {"relative": "b", "reference": "a"}
 DEFAULT_INPUT_PORT = 5562  # after the network plant's 5560 (state) and 5561 (command)
 TARGETS = ("relative", "reference", "base_a", "base_b")
 POSE_TARGETS = ("relative", "reference")
@@ -50,7 +57,7 @@ DEVICE_ID = re.compile(rf"[A-Za-z0-9][A-Za-z0-9_.:@/+-]{{0,{MAX_DEVICE_NAME - 1}
 # InputServer.unknown_fields), so nothing unbounded reaches the arbiter or a recorder.
 KNOWN_FIELDS = frozenset(
     ("type", "version", "session", "seq", "stamp", "device", "target", "clutch", "deadman",
-     "frame", "pose", "twist")
+     "frame", "pose", "twist", "gripper")
 )  # fmt: skip
 # s: what the library's stale accepts (tests and offline drivers tick slowly) and what the
 # --stale flag accepts (a longer lost-input hold is no hold for an operator)
@@ -68,8 +75,11 @@ class InputMessage:
     ``pose`` is ``[x, y, z, qx, qy, qz, qw]`` (m; unit quaternion, normalised here) for the
     relative and reference targets and ``[x, y, yaw]`` (m, m, rad) for a base; ``twist`` is
     ``[vx, vy, vz, wx, wy, wz]`` (m/s, rad/s) or, for a base, ``[vx, vy, wyaw]``. Exactly one
-    of them is set. ``stamp`` is the sender's ``time.time()``; ``received`` the server's
-    monotonic clock when it drained the message and ``received_wall`` its ``time.time()`` then.
+    of them is set. ``gripper``: the command (0 open .. 1 closed) for the gripper of the arm the
+    target drives (`GRIPPER_ARM`), or None (the message says nothing about it; also when the
+    arm has none: ``gripper_ignored`` is then True). ``stamp`` is the sender's ``time.time()``;
+    ``received`` the server's monotonic clock when it drained the message and ``received_wall``
+    its ``time.time()`` then.
     ``raw`` is the message as accepted: the known fields only, checked and normalised (what a
     recorder stores); ``unknown``: how many other fields the sender put in (dropped).
     """
@@ -84,6 +94,8 @@ class InputMessage:
     frame: str = "parent"
     pose: tuple[float, ...] | None = None
     twist: tuple[float, ...] | None = None
+    gripper: float | None = None
+    gripper_ignored: bool = False
     received: float = 0.0
     received_wall: float = 0.0
     raw: dict = field(default_factory=dict, repr=False)
@@ -95,11 +107,19 @@ class InputMessage:
         return "pose" if self.pose is not None else "twist"
 
 
-def parse_input(msg: dict, targets: Iterable[str] = TARGETS) -> InputMessage:
+def parse_input(
+    msg: dict, targets: Iterable[str] = TARGETS, grippers: Iterable[str] | None = None
+) -> InputMessage:
     """The [`InputMessage`][dualarm_qp.teleop.messages.InputMessage] of a decoded ``input`` map
     whose common fields (type, version, session, seq, stamp) are already checked; raises
     [`Dropped`][dualarm_qp.transport.protocol.Dropped] naming the field. Only the known fields
-    (`KNOWN_FIELDS`) are kept; the others are counted and dropped."""
+    (`KNOWN_FIELDS`) are kept; the others are counted and dropped.
+
+    ``grippers``: the pose targets whose arm (`GRIPPER_ARM`) has a gripper (None: both). A
+    valid ``gripper`` for a target without one is left out of the message, which is otherwise
+    accepted (``gripper_ignored``), so that a device that always sends it still moves the arm;
+    a bad one (not a number or null, NaN, outside [0, 1], on a base target) drops the
+    message."""
     device = msg.get("device")
     if type(device) is not str or not 0 < len(device) <= MAX_DEVICE_NAME:
         raise Dropped("schema", f"'device' must be a string of 1 to {MAX_DEVICE_NAME} characters")
@@ -160,6 +180,15 @@ def parse_input(msg: dict, targets: Iterable[str] = TARGETS) -> InputMessage:
     else:
         clean["twist"] = list(twist)
     unknown = sum(1 for k in msg if k not in KNOWN_FIELDS)
+    gripper, gripper_ignored = None, False
+    if "gripper" in msg and msg["version"] < 2:
+        unknown += 1  # version 1 has no gripper: an unknown field, never applied
+    elif msg.get("gripper") is not None:
+        gripper = _gripper(msg["gripper"], target)
+        if grippers is not None and target not in grippers:
+            gripper, gripper_ignored = None, True
+        else:
+            clean["gripper"] = gripper
     return InputMessage(
         device=device,
         target=target,
@@ -171,9 +200,25 @@ def parse_input(msg: dict, targets: Iterable[str] = TARGETS) -> InputMessage:
         frame=frame,
         pose=pose,
         twist=twist,
+        gripper=gripper,
+        gripper_ignored=gripper_ignored,
         raw=clean,
         unknown=unknown,
     )
+
+
+def _gripper(value: object, target: str) -> float:
+    """A message's ``gripper``: a finite number in [0, 1] on a pose target, or Dropped."""
+    if target not in GRIPPER_ARM:
+        raise Dropped("schema", f"'gripper' is for the pose targets {POSE_TARGETS}, not {target!r}")
+    if not isinstance(value, (int, float)) or isinstance(value, bool):
+        raise Dropped("schema", f"'gripper' must be a number in [0, 1] or null, not a "
+                      f"{type(value).__name__}")  # fmt: skip
+    if not math.isfinite(value):
+        raise Dropped("nonfinite", f"'gripper' is {value}", "nonfinite")
+    if not 0.0 <= value <= 1.0:
+        raise Dropped("schema", f"'gripper' must be in [0, 1] (0 open .. 1 closed), got {value:g}")
+    return float(value)
 
 
 def check_range(value: object, what: str, bounds: tuple[float, float]) -> float:

@@ -123,16 +123,17 @@ def now() -> float:
 class Sender:
     """Packs and signs one stream of messages (``type``, ``version``, ``session``, ``seq``)."""
 
-    def __init__(self, kind: str, token: bytes | None, packb):
+    def __init__(self, kind: str, token: bytes | None, packb, version: int = VERSION):
         self.kind = kind
         self.token = token
+        self.version = version  # a stream may run its own version (the input stream's is 2)
         self.session = new_session()
         self.seq = -1
         self._packb = packb
 
     def frames(self, fields: dict[str, Any]) -> list[bytes]:
         self.seq += 1
-        msg = {"type": self.kind, "version": VERSION, "session": self.session, "seq": self.seq}
+        msg = {"type": self.kind, "version": self.version, "session": self.session, "seq": self.seq}
         msg.update(fields)
         payload = self._packb(msg)
         return [payload, sign(self.token, payload)]
@@ -208,9 +209,17 @@ class Receiver:
     of the caller.
     """
 
-    def __init__(self, kind: str, token: bytes | None, unpackb, names: dict[str, list[str]]):
+    def __init__(
+        self,
+        kind: str,
+        token: bytes | None,
+        unpackb,
+        names: dict[str, list[str]],
+        versions: tuple[int, ...] = (VERSION,),
+    ):
         self.kind = kind
         self.token = token
+        self.versions = tuple(versions)  # the protocol versions this stream accepts
         self._unpackb = unpackb
         self.names = names  # {"q_names": [...], "v_names": [...]}: what the fields must hold
         self.sizes = {"q_names": "q", "v_names": "v"}
@@ -242,8 +251,10 @@ class Receiver:
             raise Dropped("decode", f"a msgpack {type(msg).__name__}, expected a map")
         if msg.get("type") != self.kind:
             raise Dropped("type", f"type {msg.get('type')!r}, expected {self.kind!r}")
-        if msg.get("version") != VERSION:
-            raise Dropped("version", f"version {msg.get('version')!r}, expected {VERSION}")
+        version = msg.get("version")
+        if not _is_int(version) or version not in self.versions:
+            want = " or ".join(map(str, self.versions))
+            raise Dropped("version", f"version {version!r}, expected {want}")
         if not _is_int(msg.get("session")) or not _is_int(msg.get("seq")) or msg["seq"] < 0:
             raise Dropped("schema", "'session' and 'seq' must be integers, seq >= 0")
         try:

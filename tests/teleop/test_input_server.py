@@ -65,7 +65,7 @@ def test_malformed_out_of_order_and_stale_sessions_are_dropped_never_applied(loo
                 dict(op="raw", frames=["93010203", ""]),  # a msgpack list
             ],
             "type": [dict(op="signed", map=input_map(type="command"))],
-            "version": [dict(op="signed", map=input_map(version=2))],
+            "version": [dict(op="signed", map=input_map(version=3))],
             "schema": [
                 dict(op="signed", map=input_map(clutch=...)),
                 dict(op="signed", map=input_map(clutch=1)),
