@@ -301,6 +301,13 @@ def _teleop_arguments(add) -> None:
                 help="left button: each press toggles, or engaged while held",
             )
             d.add_argument(
+                "--gripper-button",
+                type=number("--gripper-button", 0, 32, int),
+                default=0,
+                help="button 2-32 whose press toggles the target's gripper (0: none; 2 gives up "
+                "target switching)",
+            )
+            d.add_argument(
                 "--path", default=None, help="HID device path (default: the first SpaceMouse)"
             )
             d.add_argument("--list", action="store_true", help="list the HID devices and exit")

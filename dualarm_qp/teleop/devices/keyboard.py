@@ -15,6 +15,7 @@ Keys (printed by ``h``)::
     space   hold: the deadman, toggled (the goal holds still until pressed again)
     t       next target (disengages: press c to engage the new one)
     g       frame: the target's parent axes / its own axes
+    v / b   close / open the gripper of the target's arm (relative: B's, reference: A's)
     + / -   faster / slower (x1.5)
     x       stop every axis now
     h, ?    this help          q   quit (Ctrl-C too)
@@ -24,6 +25,11 @@ press moves its axis at the current speed for ``pulse`` s (0.15 by default), and
 auto-repeat keeps it moving while held. Let go and the motion stops within ``pulse``; an
 isolated press is a step of ``speed * pulse`` (7.5 mm at 0.05 m/s). For a base target
 (``base_a``/``base_b``: ``[vx, vy, wyaw]``), w/s, a/d and j/l drive x, y and yaw.
+
+The gripper: ``v`` sets the command to 1 (closed), ``b`` to 0 (open), for the gripper the
+selected pose target owns (``GRIPPER_ARM``); the controller moves it at the gripper's speed. Until
+one of them is pressed for a target, its messages carry no ``gripper`` (a keyboard that engages
+does not open a gripper someone else closed). Like the motion, it applies only while engaged.
 
 The adapter sends the current state at ``--rate`` Hz (50) whether or not a key is down, so the
 teleop side can tell a quiet keyboard (a zero twist) from a dead one (no messages: stale, hold).
@@ -43,7 +49,7 @@ import time
 from collections.abc import Callable, Iterable
 
 from dualarm_qp.errors import DualArmError
-from dualarm_qp.teleop.messages import BASE_TARGETS, TARGETS
+from dualarm_qp.teleop.messages import BASE_TARGETS, GRIPPER_ARM, TARGETS
 
 # key -> (axis of [vx, vy, vz, wx, wy, wz], sign)
 MOTION_KEYS = {
@@ -60,10 +66,12 @@ MOTION_KEYS = {
     "j": (5, 1),
     "l": (5, -1),
 }
+GRIPPER_KEYS = {"v": 1.0, "b": 0.0}  # close, open
 BASE_AXES = {0: 0, 1: 1, 5: 2}  # a base's [vx, vy, wyaw] from the 6-vector's axes
 SPEED_STEP = 1.5
 HELP = """keys: w/s a/d r/f: +-x +-y +-z   u/o i/k j/l: +-roll +-pitch +-yaw
       c: engage/disengage   space: hold (deadman) on/off   t: next target   g: frame
+      v/b: close/open the gripper (relative: B's, reference: A's)
       +/-: faster/slower   x: stop   h: help   q: quit"""
 
 
@@ -105,6 +113,7 @@ class KeyboardTeleop:
         self._until = [-math.inf] * 6  # when each axis's pulse ends
         self._sign = [0] * 6
         self._released: list[str] = []  # targets left by a switch: one clutch-off message each
+        self.gripper: dict[str, float] = {}  # per pose target, once v or b was pressed for it
 
     @property
     def target(self) -> str:
@@ -141,6 +150,13 @@ class KeyboardTeleop:
             self.frame = "target" if self.frame == "parent" else "parent"
             self.stop()
             return f"frame: {self.frame} axes"
+        if key in GRIPPER_KEYS:
+            if self.target not in GRIPPER_ARM:
+                return f"{key}: a base has no gripper (t: a pose target)"
+            self.gripper[self.target] = GRIPPER_KEYS[key]
+            arm = GRIPPER_ARM[self.target].upper()
+            word = "close" if GRIPPER_KEYS[key] else "open"
+            return f"gripper {arm}: {word}" + ("" if self.clutch else " (c to engage first)")
         if key in ("+", "="):
             self.lin_speed *= SPEED_STEP
             self.ang_speed *= SPEED_STEP
@@ -181,15 +197,16 @@ class KeyboardTeleop:
             zero = [0.0] * (3 if old in BASE_TARGETS else 6)
             out.append(dict(target=old, twist=zero, clutch=False, deadman=False, frame=self.frame))
         self._released.clear()
-        out.append(
-            dict(
-                target=self.target,
-                twist=self.twist(now),
-                clutch=self.clutch,
-                deadman=not self.hold,
-                frame=self.frame,
-            )
+        msg = dict(
+            target=self.target,
+            twist=self.twist(now),
+            clutch=self.clutch,
+            deadman=not self.hold,
+            frame=self.frame,
         )
+        if self.target in self.gripper:
+            msg["gripper"] = self.gripper[self.target]
+        out.append(msg)
         return out
 
     def describe(self) -> str:

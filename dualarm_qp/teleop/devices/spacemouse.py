@@ -18,6 +18,11 @@ stops the stream, and the teleop side holds the goal once it is stale).
   to engage the new target.
 - The **left button** (button 1) is the clutch: each press engages or disengages
   (``--clutch toggle``, default), or it is engaged only while held (``--clutch hold``).
+- ``--gripper-button N`` (off by default): each press of button N toggles the gripper of the
+  selected target's arm (relative: B's, reference: A's) between closed (1) and open (0); the
+  first press closes. N = 2 (the right button,
+  for two-button models) gives up switching targets: the first target stays selected. Until
+  the first press, the messages carry no ``gripper``.
 
 HID reports, parsed here (no driver needed; on Linux, the hidraw device must be readable, e.g.
 a udev rule ``KERNEL=="hidraw*", ATTRS{idVendor}=="256f", MODE="0660", GROUP="plugdev"``, and
@@ -54,7 +59,7 @@ import time
 from collections.abc import Callable, Iterable, Sequence
 
 from dualarm_qp.errors import DualArmError
-from dualarm_qp.teleop.messages import BASE_TARGETS, TARGETS
+from dualarm_qp.teleop.messages import BASE_TARGETS, GRIPPER_ARM, TARGETS
 
 VENDORS = (0x046D, 0x256F)  # Logitech (older 3Dconnexion models), 3Dconnexion
 # (vendor, product): model, for --list and for choosing a device when the HID usage is unknown
@@ -163,6 +168,8 @@ class SpaceMouseTeleop:
         axis_map: see [the module docstring][dualarm_qp.teleop.devices.spacemouse]
             ([`parse_axis_map`][dualarm_qp.teleop.devices.spacemouse.parse_axis_map]).
         clutch: ``"toggle"`` (each left press engages or disengages) or ``"hold"``.
+        gripper_button: the button (1-based, 2 to 32) whose press toggles the gripper, or 0
+            (none).
     """
 
     def __init__(
@@ -174,7 +181,17 @@ class SpaceMouseTeleop:
         full_scale: float = 350.0,
         axis_map: str = DEFAULT_AXIS_MAP,
         clutch: str = "toggle",
+        gripper_button: int = 0,
     ):
+        if type(gripper_button) is not int or not (
+            gripper_button == 0 or 2 <= gripper_button <= 32
+        ):
+            raise DualArmError(
+                "argument '--gripper-button' must be a button number 2 to 32 (1 is the clutch) "
+                f"or 0 (none), got {gripper_button!r}"
+            )
+        self.gripper_button = gripper_button
+        self.gripper: dict[str, float] = {}  # per pose target, once the button was pressed
         self.targets = tuple(targets)
         if not self.targets:
             raise DualArmError("argument '--targets' must name at least one target")
@@ -221,7 +238,16 @@ class SpaceMouseTeleop:
             elif pressed & 1:
                 self.engaged = not self.engaged
                 self.notes.append(f"{self.target}: {'engaged' if self.engaged else 'disengaged'}")
-            if pressed & 2 and len(self.targets) > 1:
+            gbit = 1 << (self.gripper_button - 1) if self.gripper_button else 0
+            if pressed & gbit:
+                if self.target in GRIPPER_ARM:
+                    value = 0.0 if self.gripper.get(self.target, 0.0) else 1.0
+                    self.gripper[self.target] = value
+                    arm = GRIPPER_ARM[self.target].upper()
+                    self.notes.append(f"gripper {arm}: {'close' if value else 'open'}")
+                else:
+                    self.notes.append(f"{self.target}: a base has no gripper")
+            if pressed & 2 and gbit != 2 and len(self.targets) > 1:
                 self._released.append(self.target)
                 self.index = (self.index + 1) % len(self.targets)
                 self.engaged = self.clutch_mode == "hold" and bool(b & 1)
@@ -248,7 +274,10 @@ class SpaceMouseTeleop:
             zero = [0.0] * (3 if old in BASE_TARGETS else 6)
             out.append(dict(target=old, twist=zero, clutch=False, deadman=False))
         self._released.clear()
-        out.append(dict(target=self.target, twist=self.twist(), clutch=self.engaged, deadman=True))
+        msg = dict(target=self.target, twist=self.twist(), clutch=self.engaged, deadman=True)
+        if self.target in self.gripper:
+            msg["gripper"] = self.gripper[self.target]
+        out.append(msg)
         return out
 
 
@@ -371,6 +400,7 @@ def main(args) -> int:
         full_scale=args.full_scale,
         axis_map=args.axis_map,
         clutch=args.clutch,
+        gripper_button=args.gripper_button,
     )
     dev = open_device(hid, args.path)
     try:
