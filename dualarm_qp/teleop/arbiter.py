@@ -56,7 +56,7 @@ def available_targets(system) -> tuple[str, ...]:
 
 
 def gripper_targets(system) -> tuple[str, ...]:
-    """The pose targets whose arm ([`GRIPPER_ARM`][dualarm_qp.teleop.messages.GRIPPER_ARM]) has
+    """The pose targets whose arm (`dualarm_qp.teleop.messages.GRIPPER_ARM`) has
     a gripper in ``system``'s preset."""
     from dualarm_qp.gripper import arm_index, grippers
 

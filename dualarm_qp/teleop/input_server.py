@@ -124,7 +124,7 @@ class InputServer:
         takeover: s of silence after which another session may take a device id over
             (default: the smaller of ``stale`` and `TAKEOVER`).
         grippers: the pose targets whose arm has a gripper
-            ([`GRIPPER_ARM`][dualarm_qp.teleop.messages.GRIPPER_ARM]; None: both); a message's
+            (`dualarm_qp.teleop.messages.GRIPPER_ARM`; None: both); a message's
             valid ``gripper`` for another is left out and counted in ``ignored_grippers``.
 
     Versions: 1 and 2 (`INPUT_VERSIONS`; 2 adds ``gripper``), per message.
