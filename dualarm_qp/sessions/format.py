@@ -95,6 +95,7 @@ TAPED = (
     "set_reference_target",
     "set_joint_velocity",
     "set_base_goal",
+    "set_gripper",
     "hold",
     "reset",
 )

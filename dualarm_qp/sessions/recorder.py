@@ -182,6 +182,11 @@ class TapedController:
         self._ctrl.set_base_goal(robot, goal)
         self._rec._call("set_base_goal", (robot, goal))
 
+    def set_gripper(self, arm: str, value: float) -> None:
+        """The controller\'s ``set_gripper``, recorded."""
+        self._ctrl.set_gripper(arm, value)
+        self._rec._call("set_gripper", (arm, value))
+
     def hold(self, on: bool = True) -> None:
         """The controller\'s ``hold``, recorded."""
         self._ctrl.hold(on)

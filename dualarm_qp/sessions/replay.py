@@ -395,6 +395,7 @@ def replay(
                 if task is not None and task.active and task.target.has_current:
                     err[k] = np.linalg.norm(pose[:3, 3] - task.target.cur_H[:3, 3])
             the_plant.send(v)
+            the_plant.send_gripper(info.gripper_command)  # as the teleop loop does
             the_plant.advance(dt)
             if progress is not None and (k % 500 == 0 or k == n - 1):
                 progress(k + 1, n)
