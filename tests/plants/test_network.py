@@ -349,6 +349,12 @@ def test_malformed_states_are_dropped_counted_and_never_applied():
     try:
         _reset_against(raw, plant, system.neutral())
         _drain_until(plant, lambda: not plant._sub.poll(50))
+        # The out-of-order state below takes the seq before the last one: a reset that needed
+        # a single state leaves seq 0, and -1 would be a schema error, so one more state first.
+        before = plant.received
+        raw.publish(raw.frames(raw.state(raw.q)))
+        _drain_until(plant, lambda: plant.received > before)
+        assert raw.seq >= 1
         received, base = plant.received, plant.dropped
         good = raw.q.copy()
         bad_q = good + 0.5
