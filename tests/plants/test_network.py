@@ -187,9 +187,14 @@ def test_a_scenario_runs_over_the_network(tmp_path):
     # is 1 ms, the loop's 5 ms); a plant that reads old states from a queue would grow them
     # without bound. 50 ms is 10x the median.
     assert stats["round_trips"] > 100 and 0 < stats["round_trip_ms"]["p50"] < 50.0
-    # The driver publishes at 1 kHz, slowed by load (measured 733 Hz at 12): a plant counting
-    # states twice would read over 1.5 kHz, one losing most of them under 200 Hz.
-    assert 200 < plant.rate_hz < 1500, plant.rate_hz
+    # Counted, not timed (a driver catching up after a stall publishes in bursts, so a windowed
+    # rate read 1.78 kHz once): a plant counting a state twice would receive more than the
+    # driver published, one losing most of them less than a fifth; and it measures a rate.
+    assert 0.2 * counters["published"] < plant.received <= counters["published"], (
+        plant.received,
+        counters["published"],
+    )
+    assert plant.rate_hz > 0
 
 
 def test_killing_the_driver_trips_the_watchdog_and_the_safe_stop(tmp_path):
