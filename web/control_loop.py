@@ -126,6 +126,9 @@ class ControlLoop:
         self.base_cmd = [False, False]
         self.base_goal = np.zeros((2, 3))
         self.spin = 0.0
+        # The panel's gripper commands (A, B), None until the panel sends one: kept across
+        # rebuilds and scenarios, applied to whichever controller is the viewer's.
+        self.gripper: list[float | None] = [None, None]
         self.hold = False
         self.quit = False
         self.scenario = None  # the ScenarioPlayer loaded (playing, paused or done), if any
@@ -192,6 +195,7 @@ class ControlLoop:
                 else:
                     b_new.placement = pose  # a base made fixed stays where it is
             q[system.joint_q] = old_q[old.joint_q]  # the same preset: the same joints
+        previous = self.ctrl if carry else None
         if self.session.active and (system.nq, system.nv) != (self.system.nq, self.system.nv):
             self._notify(self.session.stop("a new base type: a session records one system"))
         ctrl = self.session.tape(
@@ -201,6 +205,7 @@ class ControlLoop:
         self.adopt(system, ctrl, q, scenario=False, carry=carry)
         self._apply_gains()
         self._apply_spin()
+        self._apply_gripper(previous)
         if carry:
             if self.rel.end is not None:
                 ctrl.set_relative_target(self.rel.end)
@@ -291,6 +296,43 @@ class ControlLoop:
         if self.spin:
             self.imposed[self.spin_index] = True
 
+    def _apply_gripper(self, previous=None) -> None:
+        """Give the viewer's controller the panel's gripper commands. ``previous``: the
+        controller it replaces (a rebuild, or a scenario's); its fingers' values and commands
+        carry over, so a rebuild does not snap the fingers back to the preset's start."""
+        grippers = self.ctrl.grippers
+        target = np.full(2, np.nan)
+        for i, motion in enumerate(grippers.motions):
+            if motion is None:
+                continue
+            old = previous.grippers.motions[i] if previous is not None else None
+            if old is not None:
+                motion.reset(old.value)
+                target[i] = old.target
+            if self.gripper[i] is not None:
+                target[i] = self.gripper[i]
+        grippers.set_all(target)  # NaN: that arm's command stays
+
+    def _set_gripper(self, i: int, value: float) -> None:
+        """The panel's command for arm ``i``, checked again here (the viewer's guard already
+        dropped anything else): not a number in [0, 1], or an arm without a gripper, is
+        ignored and logged, never applied."""
+        from dualarm_qp.errors import DualArmError
+        from dualarm_qp.gripper import check_value
+
+        arm = "AB"[i]
+        if self.ctrl.grippers.motions[i] is None:
+            self._warn(f"ignored a gripper command for arm {arm}: it has no gripper")
+            return
+        try:
+            x = check_value(value, f"gripper {arm}")
+        except DualArmError as exc:
+            self._warn(f"ignored a bad gripper command: {exc}", key=f"gripper {arm}")
+            return
+        self.gripper[i] = x
+        if not self.scenario_owns:  # a scenario scripts its own; the panel's waits for the end
+            self.ctrl.set_gripper("ab"[i], x)
+
     def _apply_base(self, i: int) -> None:
         if not self.mobile[i]:
             return
@@ -361,6 +403,9 @@ class ControlLoop:
                     self._apply_spin()
             else:
                 self._warn(f"ignored bad spin value {x}")
+        for i in range(2):
+            if f.gripper_version[i] != old.gripper_version[i]:
+                self._set_gripper(i, float(f.gripper[i]))
         if f.ref_enabled[()] != old.ref_enabled[()]:
             self.ref_enabled = bool(f.ref_enabled[()])
             if self.scenario_owns:
@@ -444,6 +489,7 @@ class ControlLoop:
         self.rel.reset(None)
         self.ref.reset(None)
         self.base_cmd = [False, False]  # the bases go back to the QP
+        self.gripper = [None, None]  # the grippers go back to the preset's start
         self.hold = bool(self.cm.f.hold[()])
         self.build(carry=False)
         self.ctrl.reset()
@@ -630,6 +676,9 @@ class ControlLoop:
             self.inputs.follow_gizmos(self, start)
         self.write_state(q, v, info, kin)
         plant.send(v)
+        # Whichever controller drives (the viewer's or a scenario's), its gripper commands
+        # (NaN for an arm without a gripper: the plant leaves that arm alone).
+        plant.send_gripper(info.gripper_command)
         if self.inputs is not None and used:
             self.inputs.after_send(used, stepped, time.monotonic())
         if self.session.active and not self.scenario_owns:
@@ -739,6 +788,9 @@ class ControlLoop:
             s.unreachable[()] = int(self.unreachable)
             s.clamped[()] = self.clamped
             s.spin[()] = self.spin
+            s.gripper_command[:] = info.gripper_command
+            measured = self.plant.read_gripper()
+            s.gripper_value[:] = np.where(np.isnan(measured), info.gripper_value, measured)
             sc = self.scenario
             s.scenario_index[()] = self.scenario_index
             s.scenario_playing[()] = int(self.scenario_playing)

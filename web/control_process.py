@@ -287,6 +287,13 @@ class ControlProcess:
         with self.commands() as f:
             f.spin[()] = rev_s
 
+    def set_gripper(self, arm: int, value: float) -> None:
+        """Command arm ``arm``'s (0: A, 1: B) gripper, 0 open .. 1 closed; the control loop
+        checks the value again and applies it with ``ctrl.set_gripper``."""
+        with self.commands() as f:
+            f.gripper[arm] = value
+            f.gripper_version[arm] += 1
+
     def update_settings(self, **changes) -> Settings:
         """Apply validated settings (names of `Settings`)."""
         known = {fl.name for fl in fields(Settings)}

@@ -114,6 +114,11 @@ STATE_FIELDS: list[Field] = [
     ("unreachable", "i8", ()),  # relative target out of reach for a while
     ("clamped", "i8", ()),  # +1 each time an unreachable goal was pulled back
     ("spin", "f8", ()),  # rev/s imposed on A's joint six
+    # Grippers A and B (dualarm_qp.gripper), 0 open .. 1 closed, NaN for an arm without one:
+    # the controller's command, and the value the plant measures (the controller's own moving
+    # value where the plant measures none).
+    ("gripper_command", "f8", (2,)),
+    ("gripper_value", "f8", (2,)),
     ("scenario_index", "i8", ()),  # -1: none
     ("scenario_playing", "i8", ()),
     ("scenario_time", "f8", ()),
@@ -147,6 +152,10 @@ COMMAND_FIELDS: list[Field] = [
     ("hold", "i8", ()),
     ("reset", "i8", ()),  # counter: +1 requests a reset
     ("spin", "f8", ()),  # rev/s on A's joint six
+    # The panel's gripper commands (A, B), 0 open .. 1 closed; applied when that arm's
+    # gripper_version changes (a counter, so the same value sent twice is applied twice).
+    ("gripper", "f8", (2,)),
+    ("gripper_version", "i8", (2,)),
     # Settings: applied when settings_version changes.
     ("settings_version", "i8", ()),
     ("hierarchy", "i8", ()),
