@@ -192,6 +192,7 @@ class Panel:
                 initial_value=0.0,
                 hint="Impose a speed on A's joint six; try it with the 'no Psi' form",
             )
+            self._build_grippers(gui)
             self.collision_box = gui.add_checkbox(
                 "Show collision geometry",
                 False,
@@ -219,6 +220,7 @@ class Panel:
             proc.reset()
             for box in self.base_boxes:
                 box.value = False
+            self._reset_grippers()
 
         @self._button(self.restart_button, self.restart_button.label)
         async def _(event) -> None:
@@ -233,6 +235,53 @@ class Panel:
             self._checkbox(box, box.label, lambda on, i=i: proc.set_base(i, commanded=on))
         lo, hi = max(SPIN_RANGE[0], self.spin.min), min(SPIN_RANGE[1], self.spin.max)
         self._number(self.spin, self.spin.label, lo, hi, proc.set_spin)
+
+    def _build_grippers(self, gui) -> None:
+        """A slider per arm that has a gripper (none for an arm without one): its command,
+        0 open .. 1 closed, through the guard; and a line with each gripper's value."""
+        from dualarm_qp.gripper import grippers
+
+        self.grippers = grippers(self.scene.system)
+        self.gripper_sliders: list = [None, None]
+        for i, g in enumerate(self.grippers):
+            if g is None:
+                continue
+            slider = gui.add_slider(
+                f"Gripper {'AB'[i]} (0 open, 1 closed)",
+                min=0.0,
+                max=1.0,
+                step=0.01,
+                initial_value=float(g.start),
+                hint=f"Close or open arm {'AB'[i]}'s fingers; they move at {g.speed:g} /s",
+            )
+            self._number(slider, slider.label, 0.0, 1.0, lambda x, i=i: self.proc.set_gripper(i, x))
+            self.gripper_sliders[i] = slider
+        self.gripper_text = gui.add_markdown("") if any(self.grippers) else None
+
+    def _reset_grippers(self) -> None:
+        """After a reset the grippers are back at their start: so are the sliders. (Setting a
+        slider sends that start command, which the loop applies as it is: the same value.)"""
+        for g, slider in zip(self.grippers, self.gripper_sliders, strict=True):
+            if slider is not None:
+                slider.value = float(g.start)
+
+    def gripper_line(self, m: Mirror) -> str:
+        """The panel's gripper line: each gripper's command and its value (the plant's
+        measurement where it has one), 0 open .. 1 closed, and the first finger joint's value."""
+        parts = []
+        for i, g in enumerate(self.grippers):
+            if g is None:
+                continue
+            cmd, val = float(m.f.gripper_command[i]), float(m.f.gripper_value[i])
+            if not (math.isfinite(cmd) and math.isfinite(val)):
+                parts.append(f"{'AB'[i]}: –")
+                continue
+            joint = g.joints[0]
+            x = g.joint_values(val)[joint]
+            slides = self.scene.robots[i].finger_is_prismatic(joint)
+            unit = f"{x * 1000:.1f} mm" if slides else f"{x:.3f} rad"
+            parts.append(f"{'AB'[i]}: {val:.2f} (command {cmd:.2f}; {escape(joint)} {unit})")
+        return "**Grippers** " + " · ".join(parts)
 
     def _set_reference(self, on: bool) -> None:
         self.proc.set_reference_enabled(on)
@@ -479,6 +528,8 @@ class Panel:
         if now - self._last_status >= STATUS_PERIOD:
             self._last_status = now
             self.status.content = self.status_text(m, now)
+            if self.gripper_text is not None and f.ready[()]:
+                self.gripper_text.content = self.gripper_line(m)
             self._update_scenario_text(m)
 
     def _ring_window(self, m: Mirror, ring: str, since: int) -> np.ndarray:

@@ -177,6 +177,11 @@ class RobotView:
         self.slots = np.array([i for i, n in enumerate(names) if n in joints], int)
         self.order = np.array([joints.index(names[i]) for i in self.slots], int)
         self.n_arm = len(joints)
+        # The gripper's finger joints (mimics too) among them, moved by the published value.
+        self.gripper = getattr(robot, "gripper", None)
+        finger_names = self.gripper.all_joints if self.gripper is not None else ()
+        self.finger_slots = {n: names.index(n) for n in finger_names if n in names}
+        self._last_gripper = math.nan
         self._last_q = None
         self._last_pose = None
         # Until the first state arrives (and for the camera framing before it), the start pose
@@ -188,7 +193,26 @@ class RobotView:
         self.cfg[self.slots] = q_arm[self.order]
         self.arm.update_cfg(self.cfg)
 
-    def update(self, pose_xy_yaw, q_arm: np.ndarray) -> None:
+    def finger_is_prismatic(self, joint: str) -> bool:
+        """Whether finger ``joint`` slides (its value in m) rather than turns (rad)."""
+        j = self.arm_model.joint_map.get(joint)
+        return j is not None and j.type == "prismatic"
+
+    def _set_fingers(self, value: float) -> bool:
+        """Put the finger joints at gripper value ``value``; False when there is nothing to
+        move (no gripper, not a finite value in [0, 1], or within 1e-4 of the last one)."""
+        if not self.finger_slots or not 0.0 <= value <= 1.0:  # (NaN fails it too)
+            return False
+        if abs(value - self._last_gripper) <= 1e-4:
+            return False
+        for name, x in self.gripper.joint_values(value).items():
+            slot = self.finger_slots.get(name)
+            if slot is not None:
+                self.cfg[slot] = x
+        self._last_gripper = value
+        return True
+
+    def update(self, pose_xy_yaw, q_arm: np.ndarray, gripper: float = math.nan) -> None:
         x, y, yaw = (float(c) for c in pose_xy_yaw)
         self.pose = (x, y, yaw)
         pose = (round(x, 5), round(y, 5), round(yaw, 5))
@@ -196,8 +220,9 @@ class RobotView:
             self.frame.position = (x, y, 0.0)
             self.frame.wxyz = yaw_wxyz(yaw)
             self._last_pose = pose
-        # update_cfg costs ~2 ms: only when the joints moved.
-        if self._last_q is None or np.max(np.abs(q_arm - self._last_q)) > 1e-5:
+        # update_cfg costs ~2 ms: only when the joints or the fingers moved.
+        fingers = self._set_fingers(float(gripper))
+        if fingers or self._last_q is None or np.max(np.abs(q_arm - self._last_q)) > 1e-5:
             self._set_cfg(q_arm)
             self._last_q = q_arm.copy()
 
@@ -330,7 +355,7 @@ class Scene:
         q = f.q
         with self.lock:
             for i, (robot, sl) in enumerate(zip(self.robots, slices, strict=True)):
-                robot.update(f.base_pose[i], q[sl])
+                robot.update(f.base_pose[i], q[sl], float(f.gripper_value[i]))
             for i, trail in enumerate(self.trails):
                 trail.push(f.base_pose[i][:2])
             for i, gizmo in enumerate(self.base_gizmos):
