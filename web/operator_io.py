@@ -58,12 +58,15 @@ class InputLink:
             InputArbiter,
             available_targets,
             controller_goals,
+            gripper_targets,
             speed_limits,
         )
 
         old = self.arbiter
         s = loop.settings
         targets = available_targets(loop.system)
+        # A stream's gripper for an arm without one is left out and counted, as in teleop.
+        self.server.grippers = gripper_targets(loop.system)
         goal_of = controller_goals(loop.ctrl, loop.system, lambda: loop.q)
         if old is not None and tuple(old.targets) == targets:
             # The same targets (a new solver, hierarchy or gains; the goals carried over):

@@ -18,6 +18,7 @@ import pytest
 from dualarm_qp.sessions.reader import load_session
 from dualarm_qp.sessions.replay import replay
 from dualarm_qp.teleop.input_client import InputClient
+from dualarm_qp.urdf import robot_data_dir
 from dualarm_qp.web.control_loop import ControlLoop
 from dualarm_qp.web.control_process import ControlProcess
 from dualarm_qp.web.shared_state import pose_from7, pose_to7
@@ -218,6 +219,31 @@ def test_a_device_keeps_its_target_across_a_rebuild(tmp_path):
         _send_ticks(lp, c, 400, pose)  # and it still drives it
         now = lp.ctrl.relative_task.target.goal
         assert abs(np.linalg.norm(now.translation - goal.translation) - 0.01) < 1e-6
+        c.close()
+    finally:
+        lp.close_io()
+        proc.close()
+
+
+def test_a_stream_gripper_for_an_arm_without_one_is_left_out_and_counted(tmp_path):
+    """panda_ur5_omni: B (the relative target's arm) has no gripper; a device's gripper for it
+    is left out of the message and counted, as in ``dualarm-qp teleop``, never a refused call."""
+    if robot_data_dir() is None:
+        pytest.skip("panda_ur5_omni needs example-robot-data: pip install 'dualarm-qp[robots]'")
+    proc = ControlProcess("panda_ur5_omni", rate=1000.0)
+    io = {"input_host": "127.0.0.1", "input_port": 0, "record": None}
+    lp = ControlLoop("panda_ur5_omni", 1000.0, proc.state, proc.cmd, [], io=io)
+    try:
+        _ticks(lp, 50)
+        c = _connect(lp, "hand")
+        pose = [0.4, -0.2, 0.9, 0.0, 0.0, 0.0, 1.0]
+        for _ in range(20):
+            c.pose("relative", pose, gripper=1.0)
+            time.sleep(0.0005)
+            _ticks(lp, 1)
+        assert lp.inputs.owner("relative") == "hand"
+        assert lp.inputs.server.ignored_grippers >= 1
+        assert lp.inputs.arbiter.errors == 0
         c.close()
     finally:
         lp.close_io()
