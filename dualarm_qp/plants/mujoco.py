@@ -107,7 +107,8 @@ from dualarm_qp.plants.mujoco_model import (
     tree_model,
     yaw_quat,
 )
-from dualarm_qp.plants.plant import GRASP_STIFFNESS, GRASPS, Plant
+from dualarm_qp.plants.mujoco_objects import check_box, check_held_object, check_table, positive
+from dualarm_qp.plants.plant import Plant
 
 try:
     import mujoco
@@ -137,16 +138,6 @@ def _require_mujoco():
         raise DualArmError(
             "the mujoco plant needs MuJoCo: pip install 'dualarm-qp[sim]' (PyPI package mujoco)"
         )
-
-
-def _positive(name: str, value, upper: float = math.inf) -> float:
-    try:
-        x = float(value)
-    except (TypeError, ValueError):
-        raise DualArmError(f"argument '{name}' must be a number, got {value!r}") from None
-    if not (0.0 < x < upper):
-        raise DualArmError(f"argument '{name}' must be in (0, {upper:.4g}), got {value!r}")
-    return x
 
 
 class MujocoPlant(Plant):
@@ -185,25 +176,25 @@ class MujocoPlant(Plant):
     ):
         _require_mujoco()
         super().__init__(system)
-        self.dt = _positive("dt", dt)
-        physics_hz = _positive("physics_hz", physics_hz, 1e5)
+        self.dt = positive("dt", dt)
+        physics_hz = positive("physics_hz", physics_hz, 1e5)
         self.substeps = max(1, math.ceil(self.dt * physics_hz - 1e-9))
         self.h = self.dt / self.substeps
         # Stable explicit servo springs: w h <= 0.25 (module docstring).
-        self.servo_hz = _positive("servo_hz", servo_hz, 0.25 / (2 * math.pi * self.h))
-        self.damping_ratio = _positive("damping_ratio", damping_ratio, 100.0)
-        self.base_servo_hz = _positive("base_servo_hz", base_servo_hz, self.servo_hz + 1e-9)
-        self.base_mass = _positive("base_mass", base_mass)
-        self.effort_scale = _positive("effort_scale", effort_scale)
+        self.servo_hz = positive("servo_hz", servo_hz, 0.25 / (2 * math.pi * self.h))
+        self.damping_ratio = positive("damping_ratio", damping_ratio, 100.0)
+        self.base_servo_hz = positive("base_servo_hz", base_servo_hz, self.servo_hz + 1e-9)
+        self.base_mass = positive("base_mass", base_mass)
+        self.effort_scale = positive("effort_scale", effort_scale)
         if not (isinstance(armature, (int, float)) and 0.0 <= armature < math.inf):
             raise DualArmError(f"argument 'armature' must be >= 0, got {armature!r}")
         self.armature = float(armature)
         if not isinstance(gravity, bool):
             raise DualArmError(f"argument 'gravity' must be true or false, got {gravity!r}")
-        self.held = _check_object(held_object)
+        self.held = check_held_object(held_object)
         if weld_timeconst is None:
             weld_timeconst = 2.0 * self.h
-        self.weld_timeconst = _positive("weld_timeconst", weld_timeconst)
+        self.weld_timeconst = positive("weld_timeconst", weld_timeconst)
         if self.weld_timeconst < 2.0 * self.h - 1e-12:
             raise DualArmError(
                 f"argument 'weld_timeconst' must be >= two physics steps ({2 * self.h:g} s), "
@@ -220,8 +211,8 @@ class MujocoPlant(Plant):
             raise DualArmError(
                 f"argument 'joint_limits' must be true or false, got {joint_limits!r}"
             )
-        self.objects = [_check_box(f"objects[{k}]", o) for k, o in enumerate(objects)]
-        self.table = None if table is None else _check_table(table)
+        self.objects = [check_box(f"objects[{k}]", o) for k, o in enumerate(objects)]
+        self.table = None if table is None else check_table(table)
         if fingers is not None and not isinstance(fingers, bool):
             raise DualArmError(f"argument 'fingers' must be true, false or None, got {fingers!r}")
         # Simulated fingers cost four DOFs per pair of hands (about 15 % of a tick); they are
@@ -720,93 +711,3 @@ class MujocoPlant(Plant):
         if self.held is not None:
             text += f", box {self.held['mass']:g} kg held"
         return text
-
-
-def _vec(name: str, value, n: int) -> np.ndarray:
-    try:
-        x = np.asarray(value, dtype=float)
-    except (TypeError, ValueError):
-        x = None
-    if x is None or x.shape != (n,) or not np.isfinite(x).all() or np.abs(x).max() > 1e3:
-        raise DualArmError(f"argument '{name}' must be {n} finite numbers (m), got {value!r}")
-    return x
-
-
-def _check_box(name: str, box) -> dict:
-    """A free box of ``objects``: name, size (m), mass (kg), position (m, its centre in the
-    world), yaw (rad), friction (sliding, against the pads)."""
-    if not isinstance(box, dict):
-        raise DualArmError(
-            f"argument '{name}' must be a table (name, size, mass, ...), got {box!r}"
-        )
-    keys = {"name", "size", "mass", "position", "yaw", "friction"}
-    unknown = set(box) - keys
-    if unknown:
-        raise DualArmError(
-            f"argument '{name}': unknown keys {sorted(unknown)}; expected {sorted(keys)}"
-        )
-    label = box.get("name", name.replace("[", "").replace("]", ""))
-    if not isinstance(label, str) or not label.isidentifier():
-        raise DualArmError(f"argument '{name}.name' must be an identifier, got {label!r}")
-    size = _vec(f"{name}.size", box.get("size", (0.05, 0.05, 0.05)), 3)
-    if (size <= 0).any():
-        raise DualArmError(f"argument '{name}.size' must be 3 positive lengths, got {size}")
-    return {
-        "name": label,
-        "size": size,
-        "mass": _positive(f"{name}.mass", box.get("mass", 0.1), 1e3),
-        "position": _vec(f"{name}.position", box.get("position", (0.0, 0.0, 0.0)), 3),
-        "yaw": float(_vec(f"{name}.yaw", [box.get("yaw", 0.0)], 1)[0]),
-        "friction": _positive(f"{name}.friction", box.get("friction", 1.0), 10.0),
-    }
-
-
-def _check_table(table) -> dict:
-    """The static table: size (m) and position (m, the centre of its top face)."""
-    if not isinstance(table, dict):
-        raise DualArmError(f"argument 'table' must be a table (size, position), got {table!r}")
-    unknown = set(table) - {"size", "position", "friction"}
-    if unknown:
-        raise DualArmError(
-            f"argument 'table': unknown keys {sorted(unknown)}; expected friction, position, size"
-        )
-    size = _vec("table.size", table.get("size", (0.6, 0.8, 0.04)), 3)
-    if (size <= 0).any():
-        raise DualArmError(f"argument 'table.size' must be 3 positive lengths, got {size}")
-    return {
-        "size": size,
-        "position": _vec("table.position", table.get("position", (0.6, 0.0, 0.4)), 3),
-        "friction": _positive("table.friction", table.get("friction", 0.5), 10.0),
-    }
-
-
-def _check_object(held):
-    if held is None:
-        return None
-    if not isinstance(held, dict):
-        raise DualArmError(f"argument 'held_object' must be a table (mass, size), got {held!r}")
-    keys = {"mass", "size", "grasp", "grasp_stiffness"}
-    unknown = set(held) - keys
-    if unknown:
-        raise DualArmError(
-            f"argument 'held_object': unknown keys {sorted(unknown)}; expected {sorted(keys)}"
-        )
-    mass = _positive("held_object.mass", held.get("mass", 1.0))
-    size = np.asarray(held.get("size", (0.1, 0.06, 0.06)), dtype=float)
-    if size.shape != (3,) or not np.isfinite(size).all() or (size <= 0).any():
-        raise DualArmError(f"argument 'held_object.size' must be 3 positive lengths, got {size}")
-    grasp = held.get("grasp", "compliant")
-    if grasp not in GRASPS:
-        raise DualArmError(f"argument 'held_object.grasp' must be one of {GRASPS}, got {grasp!r}")
-    k = np.asarray(held.get("grasp_stiffness", GRASP_STIFFNESS), dtype=float)
-    if k.shape != (2,) or not np.isfinite(k).all() or (k <= 0).any():
-        raise DualArmError(
-            "argument 'held_object.grasp_stiffness' must be 2 positive numbers "
-            f"(N/m, N m/rad), got {held.get('grasp_stiffness')!r}"
-        )
-    return {
-        "mass": mass,
-        "size": tuple(size.tolist()),
-        "grasp": grasp,
-        "grasp_stiffness": tuple(k.tolist()),
-    }
