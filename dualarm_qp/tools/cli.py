@@ -118,6 +118,21 @@ def _scenarios(args: argparse.Namespace) -> int:
     return 0
 
 
+# The base types (dualarm_qp.robot.BASE_TYPES; not imported here: it loads pinocchio).
+BASE_CHOICES = ("fixed", "omni", "diff_drive")
+
+
+def _robot_arguments(p: argparse.ArgumentParser) -> None:
+    """``--system PRESET`` and ``--base TYPE``, as each command that loads the robots takes them."""
+    p.add_argument("--system", default="dual_ur5_omni", metavar="PRESET", help=_system_help())
+    p.add_argument(
+        "--base",
+        default=None,
+        choices=BASE_CHOICES,
+        help="base type for both robots (default: the preset's own)",
+    )
+
+
 def _system_help() -> str:
     from dualarm_qp.tools.catalog import preset_names
 
@@ -174,18 +189,7 @@ def _teleop_arguments(add) -> None:
     # 5562: teleop.messages.DEFAULT_INPUT_PORT (not imported here: it loads pinocchio)
     port, token = 5562, f"the shared secret (default: ${TOKEN_ENV}, else none: loopback only)"
     p = add("teleop", "teleoperate headless: devices over the input stream, the QP, a plant")
-    p.add_argument(
-        "--system",
-        default="dual_ur5_omni",
-        metavar="PRESET",
-        help=_system_help(),
-    )
-    p.add_argument(
-        "--base",
-        default=None,
-        choices=("fixed", "omni", "diff_drive"),
-        help="base type for both robots (default: the preset's own)",
-    )
+    _robot_arguments(p)
     p.add_argument("--rate", type=_rate(), default=1000.0, help="control rate in Hz, 1 to 10000")
     p.add_argument(
         "--duration", type=_duration(), default=None, help="s, then stop (default: until Ctrl-C)"
@@ -331,7 +335,7 @@ def _replay_parser(add) -> None:
     p.add_argument(
         "--base",
         default=None,
-        choices=("fixed", "omni", "diff_drive"),
+        choices=BASE_CHOICES,
         help="base type for both robots (default: the recorded one); q and v are matched by name",
     )
     p.add_argument(
@@ -404,18 +408,7 @@ def build_parser() -> argparse.ArgumentParser:
         return sub.add_parser(name, help=help, description=help, formatter_class=HelpFormatter)
 
     p = add("web", "start the browser teleoperation viewer")
-    p.add_argument(
-        "--system",
-        default="dual_ur5_omni",
-        metavar="PRESET",
-        help=_system_help(),
-    )
-    p.add_argument(
-        "--base",
-        default=None,
-        choices=("fixed", "omni", "diff_drive"),
-        help="base type for both robots (default: the preset's own)",
-    )
+    _robot_arguments(p)
     p.add_argument(
         "--host",
         default="127.0.0.1",

@@ -362,3 +362,10 @@ def test_run_summary_never_cuts_a_cell(width):
         assert set(name.split()) <= words, (width, name, text)
     for value in ("0.412", "1.23", "6.79", "3.54", "0.988", "0.071", "0.234", "12"):
         assert value in words, (width, value, text)
+
+
+def test_the_cli_base_choices_are_the_robot_base_types():
+    # cli keeps its own copy (importing dualarm_qp.robot would load pinocchio for --help).
+    from dualarm_qp.robot import BASE_TYPES
+
+    assert cli.BASE_CHOICES == BASE_TYPES
